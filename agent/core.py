@@ -1,0 +1,190 @@
+"""The agent's sans-IO core: events in, messages out. No sockets, no clocks, no threads.
+
+Round k, as seen by agent i:
+  RoundStart(k)            -> publish Theta(k) = (theta_i(k), W_i)
+  Batch(k) + Reward_i(k)   -> critic step t = 0: publish W_i(0) (if it has neighbours at t)
+  W_j(t) of every in-neighbour j of step t
+                           -> W_i(t+1) by the distributed critic step; publish W_i(t+1) ...
+  after T_c steps          -> actor step with W_i,out -> theta_i(k+1); publish Report(k)
+The same object runs inside ``dnpg sim`` (in-memory bus) and ``dnpg agent`` (Zenoh shell).
+"""
+from __future__ import annotations
+
+import hashlib
+import time
+from dataclasses import dataclass
+
+import torch
+
+from agent import steps
+from dnpg import protocol as pr
+from dnpg.features import action_features, features
+from dnpg.problem import Problem
+
+
+@dataclass(frozen=True)
+class Out:
+    key: str
+    msg: pr.Header
+
+
+def digest(x: torch.Tensor) -> str:
+    """sha256 of the tensor's float64 bytes (C order)."""
+    return hashlib.sha256(x.detach().contiguous().numpy().astype("<f8").tobytes()).hexdigest()
+
+
+class AgentCore:
+    def __init__(self, problem: Problem, agent_id: int, run: str):
+        self.p, self.i, self.keys = problem, agent_id, pr.Keys(run)
+        sc = problem.scenario
+        self.sender = f"agent/{agent_id}"
+        self.init = problem.init
+        self.theta0 = self.init.theta0(agent_id)
+        self.theta = self.theta0.clone()
+        self.W = self.init.W0.clone()
+        self.T_c, self.gamma = sc.critic.T_c, sc.env.gamma
+        self.seq = 0
+        self.round = -1
+        self.isolated: frozenset[int] = frozenset()
+        self.batch: pr.Batch | None = None
+        self.reward: pr.Reward | None = None
+        self.t = -1  # critic step in progress (-1: not started)
+        self.inbox: dict[tuple[int, int], dict[int, torch.Tensor]] = {}
+        self.missing: dict[int, frozenset[int]] = {}  # step -> neighbours given up on (deadline)
+        self.done_round = -1
+        self.stats = {"W_sent": 0, "W_received": 0, "missed": 0}
+        self._rows: dict[tuple, list[tuple[int, float]]] = {}  # mixing rows by (phase, isolated, missing)
+
+    # ---- wiring ----------------------------------------------------------------------------
+    def subscriptions(self) -> list[str]:
+        k = self.keys
+        nbrs = sorted({j for g in self.p.schedule.graphs for j in g.neighbours(self.i)})
+        return [k.round, k.stop, k.batch, k.reward(self.i)] + [k.W(j) for j in nbrs]
+
+    def _out(self, key: str, cls, **fields) -> Out:
+        self.seq += 1
+        return Out(key, cls(run=self.keys.run, sender=self.sender, seq=self.seq, **fields))
+
+    # ---- events ----------------------------------------------------------------------------
+    def handle(self, msg: pr.Header) -> list[Out]:
+        if isinstance(msg, pr.RoundStart):
+            return self._on_round(msg)
+        if isinstance(msg, pr.Batch):
+            if msg.round == self.round and self.batch is None:
+                self.batch = msg
+                return self._maybe_start()
+            return []
+        if isinstance(msg, pr.Reward):
+            if msg.agent == self.i and msg.round == self.round and self.reward is None:
+                self.reward = msg
+                return self._maybe_start()
+            return []
+        if isinstance(msg, pr.WMsg):
+            j = int(msg.sender.split("/")[1])
+            if msg.round < self.round or (msg.round == self.round and msg.step < max(self.t, 0)):
+                return []  # stale
+            self.inbox.setdefault((msg.round, msg.step), {})[j] = msg.W.torch()
+            self.stats["W_received"] += 1
+            return self._advance()
+        return []
+
+    def give_up(self, step: int, agents: set[int]) -> list[Out]:
+        """Deadline for W_j(step) expired: mix without them (their weight stays on the diagonal)."""
+        if step != self.t:
+            return []
+        self.missing[step] = self.missing.get(step, frozenset()) | frozenset(agents)
+        self.stats["missed"] += len(agents)
+        return self._advance()
+
+    def _on_round(self, msg: pr.RoundStart) -> list[Out]:
+        if msg.round <= self.round:
+            return []
+        self.round = msg.round
+        self.isolated = frozenset(msg.isolated)
+        self.batch = self.reward = None
+        self.t = -1
+        self.missing = {}
+        self.inbox = {key: v for key, v in self.inbox.items() if key[0] >= msg.round}
+        return [self._out(self.keys.theta(self.i), pr.Theta, round=self.round,
+                          theta=pr.Tensor.of(self.theta), W=pr.Tensor.of(self.W))]
+
+    # ---- the distributed critic step -------------------------------------------------------
+    def _maybe_start(self) -> list[Out]:
+        if self.batch is None or self.reward is None or self.t >= 0:
+            return []
+        sc = self.p.scenario
+        b, world = self.batch, self.p.world
+        self.X = features(self.p.feature_name, world, b.s.numpy(), b.a.numpy())
+        self.X2 = features(self.p.feature_name, world, b.s2.numpy(), b.a2.numpy())
+        self.r = self.reward.r.numpy().tolist()
+        if len(self.r) != self.T_c or self.X.shape[0] != self.T_c:
+            raise ValueError("batch does not match T_c")  # the envserver is trusted; a bug, not input
+        if not sc.critic.warm_start:
+            self.W = self.init.W0.clone()
+        self.acc = torch.zeros_like(self.W)
+        self.eta_sum = 0.0
+        self.td_abs = 0.0
+        self.t0 = time.perf_counter()
+        self.t = 0
+        return self._publish_W() + self._advance()
+
+    def _row(self, t: int) -> list[tuple[int, float]]:
+        sched = self.p.schedule
+        phase = (self.round * self.T_c + t) % sched.period
+        missing = frozenset((min(self.i, j), max(self.i, j)) for j in self.missing.get(t, ()))
+        key = (phase, self.isolated, missing)
+        row = self._rows.get(key)
+        if row is None:
+            row = self._rows[key] = sched.mixing_row(self.i, phase, self.isolated, missing)
+        return row
+
+    def _publish_W(self) -> list[Out]:
+        if len(self._row(self.t)) == 1:
+            return []  # nobody listens at this step
+        self.stats["W_sent"] += 1
+        return [self._out(self.keys.W(self.i), pr.WMsg, round=self.round, step=self.t, W=pr.Tensor.of(self.W))]
+
+    def waiting_for(self) -> set[int]:
+        """Neighbours whose W_j(t) the current step still needs."""
+        if self.t < 0 or self.t >= self.T_c:
+            return set()
+        have = self.inbox.get((self.round, self.t), {})
+        return {j for j, _ in self._row(self.t) if j != self.i and j not in have}
+
+    def _advance(self) -> list[Out]:
+        out: list[Out] = []
+        sc = self.p.scenario
+        while 0 <= self.t < self.T_c and not self.waiting_for():
+            t = self.t
+            Ws = dict(self.inbox.pop((self.round, t), {}))
+            Ws[self.i] = self.W
+            eta = steps.step_size(t, sc.critic.eta_c, sc.critic.schedule, self.gamma)
+            self.acc += eta * self.W  # W_i,out accumulates W_i(t), t = 0..T_c-1
+            self.eta_sum += eta
+            self.W, delta = steps.critic_step(self._row(t), Ws, self.i, self.X[t], self.X2[t], self.r[t],
+                                              eta, self.gamma, self.init)
+            self.td_abs += abs(delta)
+            self.t = t + 1
+            if self.t < self.T_c:
+                out += self._publish_W()
+        if self.t == self.T_c and self.done_round < self.round:
+            out += self._actor()
+        return out
+
+    # ---- the decentralized actor step ------------------------------------------------------
+    def _actor(self) -> list[Out]:
+        t1 = time.perf_counter()
+        sc, b, world = self.p.scenario, self.batch, self.p.world
+        bs, ba = b.bs.numpy(), b.ba.numpy()
+        W_out = steps.weighted_output(self.acc, self.eta_sum)
+        X = features(self.p.feature_name, world, bs, ba)
+        Xa = action_features(self.p.feature_name, world, bs)
+        valid = torch.from_numpy(world.valid(bs))
+        g = steps.actor_gradient(self.i, self.theta, W_out, X, Xa, valid, torch.from_numpy(ba), self.init,
+                                 sc.actor.estimator)
+        self.theta = steps.actor_step(self.theta, self.theta0, g, sc.actor.eta_a, self.init.radius)
+        self.done_round = self.round
+        t2 = time.perf_counter()
+        return [self._out(self.keys.report(self.i), pr.Report, round=self.round, td_error=self.td_abs / self.T_c,
+                          critic_s=t1 - self.t0, actor_s=t2 - t1, missed=self.stats["missed"],
+                          theta_digest=digest(self.theta), W_digest=digest(self.W))]

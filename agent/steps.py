@@ -1,0 +1,77 @@
+"""The agent's steps of Algorithm 1, named after the paper, each citing its equation.
+
+Pure functions of torch float64 tensors: the agent core (both modes) calls exactly these.
+"""
+from __future__ import annotations
+
+import torch
+
+from dnpg import networks as nw
+
+
+def td_semigradient(W: torch.Tensor, x: torch.Tensor, x2: torch.Tensor, r: float, gamma: float,
+                    init: nw.Init) -> tuple[torch.Tensor, float]:
+    """g_i(t) = delta_i(t) grad_W Q_i(z; W_i(t)) with the agent's OWN reward (eq. theTDlearningindistributedneuralTDalgorithm1).
+
+    delta_i = Q_i(z; W_i) - (1-gamma) r_i(z) - gamma Q_i(z'; W_i). Returns (g, delta).
+    """
+    q, grad = nw.critic_grad(W, x, init)
+    q2 = nw.critic_q(W, x2, init)
+    delta = float(q) - (1.0 - gamma) * r - gamma * float(q2)
+    return grad.mul_(delta), delta
+
+
+def consensus_mix(row: list[tuple[int, float]], Ws: dict[int, torch.Tensor]) -> torch.Tensor:
+    """sum_{j in N_i(t)} a_ij(t) W_j(t), summed in the order of ``row`` (sorted j) (eq. theTDlearningindistributedneuralTDalgorithm)."""
+    (j0, a0), rest = row[0], row[1:]
+    out = torch.mul(Ws[j0], a0)
+    for j, a in rest:
+        out.add_(Ws[j], alpha=a)
+    return out
+
+
+def critic_step(row: list[tuple[int, float]], Ws: dict[int, torch.Tensor], own: int, x: torch.Tensor,
+                x2: torch.Tensor, r: float, eta: float, gamma: float, init: nw.Init) -> tuple[torch.Tensor, float]:
+    """W_i(t+1) = Proj_{S_B^W}( sum_j a_ij W_j(t) - eta_{c,t} g_i(t) ) (eqs. theTDlearning... and theproject...)."""
+    g, delta = td_semigradient(Ws[own], x, x2, r, gamma, init)
+    return nw.project_blocks(consensus_mix(row, Ws).add_(g, alpha=-eta), init), delta
+
+
+def step_size(t: int, eta: float, schedule: str, gamma: float) -> float:
+    """eta_{c,t}: constant, or the theorem's (1-gamma)/(24 sqrt(t+1)) times eta."""
+    if schedule == "theory":
+        return eta * (1.0 - gamma) / (24.0 * (t + 1) ** 0.5)
+    return eta
+
+
+def weighted_output(acc: torch.Tensor, eta_sum: float) -> torch.Tensor:
+    """W_i,out = sum_t eta_{c,t} W_i(t) / sum_t eta_{c,t}, t = 0..T_c-1 (eq. theQiout)."""
+    return acc / eta_sum
+
+
+def actor_gradient(i: int, theta: torch.Tensor, W_out: torch.Tensor, X: torch.Tensor, Xa: torch.Tensor,
+                   valid: torch.Tensor, a: torch.Tensor, init: nw.Init, estimator: str) -> torch.Tensor:
+    """(1/|B|) sum_b Q_i,out(z_b) grad log pi_i(a_i,b | s_b) (eq. thesetimationofJpiTheta).
+
+    X (B, N, d): features of z_b; Xa (B, N, A, d): every robot's features for every local action;
+    valid (B, N, A); a (B, N). estimator "baseline" subtracts E_{a'~pi_i} Q_i(s, a', a_-i)
+    (unbiased: E_{a_i}[grad log pi_i] = 0), "paper" uses Q_i alone.
+    """
+    k = i - 1
+    b_i = init.b[k]
+    q = nw.critic_q(W_out, X, init)  # (B,)
+    if estimator == "baseline":
+        A = Xa.shape[2]
+        Xc = X[:, None].repeat(1, A, 1, 1)  # (B, A, N, d) with robot i's action replaced by a'
+        Xc[:, :, k] = Xa[:, k]
+        qa = nw.critic_q(W_out, Xc, init)  # (B, A)
+        pi = nw.policy(theta, Xa[:, k], valid[:, k], b_i, init.scale)
+        q = q - (pi * qa).sum(-1)
+    glp = nw.grad_log_pi(theta, Xa[:, k], valid[:, k], a[:, k], b_i, init.scale)  # (B, m, d)
+    return torch.einsum("b,brd->rd", q, glp) / X.shape[0]
+
+
+def actor_step(theta: torch.Tensor, theta0: torch.Tensor, grad: torch.Tensor, eta_a: float,
+               radius: float) -> torch.Tensor:
+    """theta_i(k+1) = Proj_{S_i,B^theta}(theta_i(k) + eta_a grad) (eq. theupdateofpolicyparameter)."""
+    return nw.project_ball(theta + eta_a * grad, theta0, radius)

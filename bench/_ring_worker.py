@@ -1,0 +1,161 @@
+"""One worker of the raw Zenoh ring benchmark (started by ``bench/raw_ring.py``).
+
+Worker i of n holds a float64 vector x_i (initially all i). Each step t it publishes
+``<step t as int64 LE><x_i as float64 LE>`` on ``bench/<run>/ring/<i>`` (BLOCK), waits
+for both ring neighbours' step-t vectors and sets x_i = (x_{i-1} + x_i + x_{i+1}) / 3.
+A neighbour can be at most one step ahead, so incoming vectors are buffered per step.
+
+Start barrier: the data subscriber is declared *before* the liveliness token
+``bench/<run>/alive/<i>``, so a worker that sees all n tokens knows every subscription
+has reached the router. End barrier: token ``bench/<run>/done/<i>``; a worker closes its
+session only after both neighbours are done (they have received its last vector).
+
+Timing starts when step 0 is complete (the first ring-wide sync point) and covers steps
+1..S-1. The result JSON goes to ``--out`` (atomically).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import struct
+import sys
+import threading
+import time
+
+import numpy as np
+import psutil
+
+from dnpg.transport import Shell, client_config
+
+_HDR = struct.Struct("<q")
+RESEND_S = 0.5  # republish the current step if a neighbour is silent this long
+
+
+class Ring:
+    """Per-step buffers of the two neighbours' vectors, guarded by one Condition."""
+
+    def __init__(self, left: int, right: int) -> None:
+        self.left, self.right = left, right
+        self.cond = threading.Condition()
+        self.buf: dict[int, dict[int, np.ndarray]] = {}
+        self.done_step = -1  # steps <= this are consumed; late duplicates are ignored
+
+    def on_sample(self, j: int, data: bytes) -> None:
+        (step,) = _HDR.unpack_from(data)
+        x = np.frombuffer(data, dtype="<f8", offset=_HDR.size)
+        with self.cond:
+            if step > self.done_step:
+                self.buf.setdefault(step, {})[j] = x
+                self.cond.notify_all()
+
+    def take(self, step: int, timeout: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """Both neighbours' step vectors, or None if not both within ``timeout`` s."""
+        with self.cond:
+            ok = self.cond.wait_for(
+                lambda: len(self.buf.get(step, ())) == (1 if self.left == self.right else 2),
+                timeout)
+            if not ok:
+                return None
+            got = self.buf.pop(step)
+            self.done_step = step
+            return got[self.left], got[self.right]
+
+
+class Members:
+    """Liveliness set of ``bench/<run>/<kind>/<i>`` tokens."""
+
+    def __init__(self) -> None:
+        self.cond = threading.Condition()
+        self.ids: set[int] = set()
+
+    def put(self, key: str) -> None:
+        with self.cond:
+            self.ids.add(int(key.rsplit("/", 1)[1]))
+            self.cond.notify_all()
+
+    def delete(self, key: str) -> None:
+        with self.cond:
+            self.ids.discard(int(key.rsplit("/", 1)[1]))
+            self.cond.notify_all()
+
+    def wait_for(self, want: set[int], deadline: float, stop: threading.Event) -> bool:
+        with self.cond:
+            while not want <= self.ids:
+                left = deadline - time.monotonic()
+                if left <= 0 or stop.is_set():
+                    return False
+                self.cond.wait(min(left, 0.2))
+            return True
+
+
+def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
+        timeout: float) -> dict:
+    deadline = time.monotonic() + timeout
+    left, right = (i - 1) % n, (i + 1) % n
+    prefix = f"bench/{run_id}"
+    ring = Ring(left, right)
+    alive, done = Members(), Members()
+    with Shell(client_config([connect])) as sh:  # BLOCK, express
+        for j in {left, right}:
+            sh.subscribe(f"{prefix}/ring/{j}",
+                         lambda s, j=j: ring.on_sample(j, s.payload.to_bytes()))
+        pub = sh.publisher(f"{prefix}/ring/{i}")
+        sh.watch_liveliness(f"{prefix}/alive/*", alive.put, alive.delete)
+        sh.watch_liveliness(f"{prefix}/done/*", done.put)  # sticky: a done worker may exit
+        sh.token(f"{prefix}/alive/{i}")
+        if not alive.wait_for(set(range(n)), deadline, sh.stop):
+            raise TimeoutError(f"worker {i}: not all {n} workers alive ({sorted(alive.ids)})")
+
+        x = np.full(payload, float(i), dtype="<f8")
+        resends: list[int] = []  # steps at which we re-put (should stay empty)
+        t0 = time.perf_counter()
+        for t in range(steps):
+            msg = _HDR.pack(t) + x.tobytes()
+            pub.put(msg)
+            while True:
+                got = ring.take(t, RESEND_S)
+                if got is not None:
+                    break
+                if sh.stop.is_set() or time.monotonic() > deadline:
+                    raise TimeoutError(f"worker {i}: stuck at step {t}")
+                pub.put(msg)  # insurance against a lost message; receivers dedupe by step
+                resends.append(t)
+            x = (got[0] + x + got[1]) / 3.0
+            if t == 0:
+                t0 = time.perf_counter()
+        elapsed = time.perf_counter() - t0
+        rss = psutil.Process().memory_info().rss
+
+        sh.token(f"{prefix}/done/{i}")
+        if not done.wait_for({left, right}, deadline, sh.stop):
+            raise TimeoutError(f"worker {i}: neighbours not done")
+
+    timed = max(steps - 1, 0)
+    return {"i": i, "steps": steps, "timed_steps": timed, "elapsed_s": elapsed,
+            "steps_per_s": timed / elapsed if elapsed > 0 else 0.0,
+            "rss_mb": rss / 2**20, "resends": resends,
+            "x_mean": float(x.mean()), "x_spread": float(x.max() - x.min())}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--i", type=int, required=True)
+    ap.add_argument("--n", type=int, required=True)
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--payload", type=int, default=3744, help="float64 elements")
+    ap.add_argument("--connect", required=True)
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--timeout", type=float, default=120.0)
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args()
+    res = run(a.i, a.n, a.steps, a.payload, a.connect, a.run, a.timeout)
+    tmp = a.out + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(res, f)
+    os.replace(tmp, a.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,25 @@
+"""summary.json: the same format for dnpg sim, dnpg run and dnpg baseline."""
+from __future__ import annotations
+
+from dnpg.problem import Problem
+from dnpg.rundir import gap
+from envserver.evaluator import optimal_J
+
+
+def reference_values(problem: Problem) -> dict:
+    w = problem.world
+    return {"states": w.n_states, "J_star": optimal_J(w) if w.enumerable else None}
+
+
+def build_summary(problem: Problem, *, mode: str, run: str, rounds: int, J_initial, J_final, wall_s: float,
+                  digests: dict, extra: dict | None = None) -> dict:
+    ref = reference_values(problem)
+    sc = problem.scenario
+    out = {
+        "run": run, "mode": mode, "scenario": sc.name, "seed": sc.train.seed, "agents": problem.n,
+        "rounds": rounds, "states": ref["states"], "J_initial": J_initial, "J_final": J_final,
+        "J_star": ref["J_star"], "gap": gap(ref["J_star"], J_initial, J_final), "wall_s": wall_s,
+        "digests": {str(k): v for k, v in sorted(digests.items())},
+    }
+    out.update(extra or {})
+    return out

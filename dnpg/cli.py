@@ -1,0 +1,98 @@
+"""The ``dnpg`` command line. Bad input: one line on stderr, exit code 2, no traceback."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from dnpg.errors import UserError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Distributed Neural Policy Gradient: serial reference, baseline and the multi-process runtime.")
+
+SetOpt = typer.Option(None, "--set", help="override a scenario value: section.key=value (repeatable)")
+
+
+def _problem(scenario: Path, overrides: list[str] | None):
+    from dnpg.config import load_scenario
+    from dnpg.problem import Problem
+    p = Problem(load_scenario(scenario, overrides or []))
+    _ = p.d, p.schedule  # validate features and topology now: errors are one line
+    return p
+
+
+def _done(out: Path, summary: dict) -> None:
+    g = summary.get("gap")
+    typer.echo(f"{summary['mode']} {summary['scenario']}: {summary['rounds']} rounds in {summary['wall_s']:.1f} s, "
+               f"J {summary['J_initial']:.6f} -> {summary['J_final']:.6f}"
+               + (f" (J* {summary['J_star']:.6f}, gap {100 * g:.2f}%)" if g is not None else ""))
+    typer.echo(f"results: {out}/summary.json, {out}/metrics.jsonl")
+
+
+@app.command()
+def sim(scenario: Path, out: Path = typer.Option(..., "--out", help="run directory to write"),
+        set_: Optional[List[str]] = SetOpt, quiet: bool = typer.Option(False, "--quiet", help="no progress bar")):
+    """Run Algorithm 1 in one process: the agents', envserver's and coordinator's cores on an in-memory bus."""
+    from dnpg.serial import run_serial
+    problem = _problem(scenario, set_)
+    _done(out, run_serial(problem, out, progress=not quiet))
+
+
+@app.command()
+def baseline(scenario: Path, out: Path = typer.Option(..., "--out", help="run directory to write"),
+             set_: Optional[List[str]] = SetOpt, quiet: bool = typer.Option(False, "--quiet")):
+    """Run the centralized exact tabular softmax policy gradient (Mei et al. 2020)."""
+    from envserver.centralized import run_baseline
+    problem = _problem(scenario, set_)
+    _done(out, run_baseline(problem, out, progress=not quiet))
+
+
+@app.command()
+def optimum(scenario: Path, as_json: bool = typer.Option(False, "--json", help="print JSON"),
+            set_: Optional[List[str]] = SetOpt):
+    """States, J of the uniform policy and the optimum J* (exact evaluator and value iteration)."""
+    from envserver.evaluator import optimal_J, uniform_J
+    problem = _problem(scenario, set_)
+    w = problem.world
+    if not w.enumerable:
+        raise UserError(f"{scenario}: {w.n_states} joint states are too many to enumerate; no exact optimum")
+    res = {"states": w.n_states, "J_uniform": uniform_J(w), "J_star": optimal_J(w)}
+    if as_json:
+        typer.echo(json.dumps(res))
+    else:
+        typer.echo(f"states {res['states']}  J_uniform {res['J_uniform']:.12f}  J_star {res['J_star']:.12f}")
+
+
+def _register_runtime() -> None:
+    try:
+        from dnpg import launcher
+    except ImportError:  # the distributed runtime is optional at import time of this module
+        return
+    launcher.register(app)
+
+
+def main() -> None:
+    _register_runtime()
+    try:
+        app(standalone_mode=False)
+    except UserError as e:
+        typer.echo(f"error: {e}", err=True)
+        sys.exit(e.exit_code)
+    except (typer.Exit, SystemExit) as e:
+        code = getattr(e, "exit_code", getattr(e, "code", 0))
+        sys.exit(code or 0)
+    except typer.Abort:
+        typer.echo("aborted", err=True)
+        sys.exit(130)
+    except Exception as e:  # click usage errors (typer vendors click) print their own one-line message
+        if hasattr(e, "show") and hasattr(e, "exit_code"):
+            e.show()
+            sys.exit(2)
+        raise
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,258 @@
+"""Scenario configuration: pydantic models for every section of a scenario TOML file.
+
+A file with only ``[env]`` is valid; every other section has the defaults documented here
+(they are the settings that reach the learning targets of ``bench/learning.py``).
+"""
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+import tomli_w
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from dnpg.errors import UserError
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class EnvConfig(_Section):
+    """The path network (ALGORITHM.md section 1). Exactly these keys."""
+
+    nodes: list[str] = Field(description="node names of the directed acyclic path network")
+    edges: list[tuple[str, str]] = Field(
+        description="directed edges [from, to]; a node's outgoing edges in this order are its actions 1..k (0 = stay)")
+    destination: str = Field(description="the absorbing destination node")
+    starts: list[str] = Field(description="start node of each robot; fixes N (robots are numbered 1..N)")
+    gamma: float = Field(0.9, description="discount factor, in (0, 1)")
+    r_cost: float = Field(0.5, description="cost of every step before the destination")
+    r_collision: float = Field(0.5, description="collision penalty scale: p/N * r_collision when p >= 2 share an edge")
+
+    @field_validator("gamma")
+    @classmethod
+    def _gamma(cls, v: float) -> float:
+        if not 0.0 < v < 1.0:
+            raise ValueError(f"gamma must be in (0, 1), got {v}")
+        return v
+
+    @model_validator(mode="after")
+    def _graph(self) -> "EnvConfig":
+        names = set(self.nodes)
+        if len(names) != len(self.nodes):
+            raise ValueError("nodes: duplicate node name")
+        for a, b in self.edges:
+            for n in (a, b):
+                if n not in names:
+                    raise ValueError(f"edges: unknown node {n!r} in edge [{a!r}, {b!r}]")
+            if a == b:
+                raise ValueError(f"edges: self-loop on {a!r} (staying is action 0, not an edge)")
+        if len(set(self.edges)) != len(self.edges):
+            raise ValueError("edges: duplicate edge")
+        if self.destination not in names:
+            raise ValueError(f"destination: unknown node {self.destination!r}")
+        if not self.starts:
+            raise ValueError("starts: need at least one robot")
+        for s in self.starts:
+            if s not in names:
+                raise ValueError(f"starts: start node {s!r} does not exist")
+        out: dict[str, list[str]] = {n: [] for n in self.nodes}
+        for a, b in self.edges:
+            out[a].append(b)
+        if out[self.destination]:
+            raise ValueError(f"edges: destination {self.destination!r} must have no outgoing edge")
+        # cycle check (iterative DFS colouring)
+        colour = {n: 0 for n in self.nodes}
+        for root in self.nodes:
+            if colour[root]:
+                continue
+            stack = [(root, iter(out[root]))]
+            colour[root] = 1
+            while stack:
+                node, it = stack[-1]
+                nxt = next(it, None)
+                if nxt is None:
+                    colour[node] = 2
+                    stack.pop()
+                elif colour[nxt] == 1:
+                    raise ValueError(f"edges: the network has a cycle through {nxt!r}")
+                elif colour[nxt] == 0:
+                    colour[nxt] = 1
+                    stack.append((nxt, iter(out[nxt])))
+        # destination reachable from every start
+        for s in set(self.starts):
+            seen, todo = {s}, [s]
+            while todo:
+                for b in out[todo.pop()]:
+                    if b not in seen:
+                        seen.add(b)
+                        todo.append(b)
+            if self.destination not in seen:
+                raise ValueError(f"destination {self.destination!r} is unreachable from start node {s!r}")
+        return self
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.starts)
+
+
+class ModelConfig(_Section):
+    """Critic and actor networks (Section IV-A)."""
+
+    m: int = Field(16, ge=1, description="neurons per block (the critic has m*N, each actor m)")
+    p: float = Field(0.55, description="output scale exponent, (mN)^-p, with 1/2 < p < 1")
+    B: float = Field(60.0, gt=0, description="projection radius; every block stays within B/sqrt(N) of its init")
+    features: str = Field("onehot", description="feature map phi_i(s, a_i) (registry in dnpg.features)")
+
+    @field_validator("p")
+    @classmethod
+    def _p(cls, v: float) -> float:
+        if not 0.5 < v < 1.0:
+            raise ValueError(f"p must be in (1/2, 1), got {v}")
+        return v
+
+
+class CriticConfig(_Section):
+    """Distributed critic step (eq. thekeystepindistributedneuralTDalgorithm)."""
+
+    T_c: int = Field(50, ge=1, description="consensus TD steps per round")
+    eta_c: float = Field(2.0, gt=0, description="critic step size (constant schedule) or its scale (theory schedule)")
+    schedule: Literal["constant", "theory"] = Field(
+        "constant", description="constant eta_c, or eta_c*(1-gamma)/(24 sqrt(t+1)) as in the paper's theorem")
+    warm_start: bool = Field(True, description="round k starts from W_i(T_c) of round k-1 (false: from W'(0))")
+
+
+class ActorConfig(_Section):
+    """Decentralized actor step (eq. thesetimationofJpiTheta, theupdateofpolicyparameter)."""
+
+    eta_a: float = Field(2000.0, gt=0, description="actor step size")
+    batch: int = Field(8, ge=1, description="|B|, samples from the visitation measure per round")
+    estimator: Literal["paper", "baseline"] = Field(
+        "baseline", description="paper: Q_i * grad log pi_i; baseline: subtract E_{a_i'~pi_i} Q_i(s, a_i', a_-i)")
+
+
+class TopologyConfig(_Section):
+    """Time-varying communication graphs (Assumption 1)."""
+
+    kind: Literal["matchings", "ring", "complete", "file"] = Field(
+        "matchings", description="alternating perfect matchings (default), ring, complete, or an explicit file")
+    file: str | None = Field(None, description="topology TOML (kind = 'file'); relative to the scenario file")
+    isolate: list[int] = Field(default_factory=list, description="agents (1..N) cut from every graph, whole run")
+    window: int | None = Field(None, ge=1, description="D for the uniform strong connectivity check (default: period)")
+    strict: bool = Field(True, description="fail (not only warn) when the schedule is not connected over D")
+
+    @model_validator(mode="after")
+    def _file(self) -> "TopologyConfig":
+        if self.kind == "file" and not self.file:
+            raise ValueError("kind = 'file' needs file = '...'")
+        return self
+
+
+class TrainConfig(_Section):
+    rounds: int = Field(2000, ge=0, description="K, rounds of Algorithm 1")
+    seed: int = Field(0, ge=0, description="seed of every RNG stream (init, samplers)")
+    eval_every: int = Field(1, ge=1, description="evaluate J exactly every this many rounds (always the last)")
+
+
+class BaselineConfig(_Section):
+    """Centralized exact tabular softmax policy gradient (Mei et al. 2020), ``dnpg baseline``."""
+
+    eta: float = Field(200.0, gt=0, description="step size of exact gradient ascent on the tabular logits")
+    rounds: int | None = Field(None, ge=0, description="iterations (default: train.rounds)")
+
+
+class RuntimeConfig(_Section):
+    """Distributed runtime (dnpg run); ignored by dnpg sim."""
+
+    step_timeout_s: float = Field(10.0, gt=0, description="deadline for a neighbour's W_j(t)")
+    round_timeout_s: float = Field(60.0, gt=0, description="deadline for a round's reports")
+    start_timeout_s: float = Field(60.0, gt=0, description="deadline for every process to announce itself")
+
+
+class Scenario(_Section):
+    env: EnvConfig
+    model: ModelConfig = Field(default_factory=ModelConfig)
+    critic: CriticConfig = Field(default_factory=CriticConfig)
+    actor: ActorConfig = Field(default_factory=ActorConfig)
+    topology: TopologyConfig = Field(default_factory=TopologyConfig)
+    train: TrainConfig = Field(default_factory=TrainConfig)
+    baseline: BaselineConfig = Field(default_factory=BaselineConfig)
+    runtime: RuntimeConfig = Field(default_factory=RuntimeConfig)
+    name: str = Field("scenario", description="scenario name (defaults to the file stem)")
+    base_dir: str = Field(".", description="directory the scenario was loaded from (for relative paths)")
+
+    @model_validator(mode="after")
+    def _cross(self) -> "Scenario":
+        n = self.env.n_agents
+        for i in self.topology.isolate:
+            if not 1 <= i <= n:
+                raise ValueError(f"topology.isolate: unknown agent id {i} (agents are 1..{n})")
+        return self
+
+    @property
+    def n_agents(self) -> int:
+        return self.env.n_agents
+
+    def to_toml(self) -> str:
+        data = self.model_dump(mode="json", exclude_none=True)
+        return tomli_w.dumps(data)
+
+
+def _format_error(err: ValidationError, source: str) -> str:
+    e = err.errors()[0]
+    loc = ".".join(str(x) for x in e["loc"] if not isinstance(x, int) or True)
+    msg = e["msg"].removeprefix("Value error, ")
+    return f"{source}: {loc + ': ' if loc else ''}{msg}"
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``section.key=value`` with the value parsed as TOML (bare words are strings)."""
+    if "=" not in text:
+        raise UserError(f"--set {text!r}: expected section.key=value")
+    key, raw = text.split("=", 1)
+    path = [p for p in key.strip().split(".") if p]
+    if not path:
+        raise UserError(f"--set {text!r}: empty key")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return path, value
+
+
+def apply_overrides(data: dict, overrides: list[str]) -> dict:
+    for text in overrides:
+        path, value = parse_override(text)
+        node = data
+        for p in path[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise UserError(f"--set {text!r}: {p!r} is not a section")
+        node[path[-1]] = value
+    return data
+
+
+def scenario_from_dict(data: dict, source: str, overrides: list[str] = ()) -> Scenario:
+    data = apply_overrides(dict(data), list(overrides))
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as err:
+        raise UserError(_format_error(err, source)) from None
+
+
+def load_scenario(path: str | Path, overrides: list[str] = ()) -> Scenario:
+    """Read and validate a scenario file; any problem is a one-line UserError."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise UserError(f"{path}: cannot read scenario file ({e.strerror})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise UserError(f"{path}: not valid TOML ({e})") from None
+    data.setdefault("name", path.stem)
+    data.setdefault("base_dir", str(path.parent.resolve()))
+    return scenario_from_dict(data, str(path), overrides)

@@ -1,0 +1,218 @@
+"""The wire protocol: every message model, the msgpack codec and every key expression.
+
+Key space ``dnpg/v1/<run>/...``; every message carries protocol version, kind, run id,
+sender, round, step and sequence number. Tensors travel as raw little-endian bytes inside
+the msgpack map. Anything malformed raises ProtocolError with a short reason that the
+receiving shell counts and logs; it never reaches a core.
+"""
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal, Union
+
+import msgpack
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
+
+VERSION = 1
+PREFIX = f"dnpg/v{VERSION}"
+MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+
+
+class ProtocolError(ValueError):
+    """A received message was rejected; ``reason`` is a short counter name."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+# ---- tensors ----------------------------------------------------------------------------------
+class Tensor(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    dtype: Literal["<f8", "<i8"]
+    shape: list[Annotated[int, Field(ge=0)]]
+    data: bytes
+
+    @model_validator(mode="after")
+    def _check(self) -> "Tensor":
+        if len(self.shape) > 4:
+            raise ValueError("tensor rank > 4")
+        if len(self.data) != math.prod(self.shape) * 8:
+            raise ValueError(f"tensor data has {len(self.data)} bytes, shape {self.shape} needs {math.prod(self.shape) * 8}")
+        if self.dtype == "<f8" and not np.isfinite(np.frombuffer(self.data, "<f8")).all():
+            raise ValueError("non-finite value in tensor")
+        return self
+
+    @classmethod
+    def of(cls, x: torch.Tensor | np.ndarray) -> "Tensor":
+        arr = x.detach().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+        dt = "<f8" if arr.dtype.kind == "f" else "<i8"
+        arr = np.ascontiguousarray(arr, dtype=dt)
+        return cls.model_construct(dtype=dt, shape=list(arr.shape), data=arr.tobytes())
+
+    def numpy(self) -> np.ndarray:
+        return np.frombuffer(self.data, self.dtype).reshape(self.shape).copy()
+
+    def torch(self) -> torch.Tensor:
+        return torch.from_numpy(self.numpy())
+
+
+# ---- messages ---------------------------------------------------------------------------------
+class Header(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    v: Literal[1] = VERSION
+    run: str = Field(max_length=128)
+    sender: str = Field(max_length=64)  # "agent/<i>", "env", "coord", "cli"
+    round: int = Field(ge=0)
+    step: int = Field(0, ge=0)
+    seq: int = Field(0, ge=0)
+
+
+class RoundStart(Header):
+    """coordinator -> all: round k starts (final: no batch, only evaluate theta(K))."""
+    kind: Literal["round"] = "round"
+    live: list[int]
+    isolated: list[int] = []
+    final: bool = False
+
+
+class Stop(Header):
+    kind: Literal["stop"] = "stop"
+    reason: str = ""
+
+
+class Theta(Header):
+    """agent i -> envserver: theta_i(k) and W_i at the start of round k."""
+    kind: Literal["theta"] = "theta"
+    theta: Tensor
+    W: Tensor
+
+
+class Batch(Header):
+    """envserver -> agents: the round's critic transitions (z, z') and actor batch z_b (no rewards)."""
+    kind: Literal["batch"] = "batch"
+    s: Tensor
+    a: Tensor
+    s2: Tensor
+    a2: Tensor
+    bs: Tensor
+    ba: Tensor
+
+
+class Reward(Header):
+    """envserver -> agent i only: r_i(z) for the round's T_c transitions."""
+    kind: Literal["reward"] = "reward"
+    agent: int = Field(ge=1)
+    r: Tensor
+
+
+class WMsg(Header):
+    """agent i -> neighbours: W_i(t) of round k (step = t)."""
+    kind: Literal["W"] = "W"
+    W: Tensor
+
+
+class Report(Header):
+    """agent i -> coordinator: round k done."""
+    kind: Literal["report"] = "report"
+    td_error: float
+    critic_s: float = Field(ge=0)
+    actor_s: float = Field(ge=0)
+    missed: int = Field(0, ge=0)
+    theta_digest: str = Field(max_length=64)
+    W_digest: str = Field(max_length=64)
+
+
+class Eval(Header):
+    """envserver -> coordinator: J of theta(k) (round = k), its gradient norm, consensus error."""
+    kind: Literal["eval"] = "eval"
+    J: float | None = None  # None: not an evaluation round (train.eval_every)
+    J_half_width: float = 0.0  # 95% half-width of a Monte Carlo J (0: exact)
+    grad_norm: float | None = None
+    consensus_error: float
+    forward_prob: list[float] = []  # per agent, 1 - pi_i(stay | s_0)
+
+
+Message = Annotated[Union[RoundStart, Stop, Theta, Batch, Reward, WMsg, Report, Eval], Field(discriminator="kind")]
+_ADAPTER: TypeAdapter = TypeAdapter(Message)
+
+
+def encode(msg: Header) -> bytes:
+    return msgpack.packb(msg.model_dump(mode="python"), use_bin_type=True)
+
+
+def decode(payload: bytes) -> Header:
+    if len(payload) > MAX_MESSAGE_BYTES:
+        raise ProtocolError("size", f"{len(payload)} bytes")
+    try:
+        data = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as e:  # msgpack raises several unrelated types
+        raise ProtocolError("msgpack", type(e).__name__) from None
+    if not isinstance(data, dict):
+        raise ProtocolError("schema", "not a map")
+    if data.get("v") != VERSION:
+        raise ProtocolError("version", repr(data.get("v"))[:20])
+    try:
+        return _ADAPTER.validate_python(data)
+    except ValidationError as e:
+        err = e.errors()[0]
+        reason = "nonfinite" if "non-finite" in err["msg"] else "shape" if "tensor" in err["msg"] else "schema"
+        raise ProtocolError(reason, f"{'.'.join(map(str, err['loc']))}: {err['msg']}"[:200]) from None
+
+
+# ---- keys ------------------------------------------------------------------------------------
+class Keys:
+    """Every key expression of one run."""
+
+    def __init__(self, run: str):
+        self.run = run
+        self.root = f"{PREFIX}/{run}"
+
+    round = property(lambda self: f"{self.root}/clock/round")
+    stop = property(lambda self: f"{self.root}/clock/stop")
+    batch = property(lambda self: f"{self.root}/env/batch")
+    eval = property(lambda self: f"{self.root}/env/eval")
+    all = property(lambda self: f"{self.root}/**")
+
+    def theta(self, i: int | str) -> str:
+        return f"{self.root}/agent/{i}/theta"
+
+    def W(self, i: int | str) -> str:
+        return f"{self.root}/agent/{i}/W"
+
+    def report(self, i: int | str) -> str:
+        return f"{self.root}/agent/{i}/report"
+
+    def reward(self, i: int | str) -> str:
+        return f"{self.root}/env/reward/{i}"
+
+    def alive(self, role: str, ident: int | str = 0) -> str:
+        return f"{self.root}/alive/{role}/{ident}"
+
+    def control(self, what: str = "*") -> str:
+        return f"{self.root}/control/{what}"
+
+
+def expected_sender(keys: Keys, key: str) -> str | None:
+    """The only sender allowed to publish on ``key`` (None: unknown key)."""
+    rel = key.removeprefix(keys.root + "/").split("/")
+    if rel[:1] == ["clock"]:
+        return "coord"
+    if rel[:1] == ["env"]:
+        return "env"
+    if rel[:1] == ["agent"] and len(rel) == 3:
+        return f"agent/{rel[1]}"
+    return None
+
+
+def check(keys: Keys, key: str, msg: Header) -> None:
+    """Reject a decoded message that does not belong to this run or to the key it came on."""
+    if msg.run != keys.run:
+        raise ProtocolError("run", msg.run[:40])
+    want = expected_sender(keys, key)
+    if want is None or msg.sender != want:
+        raise ProtocolError("sender", f"{msg.sender!r} on {key}")
+    if isinstance(msg, Reward) and key != keys.reward(msg.agent):
+        raise ProtocolError("sender", f"reward for {msg.agent} on {key}")
