@@ -29,6 +29,7 @@ import psutil
 from dnpg.transport import Shell, client_config
 
 _HDR = struct.Struct("<q")
+DEBUG = []
 RESEND_S = 0.5  # republish the current step if a neighbour is silent this long
 
 
@@ -45,6 +46,7 @@ class Ring:
         (step,) = _HDR.unpack_from(data)
         x = np.frombuffer(data, dtype="<f8", offset=_HDR.size)
         with self.cond:
+            if step <= 3 or step <= self.done_step: DEBUG.append((time.perf_counter(), "rx", j, step, self.done_step))
             if step > self.done_step:
                 self.buf.setdefault(step, {})[j] = x
                 self.cond.notify_all()
@@ -120,7 +122,7 @@ def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
                 if sh.stop.is_set() or time.monotonic() > deadline:
                     raise TimeoutError(f"worker {i}: stuck at step {t}")
                 pub.put(msg)  # insurance against a lost message; receivers dedupe by step
-                resends.append(t)
+                resends.append(t); DEBUG.append((time.perf_counter(), "resend", t, dict((k, list(v)) for k, v in ring.buf.items())))
             x = (got[0] + x + got[1]) / 3.0
             if t == 0:
                 t0 = time.perf_counter()
@@ -134,7 +136,7 @@ def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
     timed = max(steps - 1, 0)
     return {"i": i, "steps": steps, "timed_steps": timed, "elapsed_s": elapsed,
             "steps_per_s": timed / elapsed if elapsed > 0 else 0.0,
-            "rss_mb": rss / 2**20, "resends": resends,
+            "debug": DEBUG if resends else [], "rss_mb": rss / 2**20, "resends": resends,
             "x_mean": float(x.mean()), "x_spread": float(x.max() - x.min())}
 
 

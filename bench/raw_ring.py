@@ -92,6 +92,8 @@ def run_raw_ring(n: int = 6, steps: int = 2000, payload: int = 3744,
                 stop_process(router)
             for f in logs:
                 f.close()
+    for r in results:
+        if r.get("debug"): print(r["i"], r["debug"], file=sys.stderr)
     rates = [r["steps_per_s"] for r in results]
     return {
         "n": n, "payload_bytes": payload * 8, "steps": steps,

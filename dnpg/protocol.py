@@ -188,6 +188,8 @@ class Keys:
     def reward(self, i: int | str) -> str:
         return f"{self.root}/env/reward/{i}"
 
+    alive_prefix = property(lambda self: f"{self.root}/alive/")
+
     def alive(self, role: str, ident: int | str = 0) -> str:
         return f"{self.root}/alive/{role}/{ident}"
 

@@ -1,0 +1,221 @@
+"""``dnpg run`` and the per-process commands (router, coordinator, envserver, agent).
+
+``dnpg run`` starts every role as its own OS process (subprocess, never fork) on loopback
+with a free port, writes processes.json, shows a progress line read from metrics.jsonl, and
+ends with the summary. Ctrl-C stops every child within 5 s. A child that dies unexpectedly is
+reported by role, id and exit status, and the run fails.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from dnpg.errors import UserError
+
+ConnectOpt = typer.Option(..., "--connect", help="router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
+RunDirOpt = typer.Option(..., "--run-dir", help="run directory holding config.toml and run.json")
+RunOpt = typer.Option(None, "--run", help="run id (default: from RUN_DIR/run.json)")
+
+
+@dataclass
+class Child:
+    role: str
+    ident: int
+    proc: subprocess.Popen
+    log_path: Path
+    port: int | None = None
+
+    @property
+    def name(self) -> str:
+        return self.role if self.role in ("router", "coordinator", "envserver") else f"{self.role} {self.ident}"
+
+
+def _spawn(role: str, ident: int, args: list[str], rd: Path) -> Child:
+    log_path = rd / "logs" / f"{role}-{ident}.log"
+    logf = open(log_path, "ab")
+    cmd = [sys.executable, "-m", "dnpg.cli", role, *args]
+    # own process group: a Ctrl-C on the terminal reaches `dnpg run` only, which stops the children in order
+    proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                            start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    logf.close()
+    return Child(role, ident, proc, log_path)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def stop_children(children: list[Child], grace: float = 3.0) -> None:
+    """SIGTERM every live child (agents first, router last), SIGKILL whatever is left after ``grace``."""
+    order = sorted(children, key=lambda c: ["agent", "envserver", "coordinator", "router"].index(c.role))
+    for c in order:
+        if c.proc.poll() is None:
+            try:
+                c.proc.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+    deadline = time.monotonic() + grace
+    for c in order:
+        try:
+            c.proc.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            pass
+    for c in order:
+        if c.proc.poll() is None:
+            c.proc.kill()
+            c.proc.wait(2)
+
+
+def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = True) -> dict:
+    from dnpg.config import load_scenario
+    from dnpg.problem import Problem
+    from dnpg.progress import Progress
+    from dnpg.rundir import RunDir
+    problem = Problem(load_scenario(scenario, overrides))
+    _ = problem.d, problem.schedule
+    sc = problem.scenario
+    run = f"run-{uuid.uuid4().hex[:8]}"
+    rd = RunDir(out).create(sc)
+    (rd.path / "summary.json").unlink(missing_ok=True)
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    rd.write_json("run.json", {"run": run, "router": endpoint, "scenario": str(scenario)})
+    children: list[Child] = []
+    interrupted = {"flag": False}
+    old = signal.signal(signal.SIGINT, lambda *_: interrupted.__setitem__("flag", True))
+    old_term = signal.signal(signal.SIGTERM, lambda *_: interrupted.__setitem__("flag", True))
+    t0 = time.monotonic()
+    try:
+        ready = rd.path / "logs" / "router.ready"
+        ready.unlink(missing_ok=True)
+        router = _spawn("router", 0, ["--listen", endpoint, "--ready-file", str(ready)], rd.path)
+        router.port = port
+        children.append(router)
+        _wait(lambda: ready.exists() or router.proc.poll() is not None, 30, interrupted)
+        if router.proc.poll() is not None:
+            raise UserError(f"router exited with status {router.proc.returncode} (see {router.log_path})")
+        common = ["--connect", endpoint, "--run-dir", str(rd.path), "--run", run]
+        children.append(_spawn("coordinator", 0, common, rd.path))
+        children.append(_spawn("envserver", 0, common, rd.path))
+        for i in range(1, problem.n + 1):
+            children.append(_spawn("agent", i, common + ["--id", str(i)], rd.path))
+        rd.write_json("processes.json", [{"role": c.role, "id": c.ident, "pid": c.proc.pid, "host": socket.gethostname(),
+                                          "port": c.port, "log": str(c.log_path.relative_to(rd.path))}
+                                         for c in children])
+        bar = Progress(sc.train.rounds, f"run {sc.name}", enabled=progress)
+        coord = children[1]
+        seen = 0
+        while True:
+            if interrupted["flag"]:
+                raise KeyboardInterrupt
+            finished = (rd.path / "summary.json").exists()  # written by the coordinator before it sends Stop
+            dead = [c for c in children if c.proc.poll() is not None and not (finished and c.proc.returncode == 0)]
+            if dead:
+                c = dead[0]
+                raise UserError(f"{c.name} (pid {c.proc.pid}) exited unexpectedly with status "
+                                f"{_status(c.proc.returncode)}; run stopped (log: {c.log_path})")
+            rows = rd.metrics() if (rd.path / "metrics.jsonl").exists() else []
+            if len(rows) != seen:
+                seen = len(rows)
+                r = rows[-1]
+                live = sum(1 for c in children if c.role == "agent" and c.proc.poll() is None)
+                steps = seen * sc.critic.T_c / max(time.monotonic() - t0, 1e-9)
+                bar.update(seen, J=f"{r['J']:.5f}" if r.get("J") is not None else "-",
+                           steps_s=f"{steps:.0f}", live=f"{live}/{problem.n}")
+            if coord.proc.poll() == 0:
+                break
+            time.sleep(0.1)
+        bar.close()
+        deadline = time.monotonic() + 10
+        while any(c.proc.poll() is None for c in children if c.role != "router") and time.monotonic() < deadline:
+            time.sleep(0.05)
+        summary = rd.read_json("summary.json")
+        summary["processes"] = len(children)
+        rd.write_json("summary.json", summary)
+        return summary
+    except KeyboardInterrupt:
+        raise UserError("interrupted: every process stopped", ) from None
+    finally:
+        stop_children(children)
+        signal.signal(signal.SIGINT, old)
+        signal.signal(signal.SIGTERM, old_term)
+
+
+def _status(code: int) -> str:
+    if code < 0:
+        try:
+            return f"{code} (killed by {signal.Signals(-code).name})"
+        except ValueError:
+            return str(code)
+    return str(code)
+
+
+def _wait(pred, timeout: float, interrupted: dict) -> None:
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if interrupted["flag"]:
+            raise KeyboardInterrupt
+        if time.monotonic() > deadline:
+            raise UserError(f"timed out after {timeout:.0f} s waiting for the router")
+        time.sleep(0.02)
+
+
+def print_summary(out: Path, s: dict) -> None:
+    typer.echo("")
+    typer.echo(f"  run        {s['run']} ({s['mode']}, {s.get('processes', '?')} processes, {s['agents']} agents)")
+    typer.echo(f"  scenario   {s['scenario']}  seed {s['seed']}  rounds {s['rounds']}  wall {s['wall_s']:.1f} s")
+    typer.echo(f"  J          {s['J_initial']:.6f} -> {s['J_final']:.6f}" +
+               (f"   J* {s['J_star']:.6f}   gap {100 * s['gap']:.2f}%" if s.get("gap") is not None else ""))
+    for k, d in s["digests"].items():
+        typer.echo(f"  agent {k:>3}  theta {d['theta'][:16]}  W {d['W'][:16]}")
+    typer.echo(f"  results    {out}/summary.json  {out}/metrics.jsonl  {out}/processes.json  {out}/logs/")
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    def run(scenario: Path, out: Path = typer.Option(..., "--out", help="run directory to write"),
+            set_: Optional[List[str]] = typer.Option(None, "--set", help="override: section.key=value"),
+            quiet: bool = typer.Option(False, "--quiet", help="no progress line")):
+        """Run Algorithm 1 with one OS process per agent, an envserver, a coordinator and a Zenoh router."""
+        s = launch(scenario, out, set_ or [], progress=not quiet)
+        print_summary(out, s)
+
+    @app.command()
+    def router(listen: str = typer.Option("tcp/127.0.0.1:7447", "--listen", help="endpoint to listen on"),
+               ready_file: Optional[str] = typer.Option(None, "--ready-file"),
+               lease_ms: Optional[int] = typer.Option(None, "--lease-ms")):
+        """A Zenoh router hosted in Python (every other process is its client)."""
+        from dnpg.router import main as router_main
+        raise typer.Exit(router_main(listen, ready_file, lease_ms))
+
+    @app.command()
+    def coordinator(connect: List[str] = ConnectOpt, run_dir: Path = RunDirOpt, run: Optional[str] = RunOpt):
+        """The round clock: starts rounds, collects reports, writes metrics.jsonl and summary.json."""
+        from dnpg.roles import coordinator_main
+        raise typer.Exit(coordinator_main(run_dir, connect, run))
+
+    @app.command()
+    def envserver(connect: List[str] = ConnectOpt, run_dir: Path = RunDirOpt, run: Optional[str] = RunOpt):
+        """The world: samples transitions, routes private rewards, evaluates J."""
+        from dnpg.roles import envserver_main
+        raise typer.Exit(envserver_main(run_dir, connect, run))
+
+    @app.command()
+    def agent(id_: int = typer.Option(..., "--id", help="agent id, 1..N"), connect: List[str] = ConnectOpt,
+              run_dir: Path = RunDirOpt, run: Optional[str] = RunOpt):
+        """One agent: its private reward, critic W_i and actor theta_i."""
+        from dnpg.roles import agent_main
+        raise typer.Exit(agent_main(run_dir, id_, connect, run))

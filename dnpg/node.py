@@ -1,0 +1,90 @@
+"""The thin Zenoh shell around a sans-IO core: one OS process per role.
+
+Zenoh callbacks only enqueue (key, bytes); the main thread decodes, validates against the
+key, hands the message to the core and publishes what the core returns. A message that
+fails decoding or validation is rejected: counted per reason, logged, dropped — the process
+keeps running and the core never sees it. SIGINT/SIGTERM, a Stop message or the core's
+own end close the session (a process with callback subscribers must close it to exit).
+"""
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from collections import Counter
+from typing import Callable
+
+import torch
+
+from dnpg import protocol as pr
+from dnpg.transport import Shell, client_config
+
+log = logging.getLogger("dnpg.node")
+
+
+class Node:
+    def __init__(self, core, role: str, ident: int | str, connect: list[str], run: str,
+                 lease_ms: int | None = None, extra_json5: dict | None = None):
+        torch.set_num_threads(1)
+        self.core, self.role, self.ident = core, role, ident
+        self.keys = pr.Keys(run)
+        self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        self.rejected: Counter[str] = Counter()
+        self.accepted = 0
+        self.stopped_by: str | None = None
+        self.shell = Shell(client_config(connect, lease_ms=lease_ms, **(extra_json5 or {})))
+        for expr in core.subscriptions():
+            self.shell.subscribe(expr, self._on_sample)
+        self.shell.subscribe(self.keys.stop, self._on_sample)
+
+    def announce(self) -> None:
+        """Declare the liveliness token once every subscriber is in place."""
+        self.shell.token(self.keys.alive(self.role, self.ident))
+
+    def _on_sample(self, sample) -> None:  # Zenoh thread: enqueue only
+        self.inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def publish(self, outs) -> None:
+        for o in outs:
+            self.shell.put(o.key, pr.encode(o.msg))
+
+    def receive(self, timeout: float) -> pr.Header | None:
+        """Next valid message within ``timeout`` s (None if none); rejections are counted."""
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            try:
+                key, payload = self.inbox.get(timeout=max(left, 0.0)) if left > 0 else self.inbox.get_nowait()
+            except queue.Empty:
+                return None
+            try:
+                msg = pr.decode(payload)
+                pr.check(self.keys, key, msg)
+            except pr.ProtocolError as e:
+                self.rejected[e.reason] += 1
+                if self.rejected[e.reason] <= 20 or self.rejected[e.reason] % 1000 == 0:
+                    log.warning("rejected message on %s: %s (%d so far)", key, e, self.rejected[e.reason])
+                continue
+            self.accepted += 1
+            return msg
+
+    def loop(self, handle: Callable[[pr.Header], list], tick: Callable[[], list] | None = None,
+             done: Callable[[], bool] = lambda: False, interval: float = 0.05) -> None:
+        """Deliver messages to ``handle`` until Stop, a signal or ``done()``; ``tick`` runs between."""
+        while not self.shell.stop.is_set() and not done():
+            msg = self.receive(interval)
+            if msg is not None:
+                if isinstance(msg, pr.Stop):
+                    self.stopped_by = "stop"
+                    self.publish(handle(msg))
+                    return
+                self.publish(handle(msg))
+            if tick is not None:
+                self.publish(tick())
+        if self.shell.stop.is_set():
+            self.stopped_by = "signal"
+
+    def close(self) -> None:
+        if sum(self.rejected.values()):
+            log.info("rejected messages by reason: %s", dict(self.rejected))
+        self.shell.close()
