@@ -53,6 +53,7 @@ class AgentCore:
         self.missing: dict[int, frozenset[int]] = {}  # step -> neighbours given up on (deadline)
         self.done_round = -1
         self.stats = {"W_sent": 0, "W_received": 0, "missed": 0}
+        self.rejected: dict[str, int] = {}  # the shell's rejection counters (shared object), for reports
         self._rows: dict[tuple, list[tuple[int, float]]] = {}  # mixing rows by (phase, isolated, missing)
 
     # ---- wiring ----------------------------------------------------------------------------
@@ -187,4 +188,5 @@ class AgentCore:
         t2 = time.perf_counter()
         return [self._out(self.keys.report(self.i), pr.Report, round=self.round, td_error=self.td_abs / self.T_c,
                           critic_s=t1 - self.t0, actor_s=t2 - t1, missed=self.stats["missed"],
+                          rejected=dict(self.rejected),
                           theta_digest=digest(self.theta), W_digest=digest(self.W))]

@@ -10,6 +10,10 @@ Start barrier: the data subscriber is declared *before* the liveliness token
 has reached the router. End barrier: token ``bench/<run>/done/<i>``; a worker closes its
 session only after both neighbours are done (they have received its last vector).
 
+If a neighbour is silent for RESEND_S, the worker re-puts its current step (receivers
+drop duplicates by step); the steps at which that happened are in the result. With BLOCK
+nothing is lost; on a loaded machine step-0 vectors have been seen to arrive ~2 s late.
+
 Timing starts when step 0 is complete (the first ring-wide sync point) and covers steps
 1..S-1. The result JSON goes to ``--out`` (atomically).
 """
@@ -29,7 +33,6 @@ import psutil
 from dnpg.transport import Shell, client_config
 
 _HDR = struct.Struct("<q")
-DEBUG = []
 RESEND_S = 0.5  # republish the current step if a neighbour is silent this long
 
 
@@ -46,7 +49,6 @@ class Ring:
         (step,) = _HDR.unpack_from(data)
         x = np.frombuffer(data, dtype="<f8", offset=_HDR.size)
         with self.cond:
-            if step <= 3 or step <= self.done_step: DEBUG.append((time.perf_counter(), "rx", j, step, self.done_step))
             if step > self.done_step:
                 self.buf.setdefault(step, {})[j] = x
                 self.cond.notify_all()
@@ -122,8 +124,10 @@ def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
                 if sh.stop.is_set() or time.monotonic() > deadline:
                     raise TimeoutError(f"worker {i}: stuck at step {t}")
                 pub.put(msg)  # insurance against a lost message; receivers dedupe by step
-                resends.append(t); DEBUG.append((time.perf_counter(), "resend", t, dict((k, list(v)) for k, v in ring.buf.items())))
+                resends.append(t)
             x = (got[0] + x + got[1]) / 3.0
+            if sh.stop.is_set() or time.monotonic() > deadline:
+                raise TimeoutError(f"worker {i}: out of time at step {t}")
             if t == 0:
                 t0 = time.perf_counter()
         elapsed = time.perf_counter() - t0
@@ -136,7 +140,7 @@ def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
     timed = max(steps - 1, 0)
     return {"i": i, "steps": steps, "timed_steps": timed, "elapsed_s": elapsed,
             "steps_per_s": timed / elapsed if elapsed > 0 else 0.0,
-            "debug": DEBUG if resends else [], "rss_mb": rss / 2**20, "resends": resends,
+            "rss_mb": rss / 2**20, "resends": resends,
             "x_mean": float(x.mean()), "x_spread": float(x.max() - x.min())}
 
 

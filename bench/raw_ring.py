@@ -81,7 +81,7 @@ def run_raw_ring(n: int = 6, steps: int = 2000, payload: int = 3744,
 
             wait_until(finished, timeout + 10, interval=0.02, what="ring workers")
             router_rss = _rss_mb(router.pid)
-            bad = [i for i, w in enumerate(workers) if w.returncode != 0]
+            bad = [i for i, w in enumerate(workers) if w.returncode not in (None, 0)]
             if bad:
                 tail = (tmpdir / f"worker-{bad[0]}.log").read_text(errors="replace")[-2000:]
                 raise RuntimeError(f"ring workers {bad} failed; worker {bad[0]} log:\n{tail}")
@@ -92,8 +92,6 @@ def run_raw_ring(n: int = 6, steps: int = 2000, payload: int = 3744,
                 stop_process(router)
             for f in logs:
                 f.close()
-    for r in results:
-        if r.get("debug"): print(r["i"], r["debug"], file=sys.stderr)
     rates = [r["steps_per_s"] for r in results]
     return {
         "n": n, "payload_bytes": payload * 8, "steps": steps,
@@ -102,7 +100,9 @@ def run_raw_ring(n: int = 6, steps: int = 2000, payload: int = 3744,
         "rss_mb": {"router": router_rss,
                    "worker_max": round(max(r["rss_mb"] for r in results), 1)},
         "wall_s": round(time.monotonic() - t_start, 3),
-        "resends": {r["i"]: r["resends"] for r in results if r["resends"]},
+        # Re-puts after a 0.5 s silence (messages are never lost with BLOCK; a busy machine
+        # can delay them, mostly at step 0).
+        "resends": sum(len(r["resends"]) for r in results),
         # Ring averaging keeps the mean (n-1)/2 and shrinks the spread between workers.
         "consensus_spread": max(r["x_mean"] for r in results) - min(r["x_mean"] for r in results),
     }

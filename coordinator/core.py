@@ -87,6 +87,7 @@ class CoordCore:
                 "grad_norm": ev.grad_norm, "consensus_error": ev.consensus_error,
                 "td_error": sum(td) / len(td) if td else math.nan,
                 "critic_s": max((r.critic_s for r in reps.values()), default=0.0),
+                "rejected": _sum_counts(r.rejected for r in reps.values()),
                 "forward_prob": ev.forward_prob, "live": list(self.live), "isolated": list(self.isolated),
             })
             self.written = k
@@ -96,3 +97,11 @@ class CoordCore:
     def drain_rows(self) -> list[dict]:
         rows, self.rows = self.rows, []
         return rows
+
+
+def _sum_counts(counts) -> dict[str, int]:
+    total: dict[str, int] = {}
+    for c in counts:
+        for k, v in c.items():
+            total[k] = total.get(k, 0) + v
+    return total

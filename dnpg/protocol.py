@@ -121,6 +121,7 @@ class Report(Header):
     critic_s: float = Field(ge=0)
     actor_s: float = Field(ge=0)
     missed: int = Field(0, ge=0)
+    rejected: dict[str, int] = {}  # messages this agent's shell rejected so far, by reason
     theta_digest: str = Field(max_length=64)
     W_digest: str = Field(max_length=64)
 

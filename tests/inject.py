@@ -1,0 +1,60 @@
+"""Publish hostile messages on a live run's keys (used by test_distributed). Prints the counts sent.
+
+usage: python tests/inject.py ROUTER_ENDPOINT RUN_ID
+Every message goes to a key agent 1 listens on (agent/2/W, env/reward/1) and is malformed in
+exactly one way; none may change the run.
+"""
+import json
+import sys
+
+import msgpack
+import numpy as np
+import zenoh
+
+from dnpg import protocol as pr
+from dnpg.transport import client_config, open_session
+
+endpoint, run = sys.argv[1], sys.argv[2]
+keys = pr.Keys(run)
+W = np.zeros((6, 16, 14))
+good = pr.WMsg(run=run, sender="agent/2", round=0, step=0, W=pr.Tensor.of(W)).model_dump()
+
+
+def variant(**changes):
+    d = json.loads(json.dumps({k: v for k, v in good.items() if k != "W"}))
+    d["W"] = dict(good["W"])
+    for k, v in changes.items():
+        if k.startswith("W."):
+            d["W"][k[2:]] = v
+        elif v is None:
+            d.pop(k)
+        else:
+            d[k] = v
+    return msgpack.packb(d, use_bin_type=True)
+
+
+cases = {
+    "msgpack": [b"\xc1\xc1not msgpack", b""],
+    "version": [variant(v=2), variant(v="1")],
+    "schema": [variant(kind="nope"), variant(step=None), variant(extra_field=1), msgpack.packb([1, 2, 3])],
+    "shape": [variant(**{"W.data": b"\x00" * 24}), variant(**{"W.shape": [6, 16, 15]})],
+    "nonfinite": [variant(**{"W.data": np.full(W.size, np.nan).tobytes()}),
+                  variant(**{"W.data": np.full(W.size, np.inf).tobytes()})],
+    "sender": [variant(sender="agent/5"), variant(sender="env")],
+    "run": [variant(run="some-other-run")],
+}
+sent = {k: 0 for k in cases}
+s = open_session(client_config([endpoint]))
+try:
+    pub = s.declare_publisher(keys.W(2), congestion_control=zenoh.CongestionControl.BLOCK)
+    for reason, payloads in cases.items():
+        for p in payloads:
+            pub.put(p)
+            sent[reason] += 1
+    # a reward for agent 1 that claims to come from agent 2: wrong sender for env/reward/1
+    rew = pr.Reward(run=run, sender="agent/2", round=0, agent=1, r=pr.Tensor.of(np.zeros(50)))
+    s.put(keys.reward(1), pr.encode(rew), congestion_control=zenoh.CongestionControl.BLOCK)
+    sent["sender"] += 1
+finally:
+    s.close()
+print(json.dumps(sent))

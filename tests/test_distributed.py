@@ -1,0 +1,100 @@
+"""The distributed runtime: real OS processes over Zenoh, bit-identical to serial mode."""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from tests.e2e import ROOT, alive, dnpg, kill_all, metrics_rows, pids, start, wait_for
+
+pytestmark = pytest.mark.e2e
+
+
+@pytest.mark.parametrize("scenario", ["path-1-1", "path-3-2-1"])
+def test_run_equals_sim_bitwise(tmp_path, scenario):
+    """dnpg run (6 agent processes) and dnpg sim with the same seed give identical digests."""
+    run_dir, sim_dir = tmp_path / "run", tmp_path / "sim"
+    try:
+        dnpg("run", f"scenarios/{scenario}.toml", "--out", str(run_dir), "--set", "train.rounds=20", "--quiet")
+    finally:
+        kill_all(run_dir)
+    dnpg("sim", f"scenarios/{scenario}.toml", "--out", str(sim_dir), "--set", "train.rounds=20", "--quiet")
+    procs = json.loads((run_dir / "processes.json").read_text())
+    agents = [p for p in procs if p["role"] == "agent"]
+    assert sorted(p["id"] for p in agents) == [1, 2, 3, 4, 5, 6]
+    assert len({p["pid"] for p in procs}) == len(procs) == 9  # router, coordinator, envserver, 6 agents
+    run_s, sim_s = (json.loads((d / "summary.json").read_text()) for d in (run_dir, sim_dir))
+    assert run_s["mode"] == "distributed" and sim_s["mode"] == "serial"
+    assert run_s["digests"] == sim_s["digests"]
+    assert run_s["J_final"] == sim_s["J_final"]
+    assert metrics_rows(run_dir) == 20
+    for p in procs:
+        assert (run_dir / p["log"]).exists()
+    assert all(not alive(p["pid"]) for p in procs)
+
+
+def test_sigint_mid_round_leaves_no_process(tmp_path):
+    """SIGINT on dnpg run mid-run stops every child within 5 s; none of its PIDs survive."""
+    run_dir = tmp_path / "run"
+    proc = start("run", "scenarios/path-3-2-1.toml", "--out", str(run_dir), "--set", "train.rounds=100000",
+                 "--quiet")
+    try:
+        wait_for(lambda: metrics_rows(run_dir) >= 2, 120, "two rounds")
+        started = pids(run_dir)
+        assert len(started) == 9
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=8)
+        assert proc.returncode == 2
+        assert "interrupted" in proc.stderr.read()
+        wait_for(lambda: not any(alive(p) for p in started), 5, "every child to exit")
+    finally:
+        kill_all(run_dir, proc)
+
+
+def test_dead_child_is_reported(tmp_path):
+    """An agent that dies is reported by role, id and exit status, and the run fails clearly."""
+    run_dir = tmp_path / "run"
+    proc = start("run", "scenarios/path-1-1.toml", "--out", str(run_dir), "--set", "train.rounds=100000", "--quiet")
+    try:
+        wait_for(lambda: metrics_rows(run_dir) >= 1, 120, "a round")
+        victim = next(p for p in json.loads((run_dir / "processes.json").read_text()) if p["role"] == "agent" and p["id"] == 3)
+        import os
+        os.kill(victim["pid"], signal.SIGKILL)
+        proc.wait(timeout=30)
+        err = proc.stderr.read()
+        assert proc.returncode == 2
+        assert "agent 3" in err and "SIGKILL" in err and "Traceback" not in err
+        wait_for(lambda: not any(alive(p) for p in pids(run_dir)), 10, "every child to exit")
+    finally:
+        kill_all(run_dir, proc)
+
+
+def test_hostile_messages_rejected_and_result_unchanged(tmp_path):
+    """Malformed messages on the run's keys are rejected and counted; the run's digests do not change."""
+    run_dir, sim_dir = tmp_path / "run", tmp_path / "sim"
+    rounds = 80
+    proc = start("run", "scenarios/path-1-1.toml", "--out", str(run_dir), "--set", f"train.rounds={rounds}",
+                 "--quiet")
+    try:
+        wait_for(lambda: metrics_rows(run_dir) >= 1, 120, "a round")
+        info = json.loads((run_dir / "run.json").read_text())
+        inj = subprocess.run([sys.executable, str(ROOT / "tests" / "inject.py"), info["router"], info["run"]],
+                             capture_output=True, text=True, timeout=60)
+        assert inj.returncode == 0, inj.stderr
+        injected = json.loads(inj.stdout)
+        proc.wait(timeout=240)
+        assert proc.returncode == 0, proc.stderr.read()
+    finally:
+        kill_all(run_dir, proc)
+    dnpg("sim", "scenarios/path-1-1.toml", "--out", str(sim_dir), "--set", f"train.rounds={rounds}", "--quiet")
+    run_s, sim_s = (json.loads((d / "summary.json").read_text()) for d in (run_dir, sim_dir))
+    assert run_s["digests"] == sim_s["digests"]
+    # agent 1's shell counted every hostile message sent to it, per reason (metrics rows carry the counts)
+    last = [json.loads(l) for l in open(run_dir / "metrics.jsonl")][-1]
+    for reason in ("msgpack", "version", "schema", "shape", "nonfinite", "sender", "run"):
+        assert last["rejected"].get(reason, 0) >= injected[reason], (reason, last["rejected"])
+    log = (run_dir / "logs" / "agent-1.log").read_text()
+    assert "rejected message" in log
