@@ -70,7 +70,7 @@ def project_blocks(W: torch.Tensor, init: Init) -> torch.Tensor:
     if not bool(outside.any()):
         return W
     factor = torch.where(outside, init.radius / norm, 1.0)
-    return init.W0 + diff * factor[:, None, None]
+    return torch.where(outside[:, None, None], init.W0 + diff * factor[:, None, None], W)  # inside blocks: W bitwise
 
 
 # ---- actor ----------------------------------------------------------------------------------

@@ -71,17 +71,15 @@ class EnvCore:
     def evaluate(self, k: int, thetas: torch.Tensor, Ws: torch.Tensor) -> tuple[Out, torch.Tensor | None]:
         cons = float(((Ws - Ws.mean(0)) ** 2).flatten(1).sum(1).mean().sqrt())
         sc = self.p.scenario
-        every = sc.train.eval_every
-        exact = self.evaluator is not None and (k % every == 0 or self.starts[k].final)
-        if exact:
+        if k % sc.train.eval_every and not self.starts[k].final:  # not an evaluation round: no J
+            return self._out(self.keys.eval, pr.Eval, round=k, J=None, consensus_error=cons), None
+        if self.evaluator is not None:
             J, grad = self.evaluator.J_and_grad(thetas)
             pi = self.evaluator.local_policies(thetas).detach()
             fwd = (1.0 - pi[:, self.p.world.start_index, 0]).tolist()
             msg = self._out(self.keys.eval, pr.Eval, round=k, J=J, grad_norm=float(grad.norm()),
                             consensus_error=cons, forward_prob=fwd)
             return msg, pi
-        if self.evaluator is not None:  # not an evaluation round (train.eval_every): no J
-            return self._out(self.keys.eval, pr.Eval, round=k, J=None, consensus_error=cons), None
         mc = monte_carlo_J(self.p.world, self.p.feature_name, self.p.init, thetas,
                            stream(sc.train.seed, "env", "mc", k), episodes=self.mc_episodes)
         return self._out(self.keys.eval, pr.Eval, round=k, J=mc.J, J_half_width=mc.half_width,

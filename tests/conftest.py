@@ -6,6 +6,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
+
+# The core's tensors are tiny: intra-op threads only add wake-up latency (torch.log_softmax on a (5, 3)
+# tensor takes ~7 ms with 2 threads on a busy 2-core machine, ~6 us with 1). dnpg sim/baseline do the same.
+torch.set_num_threads(1)
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"

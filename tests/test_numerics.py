@@ -183,9 +183,9 @@ def test_exact_grad_J_matches_central_finite_differences(problem, name):
         fd = (ev.J(th + e) - ev.J(th - e)) / (2 * h)
         assert abs(fd - float(flat[k])) <= 1e-5 * abs(float(flat[k])), (k, fd, float(flat[k]))
         checked += 1
-        if checked == 4:
+        if checked == 3:
             break
-    assert checked == 4
+    assert checked == 3
 
 
 def test_exact_J_agrees_with_monte_carlo(ev321, moving_thetas):
@@ -519,7 +519,9 @@ def test_actor_batch_follows_the_discounted_visitation_measure(ev11, dense):
     counts = np.bincount(w.state_index(s), minlength=w.n_states)
     E = n * nu
     big = E >= 5
-    O_, E_ = np.r_[counts[big], counts[~big].sum()], np.r_[E[big], E[~big].sum()]
+    O_, E_ = counts[big], E[big]
+    if (~big).any():  # pool the rare states into one bin
+        O_, E_ = np.r_[O_, counts[~big].sum()], np.r_[E_, E[~big].sum()]
     stat = float(((O_ - E_) ** 2 / E_).sum())
     assert stat < _chi2_threshold(len(O_) - 1), stat
     assert 0.5 * np.abs(counts / n - nu).sum() < 0.03

@@ -1,0 +1,109 @@
+"""Consensus throughput: dnpg's critic-step loop against a raw Zenoh ring, side by side.
+
+    python bench/consensus.py [--n 6 12] [--steps 2000] [--rounds 6] [--t-c 200]
+
+For each N: (1) the raw ring of bench/raw_ring.py (N processes, each publishes its vector and
+waits for both neighbours' step-t vectors) with the payload of dnpg's W_i at that N; (2) a real
+``dnpg run`` with N agent processes, the ring topology and T_c critic steps per round (J is
+evaluated only at the start and the end). dnpg's steps/s is T_c / critic time of a round (median
+over agents and rounds, round 0 excluded), read from the agents' reports. Agent RSS is sampled
+while the run goes on. Prints one JSON object.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import psutil
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from raw_ring import run_raw_ring  # noqa: E402
+
+
+def scenario_for(n: int, tmp: Path) -> tuple[Path, int]:
+    """The paper's 3-2-1 network with n robots (starts b1 b2 b3 repeated); returns (file, |W_i|)."""
+    starts = [["b1", "b2", "b3"][k % 3] for k in range(n)]
+    text = f"""[env]
+nodes = ["b1", "b2", "b3", "c1", "c2", "d"]
+edges = [["b1", "c1"], ["b2", "c1"], ["b2", "c2"], ["b3", "c2"], ["c1", "d"], ["c2", "d"]]
+destination = "d"
+starts = {json.dumps(starts)}
+[topology]
+kind = "ring"
+"""
+    path = tmp / f"ring-{n}.toml"
+    path.write_text(text)
+    m, d = 16, n * 6 + 3
+    return path, n * m * d
+
+
+def sample_rss(run_dir: Path, stop: threading.Event, peaks: dict) -> None:
+    while not stop.wait(0.5):
+        try:
+            procs = json.loads((run_dir / "processes.json").read_text())
+        except (OSError, ValueError):
+            continue
+        for p in procs:
+            try:
+                rss = psutil.Process(p["pid"]).memory_info().rss / 2**20
+            except psutil.Error:
+                continue
+            key = p["role"]
+            peaks[key] = max(peaks.get(key, 0.0), rss)
+
+
+def run_dnpg(n: int, rounds: int, t_c: int, tmp: Path) -> dict:
+    scen, size = scenario_for(n, tmp)
+    out = tmp / f"run-{n}"
+    stop, peaks = threading.Event(), {}
+    th = threading.Thread(target=sample_rss, args=(out, stop, peaks), daemon=True)
+    th.start()
+    t0 = time.monotonic()
+    try:
+        p = subprocess.run([sys.executable, "-m", "dnpg.cli", "run", str(scen), "--out", str(out), "--quiet",
+                            "--set", f"train.rounds={rounds}", "--set", f"critic.T_c={t_c}",
+                            "--set", "train.eval_every=1000000"], cwd=ROOT, capture_output=True, text=True,
+                           timeout=1800)
+    finally:
+        stop.set()
+        th.join()
+    if p.returncode != 0:
+        raise RuntimeError(f"dnpg run failed: {p.stderr[-2000:]}")
+    rows = [json.loads(line) for line in open(out / "metrics.jsonl")]
+    rates = [t_c / r["critic_s"] for r in rows[1:] if r.get("critic_s")]
+    return {"steps_per_s": statistics.median(rates), "rounds": rounds, "T_c": t_c, "payload_floats": size,
+            "wall_s": time.monotonic() - t0, "rss_mb": {k: round(v, 1) for k, v in peaks.items()}}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, nargs="+", default=[6, 12])
+    ap.add_argument("--steps", type=int, default=2000, help="raw ring steps")
+    ap.add_argument("--rounds", type=int, default=6)
+    ap.add_argument("--t-c", type=int, default=200)
+    a = ap.parse_args()
+    res = {}
+    with tempfile.TemporaryDirectory(prefix="dnpg-bench-") as td:
+        for n in a.n:
+            _, size = scenario_for(n, Path(td))
+            raw = run_raw_ring(n=n, steps=a.steps, payload=size)
+            dn = run_dnpg(n, a.rounds, a.t_c, Path(td))
+            res[str(n)] = {"raw_steps_per_s": raw["steps_per_s"], "dnpg_steps_per_s": dn["steps_per_s"],
+                           "ratio": dn["steps_per_s"] / raw["steps_per_s"], "payload_bytes": size * 8,
+                           "dnpg_rss_mb": dn["rss_mb"], "raw_rss_mb": raw["rss_mb"], "dnpg": dn}
+    print(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
