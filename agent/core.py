@@ -115,10 +115,11 @@ class AgentCore:
             return []
         sc = self.p.scenario
         b, world = self.batch, self.p.world
-        self.X = features(self.p.feature_name, world, b.s.numpy(), b.a.numpy())
-        self.X2 = features(self.p.feature_name, world, b.s2.numpy(), b.a2.numpy())
+        X = features(self.p.feature_name, world, b.s.numpy(), b.a.numpy())
+        X2 = features(self.p.feature_name, world, b.s2.numpy(), b.a2.numpy())
+        self.XX = torch.stack([X, X2], dim=-1).contiguous()  # (T_c, N, d, 2): features of z and z'
         self.r = self.reward.r.numpy().tolist()
-        if len(self.r) != self.T_c or self.X.shape[0] != self.T_c:
+        if len(self.r) != self.T_c or X.shape[0] != self.T_c:
             raise ValueError("batch does not match T_c")  # the envserver is trusted; a bug, not input
         if not sc.critic.warm_start:
             self.W = self.init.W0.clone()
@@ -127,7 +128,7 @@ class AgentCore:
         self.td_abs = 0.0
         self.t0 = time.perf_counter()
         self.t = 0
-        return self._publish_W() + self._advance()
+        return self._publish_W(self._row(0)) + self._advance()
 
     def _row(self, t: int) -> list[tuple[int, float]]:
         sched = self.p.schedule
@@ -139,8 +140,8 @@ class AgentCore:
             row = self._rows[key] = sched.mixing_row(self.i, phase, self.isolated, missing)
         return row
 
-    def _publish_W(self) -> list[Out]:
-        if len(self._row(self.t)) == 1:
+    def _publish_W(self, row: list[tuple[int, float]]) -> list[Out]:
+        if len(row) == 1:
             return []  # nobody listens at this step
         self.stats["W_sent"] += 1
         return [self._out(self.keys.W(self.i), pr.WMsg, round=self.round, step=self.t, W=pr.Tensor.of(self.W))]
@@ -149,25 +150,29 @@ class AgentCore:
         """Neighbours whose W_j(t) the current step still needs."""
         if self.t < 0 or self.t >= self.T_c:
             return set()
+        return self._missing_from(self._row(self.t))
+
+    def _missing_from(self, row: list[tuple[int, float]]) -> set[int]:
         have = self.inbox.get((self.round, self.t), {})
-        return {j for j, _ in self._row(self.t) if j != self.i and j not in have}
+        return {j for j, _ in row if j != self.i and j not in have}
 
     def _advance(self) -> list[Out]:
         out: list[Out] = []
         sc = self.p.scenario
-        while 0 <= self.t < self.T_c and not self.waiting_for():
-            t = self.t
+        while 0 <= self.t < self.T_c:
+            t, row = self.t, self._row(self.t)
+            if self._missing_from(row):
+                break
             Ws = dict(self.inbox.pop((self.round, t), {}))
             Ws[self.i] = self.W
             eta = steps.step_size(t, sc.critic.eta_c, sc.critic.schedule, self.gamma)
-            self.acc += eta * self.W  # W_i,out accumulates W_i(t), t = 0..T_c-1
+            self.acc.add_(self.W, alpha=eta)  # W_i,out accumulates W_i(t), t = 0..T_c-1
             self.eta_sum += eta
-            self.W, delta = steps.critic_step(self._row(t), Ws, self.i, self.X[t], self.X2[t], self.r[t],
-                                              eta, self.gamma, self.init)
+            self.W, delta = steps.critic_step(row, Ws, self.i, self.XX[t], self.r[t], eta, self.gamma, self.init)
             self.td_abs += abs(delta)
             self.t = t + 1
             if self.t < self.T_c:
-                out += self._publish_W()
+                out += self._publish_W(self._row(self.t))
         if self.t == self.T_c and self.done_round < self.round:
             out += self._actor()
         return out

@@ -9,16 +9,18 @@ import torch
 from dnpg import networks as nw
 
 
-def td_semigradient(W: torch.Tensor, x: torch.Tensor, x2: torch.Tensor, r: float, gamma: float,
+def td_semigradient(W: torch.Tensor, xx: torch.Tensor, r: float, gamma: float,
                     init: nw.Init) -> tuple[torch.Tensor, float]:
     """g_i(t) = delta_i(t) grad_W Q_i(z; W_i(t)) with the agent's OWN reward (eq. theTDlearningindistributedneuralTDalgorithm1).
 
-    delta_i = Q_i(z; W_i) - (1-gamma) r_i(z) - gamma Q_i(z'; W_i). Returns (g, delta).
+    delta_i = Q_i(z; W_i) - (1-gamma) r_i(z) - gamma Q_i(z'; W_i). ``xx`` (N, d, 2) stacks the
+    features of z and z'. grad_W Q_i(z) has rows (mN)^-p b_r 1{W_r^T x > 0} x_block(r), so g is
+    returned factored as ``coef`` (N, m) with g = coef (outer) x: one outer product, applied later.
     """
-    q, grad = nw.critic_grad(W, x, init)
-    q2 = nw.critic_q(W, x2, init)
-    delta = float(q) - (1.0 - gamma) * r - gamma * float(q2)
-    return grad.mul_(delta), delta
+    pre = torch.bmm(W, xx)  # (N, m, 2): W_r^T x and W_r^T x'
+    q, q2 = (init.sb.unsqueeze(-1) * pre.clamp_min(0.0)).sum((0, 1)).tolist()
+    delta = q - (1.0 - gamma) * r - gamma * q2
+    return init.sb * (pre[:, :, 0] > 0) * delta, delta
 
 
 def consensus_mix(row: list[tuple[int, float]], Ws: dict[int, torch.Tensor]) -> torch.Tensor:
@@ -30,11 +32,12 @@ def consensus_mix(row: list[tuple[int, float]], Ws: dict[int, torch.Tensor]) -> 
     return out
 
 
-def critic_step(row: list[tuple[int, float]], Ws: dict[int, torch.Tensor], own: int, x: torch.Tensor,
-                x2: torch.Tensor, r: float, eta: float, gamma: float, init: nw.Init) -> tuple[torch.Tensor, float]:
+def critic_step(row: list[tuple[int, float]], Ws: dict[int, torch.Tensor], own: int, xx: torch.Tensor,
+                r: float, eta: float, gamma: float, init: nw.Init) -> tuple[torch.Tensor, float]:
     """W_i(t+1) = Proj_{S_B^W}( sum_j a_ij W_j(t) - eta_{c,t} g_i(t) ) (eqs. theTDlearning... and theproject...)."""
-    g, delta = td_semigradient(Ws[own], x, x2, r, gamma, init)
-    return nw.project_blocks(consensus_mix(row, Ws).add_(g, alpha=-eta), init), delta
+    coef, delta = td_semigradient(Ws[own], xx, r, gamma, init)
+    mixed = consensus_mix(row, Ws).addcmul_(coef.unsqueeze(-1), xx[:, None, :, 0], value=-eta)
+    return nw.project_blocks(mixed, init), delta
 
 
 def step_size(t: int, eta: float, schedule: str, gamma: float) -> float:

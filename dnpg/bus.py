@@ -1,7 +1,7 @@
 """The in-memory bus of serial mode: Zenoh-like key expressions, FIFO delivery, real codec.
 
-Every message is encoded and decoded exactly as on the wire, so ``dnpg sim`` exercises the
-protocol module too. Delivery is a single FIFO queue: deterministic, and the cores do not
+Payloads are whatever the caller publishes (message objects, or their encoded bytes when
+serial mode runs with the wire codec). Delivery is a single FIFO queue: deterministic, and the cores do not
 depend on arrival order anyway (mixing sums in sorted neighbour order).
 """
 from __future__ import annotations

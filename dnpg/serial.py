@@ -1,7 +1,9 @@
 """Serial mode (``dnpg sim``): every core of a run in one process, wired over the in-memory bus.
 
-This is the reference a distributed run must equal bit for bit. The wiring, one line per
-connection, is the whole data flow of Algorithm 1:
+This is the reference a distributed run must equal bit for bit. Messages are immutable
+pydantic objects whose tensors are raw float64 bytes, so passing them by reference is exact;
+``wire=True`` sends every one through the msgpack codec as on Zenoh. The wiring, one line
+per connection, is the whole data flow of Algorithm 1:
 """
 from __future__ import annotations
 
@@ -22,7 +24,10 @@ from dnpg.rundir import RunDir
 from envserver.core import EnvCore
 
 
-def run_serial(problem: Problem, out: str | Path, run: str | None = None, progress: bool = True) -> dict:
+def run_serial(problem: Problem, out: str | Path, run: str | None = None, progress: bool = True,
+               wire: bool = False) -> dict:
+    """Run to the end and write the run directory. ``wire``: encode/decode every message with the
+    real codec (slower; the result is the same bits, asserted by the tests)."""
     torch.set_num_threads(1)
     run = run or f"sim-{uuid.uuid4().hex[:8]}"
     rd = RunDir(out).create(problem.scenario)
@@ -34,22 +39,22 @@ def run_serial(problem: Problem, out: str | Path, run: str | None = None, progre
     bar = Progress(problem.scenario.train.rounds, f"sim {problem.scenario.name}", enabled=progress)
     keys = pr.Keys(run)
 
-    def wire(core, with_clock: bool = False):
-        def handler(key: str, payload: bytes) -> None:
-            msg = pr.decode(payload)
+    def connect(core, with_clock: bool = False):
+        def handler(key: str, payload) -> None:
+            msg = pr.decode(payload) if wire else payload
             pr.check(keys, key, msg)
             outs = core.handle(msg, time.perf_counter() - t0) if with_clock else core.handle(msg)
             for o in outs:
-                bus.publish(o.key, pr.encode(o.msg))
+                bus.publish(o.key, pr.encode(o.msg) if wire else o.msg)
         for expr in core.subscriptions():
             bus.subscribe(expr, handler)
 
-    wire(coord, with_clock=True)  # reports (agents -> coord), evaluations (env -> coord)
-    wire(env)                     # round clock (coord -> env), theta_i(k) (agents -> env)
+    connect(coord, with_clock=True)  # reports (agents -> coord), evaluations (env -> coord)
+    connect(env)                   # round clock (coord -> env), theta_i(k) (agents -> env)
     for a in agents:              # round clock, batch, own reward (env -> agent i), neighbours' W_j(t)
-        wire(a)
+        connect(a)
     for o in coord.start(0.0):
-        bus.publish(o.key, pr.encode(o.msg))
+        bus.publish(o.key, pr.encode(o.msg) if wire else o.msg)
     while bus.queue and not coord.finished:
         bus.run(until=lambda: bool(coord.rows) or coord.finished)
         rows = coord.drain_rows()

@@ -74,8 +74,7 @@ class EnvCore:
         if k % sc.train.eval_every and not self.starts[k].final:  # not an evaluation round: no J
             return self._out(self.keys.eval, pr.Eval, round=k, J=None, consensus_error=cons), None
         if self.evaluator is not None:
-            J, grad = self.evaluator.J_and_grad(thetas)
-            pi = self.evaluator.local_policies(thetas).detach()
+            J, grad, pi = self.evaluator.J_and_grad(thetas)
             fwd = (1.0 - pi[:, self.p.world.start_index, 0]).tolist()
             msg = self._out(self.keys.eval, pr.Eval, round=k, J=J, grad_norm=float(grad.norm()),
                             consensus_error=cons, forward_prob=fwd)

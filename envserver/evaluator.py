@@ -126,11 +126,13 @@ class ExactEvaluator:
         with torch.no_grad():
             return float(self.solver.J(self.solver.product_prob(self.local_policies(thetas))))
 
-    def J_and_grad(self, thetas: torch.Tensor) -> tuple[float, torch.Tensor]:
+    def J_and_grad(self, thetas: torch.Tensor) -> tuple[float, torch.Tensor, torch.Tensor]:
+        """J(theta), grad_theta J (N, m, d) and the local policies pi (N, S, A) (detached)."""
         th = thetas.detach().clone().requires_grad_(True)
-        J = self.solver.J(self.solver.product_prob(self.local_policies(th)))
+        pi = self.local_policies(th)
+        J = self.solver.J(self.solver.product_prob(pi))
         (grad,) = torch.autograd.grad(J, th)
-        return float(J.detach()), grad
+        return float(J.detach()), grad, pi.detach()
 
     def forward_probs(self, thetas: torch.Tensor) -> list[list[float]]:
         """Per agent, pi_i(a|s_0) at the start state (plots: forward-move probability = 1 - pi(stay))."""

@@ -38,7 +38,9 @@ class Result:
 
 
 def run(args: list[str]) -> Result:
-    proc = subprocess.Popen([str(DNPG), *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}  # tiny tensors: spare the 2 cores the idle OpenMP spinning
+    proc = subprocess.Popen([str(DNPG), *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)
     try:
         out, err = proc.communicate(timeout=120)
     except subprocess.TimeoutExpired:
@@ -55,27 +57,34 @@ destination = "d"
 starts = ["a", "b"]
 """
 
-# name -> (scenario text or None for ENV_OK, extra args, a fragment the error line must contain)
+# name -> (scenario text (str, bytes, or None for ENV_OK), command after "dnpg", a fragment the error line must
+# contain). "{path}" is the scenario file written for the case, "{tmp}" the case's scratch directory.
+OPT = ["optimum", "{path}", "--json"]
 BAD = {
-    "unknown-node": (ENV_OK.replace('["b", "d"]]', '["b", "x"]]'), [], "unknown node 'x'"),
-    "cycle": (ENV_OK.replace('[["a", "d"], ["b", "d"]]', '[["a", "b"], ["b", "a"], ["b", "d"]]'), [], "cycle"),
-    "missing-start": (ENV_OK.replace('starts = ["a", "b"]', 'starts = ["a", "zz"]'), [], "start node 'zz'"),
-    "gamma-1": (ENV_OK + "gamma = 1.0\n", [], "gamma"),
-    "gamma-0": (ENV_OK + "gamma = 0\n", [], "gamma"),
-    "unreachable": (ENV_OK.replace('[["a", "d"], ["b", "d"]]', '[["a", "d"]]'), [], "unreachable"),
-    "invalid-toml": ("[env\nnodes = [\n", [], "TOML"),
-    "missing-env": ("[model]\nm = 4\n", [], "env"),
-    "unknown-env-key": (ENV_OK + "speed = 3\n", [], "env.speed"),
-    "bad-set-value": (None, ["--set", "model.p=0.3"], "model.p"),
-    "unknown-topology": (ENV_OK + '[topology]\nkind = "hypercube"\n', [], "topology.kind"),
-    "no-such-file": ("", [], "does-not-exist.toml"),
+    "unknown-node": (ENV_OK.replace('["b", "d"]]', '["b", "x"]]'), OPT, "unknown node 'x'"),
+    "cycle": (ENV_OK.replace('[["a", "d"], ["b", "d"]]', '[["a", "b"], ["b", "a"], ["b", "d"]]'), OPT, "cycle"),
+    "missing-start": (ENV_OK.replace('starts = ["a", "b"]', 'starts = ["a", "zz"]'), OPT, "start node 'zz'"),
+    "gamma-1": (ENV_OK + "gamma = 1.0\n", OPT, "gamma"),
+    "gamma-0": (ENV_OK + "gamma = 0\n", OPT, "gamma"),
+    "unreachable": (ENV_OK.replace('[["a", "d"], ["b", "d"]]', '[["a", "d"]]'), OPT, "unreachable"),
+    "invalid-toml": ("[env\nnodes = [\n", OPT, "TOML"),
+    "missing-env": ("[model]\nm = 4\n", OPT, "env"),
+    "unknown-env-key": (ENV_OK + "speed = 3\n", OPT, "env.speed"),
+    "bad-set-value": (None, OPT + ["--set", "model.p=0.3"], "model.p"),
+    "unknown-topology": (ENV_OK + '[topology]\nkind = "hypercube"\n', OPT, "topology.kind"),
+    "no-such-file": ("", OPT, "does-not-exist.toml"),
     "not-enumerable": ("""[env]
 nodes = ["b1", "b2", "b3", "b4", "c1", "c2", "c3", "d"]
 edges = [["b1", "c1"], ["b2", "c1"], ["b2", "c2"], ["b3", "c2"], ["b3", "c3"], ["b4", "c3"],
          ["c1", "d"], ["c2", "d"], ["c3", "d"]]
 destination = "d"
 starts = ["b1", "b2", "b3", "b4", "b1", "b2", "b3", "b4", "b1", "b2", "b3", "b4"]
-""", [], "enumerate"),
+""", OPT, "enumerate"),
+    # found by these tests (see the report): an undecodable file, an --out that is a file, a usage error
+    "non-utf8": (b'[env]\nnodes = ["a\xff", "d"]\n', OPT, "utf"),
+    "out-is-a-file": (None, ["sim", "{path}", "--out", "{tmp}/occupied", "--set", "train.rounds=1", "--quiet"],
+                      "occupied"),
+    "unknown-option": (None, OPT + ["--bogus"], "--bogus"),
 }
 
 
@@ -92,14 +101,18 @@ def results(tmp_path_factory):
                       "--quiet"],
         "baseline": ["baseline", str(S11), "--out", str(tmp / "B"), "--set", "train.rounds=50", "--quiet"],
     }
-    for name, (text, extra, _) in BAD.items():
-        path = tmp / "bad" / f"{name}.toml"
-        path.parent.mkdir(exist_ok=True)
+    for name, (text, cmd, _) in BAD.items():
+        case = tmp / "bad" / name
+        case.mkdir(parents=True)
+        path = case / f"{name}.toml"
         if name == "no-such-file":
-            path = tmp / "bad" / "does-not-exist.toml"
+            path = case / "does-not-exist.toml"
+        elif isinstance(text, bytes):
+            path.write_bytes(text)
         else:
             path.write_text(ENV_OK if text is None else text)
-        jobs[f"bad-{name}"] = ["optimum", str(path), "--json", *extra]
+        (case / "occupied").write_text("a file, not a directory\n")
+        jobs[f"bad-{name}"] = [c.replace("{path}", str(path)).replace("{tmp}", str(case)) for c in cmd]
     with ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 2)) as pool:
         futs = {k: pool.submit(run, v) for k, v in jobs.items()}
         res = {k: f.result() for k, f in futs.items()}

@@ -5,6 +5,7 @@ linear solve, plain value iteration, Monte Carlo, or the defining formula of the
 """
 from __future__ import annotations
 
+import inspect
 import math
 
 import numpy as np
@@ -327,6 +328,21 @@ def test_project_ball_is_the_euclidean_projection():
 
 # ------------------------------------------------------------------ agent steps
 
+def _td(W, x, x2, r, gamma, init):
+    """(g, delta) of steps.td_semigradient with g as the full (N, m, d) gradient, for either calling convention:
+    (W, x, x2, ...) -> (g, delta), or stacked xx (N, d, 2) -> (coef (N, m), delta) with g = coef (outer) x."""
+    if "xx" in inspect.signature(steps.td_semigradient).parameters:
+        coef, delta = steps.td_semigradient(W, torch.stack([x, x2], -1).contiguous(), r, gamma, init)
+        return coef.unsqueeze(-1) * x.unsqueeze(1), delta
+    return steps.td_semigradient(W, x, x2, r, gamma, init)
+
+
+def _critic_step(row, Ws, own, x, x2, r, eta, gamma, init):
+    if "xx" in inspect.signature(steps.critic_step).parameters:
+        return steps.critic_step(row, Ws, own, torch.stack([x, x2], -1).contiguous(), r, eta, gamma, init)
+    return steps.critic_step(row, Ws, own, x, x2, r, eta, gamma, init)
+
+
 def test_td_semigradient_is_delta_times_grad_Q(problem):
     """td_semigradient: delta = Q(z) - (1-g) r - g Q(z') with the agent's own reward, and g = delta * grad_W Q(z)."""
     p = problem("path-3-2-1", M8)
@@ -337,7 +353,7 @@ def test_td_semigradient_is_delta_times_grad_Q(problem):
     W = init.W0 + 0.5 * randn(rng, *init.W0.shape)
     Wc = W.clone()
     r, gam = -0.6666, 0.9
-    g, delta = steps.td_semigradient(W, X[0], X[1], r, gam, init)
+    g, delta = _td(W, X[0], X[1], r, gam, init)
     want = float(nw.critic_q(W, X[0], init)) - (1 - gam) * r - gam * float(nw.critic_q(W, X[1], init))
     assert delta == pytest.approx(want, rel=1e-12, abs=1e-15) and abs(delta) > 1e-3
     auto = torch.func.grad(lambda V: nw.critic_q(V, X[0], init))(W)
@@ -346,7 +362,7 @@ def test_td_semigradient_is_delta_times_grad_Q(problem):
     # critic_step = Proj(sum_j a_ij W_j - eta g_i)
     Ws = {1: W, 2: W + 0.01, 3: W - 0.02}
     row = [(1, 0.5), (2, 0.25), (3, 0.25)]
-    new, d2 = steps.critic_step(row, Ws, 1, X[0], X[1], r, 2.0, gam, init)
+    new, d2 = _critic_step(row, Ws, 1, X[0], X[1], r, 2.0, gam, init)
     assert d2 == delta
     torch.testing.assert_close(new, nw.project_blocks(0.5 * W + 0.25 * Ws[2] + 0.25 * Ws[3] - 2.0 * g, init),
                                rtol=1e-12, atol=1e-14)
@@ -379,7 +395,10 @@ def actor_setup(ev321, moving_thetas):
     w = p.world
     table = ev.local_policies(moving_thetas).detach()
     pol = PolicySampler(w, p.feature_name, p.init, moving_thetas, table)
-    s, a = actor_batch(w, pol, 24, stream(0, "test", "actor"))
+    rng_s = stream(0, "test", "actor")
+    s, a = actor_batch(w, pol, 20, rng_s)
+    s0 = np.repeat(w.start[None], 4, 0)  # z_b at zeta too: every robot there has >= 2 actions
+    s, a = np.vstack([s0, s]), np.vstack([pol.act(s0, rng_s), a])
     rng = np.random.default_rng(13)
     W_out = p.init.W0 + 0.5 * randn(rng, *p.init.W0.shape)
     X = features(p.feature_name, w, s, a)
@@ -421,7 +440,7 @@ def test_score_has_zero_mean_so_the_baseline_is_unbiased(actor_setup, moving_the
     for i in range(1, w.n_agents + 1):
         k = i - 1
         th = moving_thetas[k]
-        for b in range(4):
+        for b in (0, 5, 11, 17, 23):  # zeta and sampled states
             A = int(w.n_actions[s[b, k]])
             Xs = Xa[b, k][None].expand(w.a_max, -1, -1)
             vs = valid[b, k][None].expand(w.a_max, -1)
@@ -497,6 +516,16 @@ def test_same_stream_same_draws(ev321, moving_thetas):
     assert all(np.array_equal(x, y) for x, y in zip(one, draw(3, untabled)))
 
 
+def _chi2(counts: np.ndarray, q: np.ndarray) -> tuple[float, int]:
+    """Pearson statistic of counts against probabilities q, states with expected count < 5 pooled; (stat, df)."""
+    E = counts.sum() * q
+    big = E >= 5
+    O_, E_ = counts[big], E[big]
+    if (~big).any():
+        O_, E_ = np.r_[O_, counts[~big].sum()], np.r_[E_, E[~big].sum()]
+    return float(((O_ - E_) ** 2 / E_).sum()), len(O_) - 1
+
+
 def _chi2_threshold(df: int, z: float = 3.719) -> float:
     """Wilson-Hilferty upper quantile of chi2(df) (z = 3.719: p = 1e-4)."""
     c = 2 / (9 * df)
@@ -517,13 +546,8 @@ def test_actor_batch_follows_the_discounted_visitation_measure(ev11, dense):
     n = 20000
     s, a = actor_batch(w, PolicySampler(w, p.feature_name, p.init, thetas, pi), n, stream(0, "test", "nu"))
     counts = np.bincount(w.state_index(s), minlength=w.n_states)
-    E = n * nu
-    big = E >= 5
-    O_, E_ = counts[big], E[big]
-    if (~big).any():  # pool the rare states into one bin
-        O_, E_ = np.r_[O_, counts[~big].sum()], np.r_[E_, E[~big].sum()]
-    stat = float(((O_ - E_) ** 2 / E_).sum())
-    assert stat < _chi2_threshold(len(O_) - 1), stat
+    stat, df = _chi2(counts, nu)
+    assert stat < _chi2_threshold(df), stat
     assert 0.5 * np.abs(counts / n - nu).sum() < 0.03
     # actions: P(a_i = 1) = sum_s nu(s) pi_i(1|s), for every robot
     for i in range(w.n_agents):
@@ -532,3 +556,43 @@ def test_actor_batch_follows_the_discounted_visitation_measure(ev11, dense):
     # the plain visitation sampler with the same stream is the state part of actor_batch
     s2 = visitation_states(w, PolicySampler(w, p.feature_name, p.init, thetas, pi), n, stream(0, "test", "nu"))
     assert np.array_equal(s, s2)
+
+
+def test_restart_chain_is_stationary_at_nu(ev11, dense):
+    """Every transition of restart_chain has s ~ nu_pi (it starts from an exact draw and nu is its stationary law): chi-square at t = 0 and t = 3."""
+    p, ev = ev11
+    w = p.world
+    thetas = p.init.W0.clone()
+    pi = ev.local_policies(thetas).detach()
+    _, P = dense(w, pi.numpy())
+    zeta = np.zeros(w.n_states)
+    zeta[w.start_index] = 1.0
+    nu = np.linalg.solve((np.eye(w.n_states) - w.gamma * P).T, (1 - w.gamma) * zeta)
+    pol = PolicySampler(w, p.feature_name, p.init, thetas, pi)
+    n = 3000
+    rng = stream(0, "test", "stationary")
+    chains = [restart_chain(w, pol, 4, rng) for _ in range(n)]
+    for t in (0, 3):
+        counts = np.bincount(w.state_index(np.stack([c.s[t] for c in chains])), minlength=w.n_states)
+        stat, df = _chi2(counts, nu)
+        assert stat < _chi2_threshold(df), (t, stat)
+
+
+def test_shared_init_distribution_and_determinism(problem):
+    """shared_init: b in {-1,+1} (balanced), W'(0) ~ N(0, I/d), scale (mN)^-p, radius B/sqrt(N); theta_i(0) = block i; same seed, same init."""
+    rng = np.random.default_rng(15)
+    n, m, d = 6, 200, 40
+    init = nw.shared_init(n, m, d, 0.6, 12.0, rng)
+    assert init.b.shape == (n, m) and set(init.b.unique().tolist()) == {-1.0, 1.0}
+    assert abs(float(init.b.mean())) < 4 / math.sqrt(n * m)
+    W = init.W0.numpy()
+    assert W.shape == (n, m, d) and W.dtype == np.float64
+    assert abs(W.mean()) < 4 / math.sqrt(W.size * d)
+    assert W.var() * d == pytest.approx(1.0, abs=4 * math.sqrt(2 / W.size))
+    assert init.scale == pytest.approx((m * n) ** -0.6, rel=1e-15) and init.radius == pytest.approx(12 / math.sqrt(6))
+    torch.testing.assert_close(init.sb, init.scale * init.b, rtol=0, atol=0)
+    assert torch.equal(init.theta0(3), init.W0[2])
+    a, b = problem("path-1-1").init, problem("path-1-1", "train.seed=0", "train.rounds=1").init
+    assert a is not b and torch.equal(a.W0, b.W0) and torch.equal(a.b, b.b)
+    c = problem("path-1-1", "train.seed=1").init
+    assert not torch.equal(a.W0, c.W0)
