@@ -87,9 +87,11 @@ def main() -> None:
     except typer.Abort:
         typer.echo("aborted", err=True)
         sys.exit(130)
-    except Exception as e:  # click usage errors (typer vendors click) print their own one-line message
-        if hasattr(e, "show") and hasattr(e, "exit_code"):
-            e.show()
+    except Exception as e:  # click usage errors (typer vendors click): one line, exit 2
+        if hasattr(e, "format_message") and hasattr(e, "exit_code"):
+            ctx = getattr(e, "ctx", None)
+            where = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
+            typer.echo(f"error: {e.format_message()}{where}", err=True)
             sys.exit(2)
         raise
 

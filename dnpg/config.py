@@ -249,6 +249,8 @@ def load_scenario(path: str | Path, overrides: list[str] = ()) -> Scenario:
         text = path.read_text()
     except OSError as e:
         raise UserError(f"{path}: cannot read scenario file ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise UserError(f"{path}: not a text (UTF-8) file") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:

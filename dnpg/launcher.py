@@ -22,6 +22,7 @@ from typing import List, Optional
 import typer
 
 from dnpg.errors import UserError
+from dnpg.transport import free_port
 
 ConnectOpt = typer.Option(..., "--connect", help="router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
 RunDirOpt = typer.Option(..., "--run-dir", help="run directory holding config.toml and run.json")
@@ -50,12 +51,6 @@ def _spawn(role: str, ident: int, args: list[str], rd: Path) -> Child:
                             start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     logf.close()
     return Child(role, ident, proc, log_path)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def stop_children(children: list[Child], grace: float = 3.0) -> None:
@@ -90,7 +85,7 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
     run = f"run-{uuid.uuid4().hex[:8]}"
     rd = RunDir(out).create(sc)
     (rd.path / "summary.json").unlink(missing_ok=True)
-    port = _free_port()
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     rd.write_json("run.json", {"run": run, "router": endpoint, "scenario": str(scenario)})
     children: list[Child] = []

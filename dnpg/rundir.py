@@ -12,6 +12,7 @@ import tempfile
 from pathlib import Path
 
 from dnpg.config import Scenario
+from dnpg.errors import UserError
 
 
 def atomic_write(path: Path, data: bytes | str, mode: int = 0o644) -> None:
@@ -46,7 +47,12 @@ class RunDir:
         self.path = Path(path)
 
     def create(self, scenario: Scenario) -> "RunDir":
-        (self.path / "logs").mkdir(parents=True, exist_ok=True)
+        if self.path.exists() and not self.path.is_dir():
+            raise UserError(f"--out {self.path}: exists and is not a directory")
+        try:
+            (self.path / "logs").mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise UserError(f"--out {self.path}: cannot create the run directory ({e.strerror})") from None
         atomic_write(self.path / "config.toml", scenario.to_toml())
         (self.path / "metrics.jsonl").write_text("")
         return self

@@ -55,7 +55,7 @@ def moving_thetas(ev321):
     """A clearly non-uniform 3-2-1 policy (J well above the uniform value): noise plus a push along grad J."""
     p, ev = ev321
     th = perturbed_thetas(p, 2)
-    _, g = ev.J_and_grad(th)
+    _, g, _ = ev.J_and_grad(th)
     th = th + 50.0 * g / g.abs().max()
     assert ev.J(th) > uniform_J(p.world) + 0.02
     return th
@@ -167,7 +167,7 @@ def test_exact_grad_J_matches_central_finite_differences(problem, name):
     th = perturbed_thetas(p, 5)
     v = ev.valid.permute(1, 0, 2).to(torch.float64)
     assert float((ev.local_policies(th) - v / v.sum(-1, keepdim=True)).abs().max()) > 0.1  # non-uniform
-    J, g = ev.J_and_grad(th)
+    J, g, _ = ev.J_and_grad(th)
     assert J == pytest.approx(ev.J(th), rel=1e-14)
     pre = torch.einsum("nrd,snad->nsar", th, ev.Xa)  # (N, S, A, m) every pre-activation
     h = 1e-5

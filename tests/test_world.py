@@ -156,7 +156,7 @@ def test_user_diamond_dag_works(dense):
     d = feature_dim("onehot", w)
     init = nw.shared_init(2, 4, d, 0.55, 10.0, np.random.default_rng(0))
     ev = ExactEvaluator(w, "onehot", init)
-    J, grad = ev.J_and_grad(init.W0.clone())
+    J, grad, _ = ev.J_and_grad(init.W0.clone())
     assert uniform_J(w) - 0.01 < J < optimal_J(w) and grad.shape == init.W0.shape
 
 

@@ -1,0 +1,114 @@
+"""The wire protocol and the sans-IO cores, without any network."""
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+
+from agent.core import AgentCore
+from dnpg import protocol as pr
+from dnpg.bus import key_matches
+from dnpg.config import load_scenario
+from dnpg.problem import Problem
+from dnpg.serial import run_serial
+
+RUN = "t-run"
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return Problem(load_scenario("scenarios/path-1-1.toml", ["critic.T_c=3"]))
+
+
+def test_roundtrip_is_exact():
+    """encode/decode keeps every float64 bit of a tensor and every header field."""
+    W = torch.randn(6, 16, 14, dtype=torch.float64) * 1e-300
+    m = pr.WMsg(run=RUN, sender="agent/3", round=7, step=2, seq=9, W=pr.Tensor.of(W))
+    back = pr.decode(pr.encode(m))
+    assert back == m and torch.equal(back.W.torch(), W)
+
+
+@pytest.mark.parametrize("payload,reason", [
+    (b"\xc1", "msgpack"),
+    (msgpack.packb([1, 2]), "schema"),
+    (msgpack.packb({"v": 2, "kind": "W"}), "version"),
+    (msgpack.packb({"v": 1, "kind": "nope", "run": RUN, "sender": "x", "round": 0}), "schema"),
+    (msgpack.packb({"v": 1, "kind": "W", "run": RUN, "sender": "agent/1", "round": 0,
+                    "W": {"dtype": "<f8", "shape": [2], "data": b"\0" * 8}}), "shape"),
+    (msgpack.packb({"v": 1, "kind": "W", "run": RUN, "sender": "agent/1", "round": 0,
+                    "W": {"dtype": "<f8", "shape": [1], "data": np.array([math.nan]).tobytes()}}), "nonfinite"),
+    (msgpack.packb({"v": 1, "kind": "W", "run": RUN, "sender": "agent/1", "round": -1,
+                    "W": {"dtype": "<f8", "shape": [0], "data": b""}}), "schema"),
+])
+def test_malformed_payloads_rejected_with_reason(payload, reason):
+    """Every kind of malformed payload raises ProtocolError with its counter name."""
+    with pytest.raises(pr.ProtocolError) as e:
+        pr.decode(payload)
+    assert e.value.reason == reason
+
+
+def test_sender_must_match_key():
+    """A message is accepted only on the key its sender owns, and only for this run."""
+    keys = pr.Keys(RUN)
+    m = pr.WMsg(run=RUN, sender="agent/2", round=0, W=pr.Tensor.of(np.zeros(1)))
+    pr.check(keys, keys.W(2), m)
+    for key in (keys.W(1), keys.batch, keys.round):
+        with pytest.raises(pr.ProtocolError, match="sender"):
+            pr.check(keys, key, m)
+    with pytest.raises(pr.ProtocolError, match="run"):
+        pr.check(pr.Keys("other"), pr.Keys("other").W(2), m)
+    r = pr.Reward(run=RUN, sender="env", round=0, agent=2, r=pr.Tensor.of(np.zeros(3)))
+    with pytest.raises(pr.ProtocolError):
+        pr.check(keys, keys.reward(1), r)  # agent 2's reward on agent 1's key
+
+
+def test_key_expressions():
+    """The in-memory bus matches key expressions like Zenoh (* one chunk, ** any)."""
+    assert key_matches("a/*/c", "a/b/c") and not key_matches("a/*/c", "a/b/b/c")
+    assert key_matches("a/**", "a/b/c") and key_matches("a/**/c", "a/c") and not key_matches("a/*", "a/b/c")
+
+
+def test_agent_core_emits_exact_messages(problem):
+    """Agent 1's core: RoundStart -> theta; batch+reward -> W(0) to its step-0 partner; W_2(t) -> W(t+1)...
+    -> report after T_c steps, with no message to anyone at a step where it has no neighbour."""
+    core = AgentCore(problem, 1, RUN)
+    out = core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, 7))))
+    assert [(o.key, type(o.msg).__name__) for o in out] == [(core.keys.theta(1), "Theta")]
+    z = np.zeros((3, 6), dtype=np.int64)
+    batch = pr.Batch(run=RUN, sender="env", round=0, s=pr.Tensor.of(z), a=pr.Tensor.of(z), s2=pr.Tensor.of(z),
+                     a2=pr.Tensor.of(z), bs=pr.Tensor.of(z), ba=pr.Tensor.of(z))
+    assert core.handle(batch) == []
+    out = core.handle(pr.Reward(run=RUN, sender="env", round=0, agent=1, r=pr.Tensor.of(-0.5 * np.ones(3))))
+    assert [(o.key, o.msg.step) for o in out] == [(core.keys.W(1), 0)]  # step 0: matching {1-2}
+    assert core.waiting_for() == {2}
+    W2 = pr.Tensor.of(problem.init.W0)
+    out = core.handle(pr.WMsg(run=RUN, sender="agent/2", round=0, step=0, W=W2))
+    assert [(o.key, o.msg.step) for o in out] == [(core.keys.W(1), 1)]  # step 1: matching {6-1}
+    assert core.waiting_for() == {6}
+    out = core.handle(pr.WMsg(run=RUN, sender="agent/6", round=0, step=1, W=W2))
+    assert [(o.key, o.msg.step) for o in out] == [(core.keys.W(1), 2)]
+    out = core.handle(pr.WMsg(run=RUN, sender="agent/2", round=0, step=2, W=W2))
+    assert [type(o.msg).__name__ for o in out] == ["Report"] and out[0].msg.round == 0
+
+
+def test_give_up_mixes_without_missing_neighbour(problem):
+    """After a deadline the agent mixes without the silent neighbour (its weight stays on the diagonal)."""
+    core = AgentCore(problem, 1, RUN)
+    core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, 7))))
+    z = np.zeros((3, 6), dtype=np.int64)
+    T = pr.Tensor.of
+    core.handle(pr.Batch(run=RUN, sender="env", round=0, s=T(z), a=T(z), s2=T(z), a2=T(z), bs=T(z), ba=T(z)))
+    core.handle(pr.Reward(run=RUN, sender="env", round=0, agent=1, r=T(-0.5 * np.ones(3))))
+    out = core.give_up(0, {2})
+    assert core.t == 1 and core.stats["missed"] == 1 and out[0].msg.step == 1
+
+
+def test_serial_wire_codec_gives_same_bits(tmp_path):
+    """dnpg sim with every message through the msgpack codec equals the object bus bit for bit."""
+    p = Problem(load_scenario("scenarios/path-3-2-1.toml", ["train.rounds=3", "critic.T_c=5"]))
+    a = run_serial(p, tmp_path / "a", progress=False)
+    b = run_serial(p, tmp_path / "b", progress=False, wire=True)
+    assert a["digests"] == b["digests"] and a["J_final"] == b["J_final"]
