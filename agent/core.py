@@ -10,46 +10,33 @@ The same object runs inside ``dnpg sim`` (in-memory bus) and ``dnpg agent`` (Zen
 """
 from __future__ import annotations
 
-import hashlib
 import time
-from dataclasses import dataclass
 
 import torch
 
 from agent import steps
 from dnpg import protocol as pr
+from dnpg.emit import Emitter, Out, digest
 from dnpg.features import action_features, features
 from dnpg.problem import Problem
 
 
-@dataclass(frozen=True)
-class Out:
-    key: str
-    msg: pr.Header
-
-
-def digest(x: torch.Tensor) -> str:
-    """sha256 of the tensor's float64 bytes (C order)."""
-    return hashlib.sha256(x.detach().contiguous().numpy().astype("<f8").tobytes()).hexdigest()
-
-
-class AgentCore:
+class AgentCore(Emitter):
     def __init__(self, problem: Problem, agent_id: int, run: str):
-        self.p, self.i, self.keys = problem, agent_id, pr.Keys(run)
+        super().__init__(run, f"agent/{agent_id}")
+        self.p, self.i = problem, agent_id
         sc = problem.scenario
-        self.sender = f"agent/{agent_id}"
         self.init = problem.init
         self.theta0 = self.init.theta0(agent_id)
         self.theta = self.theta0.clone()
         self.W = self.init.W0.clone()
         self.T_c, self.gamma = sc.critic.T_c, sc.env.gamma
-        self.seq = 0
         self.round = -1
         self.isolated: frozenset[int] = frozenset()
         self.batch: pr.Batch | None = None
         self.reward: pr.Reward | None = None
         self.t = -1  # critic step in progress (-1: not started)
-        self.inbox: dict[tuple[int, int], dict[int, torch.Tensor]] = {}
+        self.inbox: dict[tuple[int, int], dict[int, pr.Tensor]] = {}  # (round, step) -> sender -> W_j(t)
         self.missing: dict[int, frozenset[int]] = {}  # step -> neighbours given up on (deadline)
         self.done_round = -1
         self.stats = {"W_sent": 0, "W_received": 0, "missed": 0}
@@ -59,12 +46,10 @@ class AgentCore:
     # ---- wiring ----------------------------------------------------------------------------
     def subscriptions(self) -> list[str]:
         k = self.keys
-        nbrs = sorted({j for g in self.p.schedule.graphs for j in g.neighbours(self.i)})
+        cut = set(self.p.scenario.topology.isolate)  # isolated for the whole run: no link at all
+        nbrs = [] if self.i in cut else sorted({j for g in self.p.schedule.graphs for j in g.neighbours(self.i)} - cut)
         return [k.round, k.stop, k.batch, k.reward(self.i)] + [k.W(j) for j in nbrs]
 
-    def _out(self, key: str, cls, **fields) -> Out:
-        self.seq += 1
-        return Out(key, cls(run=self.keys.run, sender=self.sender, seq=self.seq, **fields))
 
     # ---- events ----------------------------------------------------------------------------
     def handle(self, msg: pr.Header) -> list[Out]:
@@ -84,7 +69,7 @@ class AgentCore:
             j = int(msg.sender.split("/")[1])
             if msg.round < self.round or (msg.round == self.round and msg.step < max(self.t, 0)):
                 return []  # stale
-            self.inbox.setdefault((msg.round, msg.step), {})[j] = msg.W.torch()
+            self.inbox.setdefault((msg.round, msg.step), {})[j] = msg.W
             self.stats["W_received"] += 1
             return self._advance()
         return []
@@ -163,8 +148,8 @@ class AgentCore:
             t, row = self.t, self._row(self.t)
             if self._missing_from(row):
                 break
-            Ws = dict(self.inbox.pop((self.round, t), {}))
-            Ws[self.i] = self.W
+            got = self.inbox.pop((self.round, t), {})
+            Ws = {j: (self.W if j == self.i else got[j].torch()) for j, _ in row}
             eta = steps.step_size(t, sc.critic.eta_c, sc.critic.schedule, self.gamma)
             self.acc.add_(self.W, alpha=eta)  # W_i,out accumulates W_i(t), t = 0..T_c-1
             self.eta_sum += eta

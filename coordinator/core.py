@@ -9,16 +9,15 @@ from __future__ import annotations
 
 import math
 
-from agent.core import Out
 from dnpg import protocol as pr
+from dnpg.emit import Emitter, Out
 from dnpg.problem import Problem
 
 
-class CoordCore:
+class CoordCore(Emitter):
     def __init__(self, problem: Problem, run: str):
-        self.p, self.keys = problem, pr.Keys(run)
-        self.sender = "coord"
-        self.seq = 0
+        super().__init__(run, "coord")
+        self.p = problem
         sc = problem.scenario
         self.K = sc.train.rounds
         self.live = list(range(1, problem.n + 1))
@@ -37,9 +36,6 @@ class CoordCore:
     def subscriptions(self) -> list[str]:
         return [self.keys.report("*"), self.keys.eval]
 
-    def _out(self, key: str, cls, **fields) -> Out:
-        self.seq += 1
-        return Out(key, cls(run=self.keys.run, sender=self.sender, seq=self.seq, **fields))
 
     def start(self, now: float) -> list[Out]:
         self.t_start = now

@@ -103,7 +103,7 @@ class ModelConfig(_Section):
 
     m: int = Field(16, ge=1, description="neurons per block (the critic has m*N, each actor m)")
     p: float = Field(0.55, description="output scale exponent, (mN)^-p, with 1/2 < p < 1")
-    B: float = Field(60.0, gt=0, description="projection radius; every block stays within B/sqrt(N) of its init")
+    B: float = Field(200.0, gt=0, description="projection radius; every block stays within B/sqrt(N) of its init")
     features: str = Field("onehot", description="feature map phi_i(s, a_i) (registry in dnpg.features)")
 
     @field_validator("p")
@@ -117,8 +117,8 @@ class ModelConfig(_Section):
 class CriticConfig(_Section):
     """Distributed critic step (eq. thekeystepindistributedneuralTDalgorithm)."""
 
-    T_c: int = Field(50, ge=1, description="consensus TD steps per round")
-    eta_c: float = Field(2.0, gt=0, description="critic step size (constant schedule) or its scale (theory schedule)")
+    T_c: int = Field(100, ge=1, description="consensus TD steps per round")
+    eta_c: float = Field(1.0, gt=0, description="critic step size (constant schedule) or its scale (theory schedule)")
     schedule: Literal["constant", "theory"] = Field(
         "constant", description="constant eta_c, or eta_c*(1-gamma)/(24 sqrt(t+1)) as in the paper's theorem")
     warm_start: bool = Field(True, description="round k starts from W_i(T_c) of round k-1 (false: from W'(0))")
@@ -127,8 +127,8 @@ class CriticConfig(_Section):
 class ActorConfig(_Section):
     """Decentralized actor step (eq. thesetimationofJpiTheta, theupdateofpolicyparameter)."""
 
-    eta_a: float = Field(2000.0, gt=0, description="actor step size")
-    batch: int = Field(8, ge=1, description="|B|, samples from the visitation measure per round")
+    eta_a: float = Field(16000.0, gt=0, description="actor step size")
+    batch: int = Field(64, ge=1, description="|B|, samples from the visitation measure per round")
     estimator: Literal["paper", "baseline"] = Field(
         "baseline", description="paper: Q_i * grad log pi_i; baseline: subtract E_{a_i'~pi_i} Q_i(s, a_i', a_-i)")
 
@@ -151,7 +151,7 @@ class TopologyConfig(_Section):
 
 
 class TrainConfig(_Section):
-    rounds: int = Field(2000, ge=0, description="K, rounds of Algorithm 1")
+    rounds: int = Field(1000, ge=0, description="K, rounds of Algorithm 1")
     seed: int = Field(0, ge=0, description="seed of every RNG stream (init, samplers)")
     eval_every: int = Field(1, ge=1, description="evaluate J exactly every this many rounds (always the last)")
 

@@ -68,11 +68,11 @@ def run_serial(problem: Problem, out: str | Path, run: str | None = None, progre
     wall = time.perf_counter() - t0
     summary = build_summary(problem, mode="serial", run=run, rounds=problem.scenario.train.rounds,
                             J_initial=coord.J_initial, J_final=coord.J_final, wall_s=wall,
-                            digests=_digests(agents), extra={"messages": bus.count})
+                            digests=coord.last_digests or _digests(agents), extra={"messages": bus.count})
     rd.write_json("summary.json", summary)
     return summary
 
 
 def _digests(agents: list[AgentCore]) -> dict:
-    from agent.core import digest
+    from dnpg.emit import digest
     return {a.i: {"theta": digest(a.theta), "W": digest(a.W)} for a in agents}

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import torch
 
-from agent.core import digest
+from dnpg.emit import digest
 from coordinator.summary import build_summary
 from dnpg.errors import UserError
 from dnpg.problem import Problem

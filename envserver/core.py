@@ -9,19 +9,18 @@ from __future__ import annotations
 
 import torch
 
-from agent.core import Out
 from dnpg import protocol as pr
+from dnpg.emit import Emitter, Out
 from dnpg.problem import Problem
 from dnpg.rng import stream
 from envserver.evaluator import ExactEvaluator, monte_carlo_J
 from envserver.sampler import PolicySampler, actor_batch, restart_chain
 
 
-class EnvCore:
+class EnvCore(Emitter):
     def __init__(self, problem: Problem, run: str, mc_episodes: int = 2000):
-        self.p, self.keys = problem, pr.Keys(run)
-        self.sender = "env"
-        self.seq = 0
+        super().__init__(run, "env")
+        self.p = problem
         self.mc_episodes = mc_episodes
         self.evaluator = ExactEvaluator(problem.world, problem.feature_name, problem.init) \
             if problem.world.enumerable else None
@@ -33,9 +32,6 @@ class EnvCore:
     def subscriptions(self) -> list[str]:
         return [self.keys.round, self.keys.stop, self.keys.theta("*")]
 
-    def _out(self, key: str, cls, **fields) -> Out:
-        self.seq += 1
-        return Out(key, cls(run=self.keys.run, sender=self.sender, seq=self.seq, **fields))
 
     def handle(self, msg: pr.Header) -> list[Out]:
         if isinstance(msg, pr.Theta):

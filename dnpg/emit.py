@@ -1,0 +1,37 @@
+"""What every sans-IO core emits: ``Out(key, message)``, numbered by a per-sender sequence."""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import torch
+
+from dnpg import protocol as pr
+
+
+@dataclass(frozen=True)
+class Out:
+    key: str
+    msg: pr.Header
+
+
+class Emitter:
+    """Builds this sender's messages: run id, sender and the next sequence number filled in.
+
+    Messages a core builds are trusted and not re-validated here (``model_construct``); every
+    receiving Zenoh shell (and serial mode with ``wire=True``) decodes and validates them.
+    """
+
+    def __init__(self, run: str, sender: str):
+        self.keys = pr.Keys(run)
+        self.sender = sender
+        self.seq = 0
+
+    def _out(self, key: str, cls: type[pr.Header], **fields) -> Out:
+        self.seq += 1
+        return Out(key, cls.model_construct(run=self.keys.run, sender=self.sender, seq=self.seq, **fields))
+
+
+def digest(x: torch.Tensor) -> str:
+    """sha256 of the tensor's float64 bytes (C order)."""
+    return hashlib.sha256(x.detach().contiguous().numpy().astype("<f8").tobytes()).hexdigest()
