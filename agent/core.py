@@ -50,9 +50,38 @@ class AgentCore(Emitter):
         nbrs = [] if self.i in cut else sorted({j for g in self.p.schedule.graphs for j in g.neighbours(self.i)} - cut)
         return [k.round, k.stop, k.batch, k.reward(self.i)] + [k.W(j) for j in nbrs]
 
+    # ---- validation of what decoded fine but does not fit this run ---------------------------
+    def _reject(self, reason: str) -> list[Out]:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        return []
+
+    def _fits(self, msg: pr.Header) -> str | None:
+        """None if the message fits this run's shapes and round window, else the rejection reason."""
+        world, n, T_c = self.p.world, self.p.n, self.T_c
+        if isinstance(msg, pr.WMsg):
+            if msg.W.shape != list(self.W.shape) or msg.W.dtype != "<f8":
+                return "shape"
+            if not (self.round <= msg.round <= self.round + 1 and msg.step < T_c):
+                return "window"
+        elif isinstance(msg, pr.Reward):
+            if msg.r.shape != [T_c]:
+                return "shape"
+        elif isinstance(msg, pr.Batch):
+            want = {"s": [T_c, n], "a": [T_c, n], "s2": [T_c, n], "a2": [T_c, n],
+                    "bs": [self.p.scenario.actor.batch, n], "ba": [self.p.scenario.actor.batch, n]}
+            if any(getattr(msg, f).shape != shp or getattr(msg, f).dtype != "<i8" for f, shp in want.items()):
+                return "shape"
+            for sf, af in (("s", "a"), ("s2", "a2"), ("bs", "ba")):
+                st, ac = getattr(msg, sf).numpy(), getattr(msg, af).numpy()
+                if st.min() < 0 or st.max() >= world.n_nodes or ac.min() < 0 or (ac >= world.n_actions[st]).any():
+                    return "range"
+        return None
 
     # ---- events ----------------------------------------------------------------------------
     def handle(self, msg: pr.Header) -> list[Out]:
+        reason = self._fits(msg)
+        if reason is not None:
+            return self._reject(reason)
         if isinstance(msg, pr.RoundStart):
             return self._on_round(msg)
         if isinstance(msg, pr.Batch):
@@ -104,8 +133,6 @@ class AgentCore(Emitter):
         X2 = features(self.p.feature_name, world, b.s2.numpy(), b.a2.numpy())
         self.XX = torch.stack([X, X2], dim=-1).contiguous()  # (T_c, N, d, 2): features of z and z'
         self.r = self.reward.r.numpy().tolist()
-        if len(self.r) != self.T_c or X.shape[0] != self.T_c:
-            raise ValueError("batch does not match T_c")  # the envserver is trusted; a bug, not input
         if not sc.critic.warm_start:
             self.W = self.init.W0.clone()
         self.acc = torch.zeros_like(self.W)

@@ -30,6 +30,8 @@ class Node:
         self.keys = pr.Keys(run)
         self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
         self.rejected: Counter[str] = Counter()
+        if hasattr(core, "rejected"):  # the core counts misfits (shape, window, range) in the same counter
+            core.rejected = self.rejected
         self.accepted = 0
         self.stopped_by: str | None = None
         self.shell = Shell(client_config(connect, lease_ms=lease_ms, **(extra_json5 or {})))

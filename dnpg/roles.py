@@ -53,7 +53,6 @@ def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None
     core = AgentCore(problem, agent_id, run)
     timeout = problem.scenario.runtime.step_timeout_s
     node = Node(core, "agent", agent_id, connect, run)
-    core.rejected = node.rejected
     since = {"step": (core.round, core.t), "at": time.monotonic()}
 
     def tick() -> list:

@@ -28,6 +28,7 @@ class EnvCore(Emitter):
         self.starts: dict[int, pr.RoundStart] = {}
         self.evaluated: set[int] = set()
         self.sampled: set[int] = set()
+        self.rejected: dict[str, int] = {}  # misfit messages (the shell shares its counter here)
 
     def subscriptions(self) -> list[str]:
         return [self.keys.round, self.keys.stop, self.keys.theta("*")]
@@ -35,6 +36,13 @@ class EnvCore(Emitter):
 
     def handle(self, msg: pr.Header) -> list[Out]:
         if isinstance(msg, pr.Theta):
+            init = self.p.init
+            if msg.theta.shape != list(init.W0.shape[1:]) or msg.W.shape != list(init.W0.shape):
+                self.rejected["shape"] = self.rejected.get("shape", 0) + 1
+                return []
+            if msg.round > max(self.starts, default=0) + 1:
+                self.rejected["window"] = self.rejected.get("window", 0) + 1
+                return []
             i = int(msg.sender.split("/")[1])
             if msg.round not in self.evaluated:
                 self.thetas.setdefault(msg.round, {})[i] = msg

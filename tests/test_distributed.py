@@ -76,7 +76,7 @@ def test_hostile_messages_rejected_and_result_unchanged(tmp_path):
     """Malformed messages on the run's keys are rejected and counted; the run's digests do not change."""
     run_dir, sim_dir = tmp_path / "run", tmp_path / "sim"
     rounds = 80
-    proc = start("run", "scenarios/path-1-1.toml", "--out", str(run_dir), "--set", f"train.rounds={rounds}",
+    proc = start("run", "scenarios/path-1-1.toml", "--out", str(run_dir), "--set", f"train.rounds={rounds}", "--set", "critic.T_c=20",
                  "--quiet")
     try:
         wait_for(lambda: metrics_rows(run_dir) >= 1, 120, "a round")
@@ -89,7 +89,7 @@ def test_hostile_messages_rejected_and_result_unchanged(tmp_path):
         assert proc.returncode == 0, proc.stderr.read()
     finally:
         kill_all(run_dir, proc)
-    dnpg("sim", "scenarios/path-1-1.toml", "--out", str(sim_dir), "--set", f"train.rounds={rounds}", "--quiet")
+    dnpg("sim", "scenarios/path-1-1.toml", "--out", str(sim_dir), "--set", f"train.rounds={rounds}", "--set", "critic.T_c=20", "--quiet")
     run_s, sim_s = (json.loads((d / "summary.json").read_text()) for d in (run_dir, sim_dir))
     assert run_s["digests"] == sim_s["digests"]
     # agent 1's shell counted every hostile message sent to it, per reason (metrics rows carry the counts)

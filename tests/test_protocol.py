@@ -20,7 +20,7 @@ RUN = "t-run"
 
 @pytest.fixture(scope="module")
 def problem():
-    return Problem(load_scenario("scenarios/path-1-1.toml", ["critic.T_c=3"]))
+    return Problem(load_scenario("scenarios/path-1-1.toml", ["critic.T_c=3", "actor.batch=3"]))
 
 
 def test_roundtrip_is_exact():
@@ -112,3 +112,19 @@ def test_serial_wire_codec_gives_same_bits(tmp_path):
     a = run_serial(p, tmp_path / "a", progress=False)
     b = run_serial(p, tmp_path / "b", progress=False, wire=True)
     assert a["digests"] == b["digests"] and a["J_final"] == b["J_final"]
+
+
+def test_agent_core_rejects_misfits(problem):
+    """A well-formed message that does not fit the run (shape, round window, node range) is counted, never used."""
+    core = AgentCore(problem, 1, RUN)
+    core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, 7))))
+    T = pr.Tensor.of
+    assert core.handle(pr.WMsg(run=RUN, sender="agent/2", round=0, step=0, W=T(np.zeros((2, 2))))) == []
+    assert core.handle(pr.WMsg(run=RUN, sender="agent/2", round=5, step=0, W=T(problem.init.W0))) == []
+    assert core.handle(pr.WMsg(run=RUN, sender="agent/2", round=0, step=99, W=T(problem.init.W0))) == []
+    bad = np.full((3, 6), 7, dtype=np.int64)  # node 7 does not exist
+    assert core.handle(pr.Batch(run=RUN, sender="env", round=0, s=T(bad), a=T(bad), s2=T(bad), a2=T(bad),
+                                bs=T(bad), ba=T(bad))) == []
+    assert core.handle(pr.Reward(run=RUN, sender="env", round=0, agent=1, r=T(np.zeros(4)))) == []
+    assert core.rejected == {"shape": 2, "window": 2, "range": 1}
+    assert core.inbox == {} and core.batch is None and core.reward is None
