@@ -200,7 +200,8 @@ class AgentCore(Emitter):
         valid = torch.from_numpy(world.valid(bs))
         g = steps.actor_gradient(self.i, self.theta, W_out, X, Xa, valid, torch.from_numpy(ba), self.init,
                                  sc.actor.estimator)
-        self.theta = steps.actor_step(self.theta, self.theta0, g, sc.actor.eta_a, self.init.radius)
+        if self.round >= sc.actor.warmup:  # warm-up rounds evaluate the initial policy only
+            self.theta = steps.actor_step(self.theta, self.theta0, g, sc.actor.eta_a, self.init.radius)
         self.done_round = self.round
         t2 = time.perf_counter()
         return [self._out(self.keys.report(self.i), pr.Report, round=self.round, td_error=self.td_abs / self.T_c,

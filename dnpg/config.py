@@ -129,6 +129,7 @@ class ActorConfig(_Section):
 
     eta_a: float = Field(16000.0, gt=0, description="actor step size")
     batch: int = Field(64, ge=1, description="|B|, samples from the visitation measure per round")
+    warmup: int = Field(0, ge=0, description="rounds at the start with the critic step only (theta unchanged)")
     estimator: Literal["paper", "baseline"] = Field(
         "baseline", description="paper: Q_i * grad log pi_i; baseline: subtract E_{a_i'~pi_i} Q_i(s, a_i', a_-i)")
 
@@ -154,6 +155,7 @@ class TrainConfig(_Section):
     rounds: int = Field(1000, ge=0, description="K, rounds of Algorithm 1")
     seed: int = Field(0, ge=0, description="seed of every RNG stream (init, samplers)")
     eval_every: int = Field(1, ge=1, description="evaluate J exactly every this many rounds (always the last)")
+    grad_every: int = Field(10, ge=1, description="also compute ||grad J|| exactly every this many rounds (and the last)")
 
 
 class BaselineConfig(_Section):

@@ -78,9 +78,13 @@ class EnvCore(Emitter):
         if k % sc.train.eval_every and not self.starts[k].final:  # not an evaluation round: no J
             return self._out(self.keys.eval, pr.Eval, round=k, J=None, consensus_error=cons), None
         if self.evaluator is not None:
-            J, grad, pi = self.evaluator.J_and_grad(thetas)
+            if k % sc.train.grad_every == 0 or self.starts[k].final:
+                J, grad, pi = self.evaluator.J_and_grad(thetas)
+                grad_norm = float(grad.norm())
+            else:
+                (J, pi), grad_norm = self.evaluator.J_and_policies(thetas), None
             fwd = (1.0 - pi[:, self.p.world.start_index, 0]).tolist()
-            msg = self._out(self.keys.eval, pr.Eval, round=k, J=J, grad_norm=float(grad.norm()),
+            msg = self._out(self.keys.eval, pr.Eval, round=k, J=J, grad_norm=grad_norm,
                             consensus_error=cons, forward_prob=fwd)
             return msg, pi
         mc = monte_carlo_J(self.p.world, self.p.feature_name, self.p.init, thetas,

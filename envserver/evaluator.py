@@ -123,8 +123,13 @@ class ExactEvaluator:
                             for i in range(thetas.shape[0])])
 
     def J(self, thetas: torch.Tensor) -> float:
+        return self.J_and_policies(thetas)[0]
+
+    def J_and_policies(self, thetas: torch.Tensor) -> tuple[float, torch.Tensor]:
+        """J(theta) and the local policies pi (N, S, A), without the gradient."""
         with torch.no_grad():
-            return float(self.solver.J(self.solver.product_prob(self.local_policies(thetas))))
+            pi = self.local_policies(thetas)
+            return float(self.solver.J(self.solver.product_prob(pi))), pi
 
     def J_and_grad(self, thetas: torch.Tensor) -> tuple[float, torch.Tensor, torch.Tensor]:
         """J(theta), grad_theta J (N, m, d) and the local policies pi (N, S, A) (detached)."""
