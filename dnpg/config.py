@@ -244,19 +244,25 @@ def scenario_from_dict(data: dict, source: str, overrides: list[str] = ()) -> Sc
         raise UserError(_format_error(err, source)) from None
 
 
-def load_scenario(path: str | Path, overrides: list[str] = ()) -> Scenario:
-    """Read and validate a scenario file; any problem is a one-line UserError."""
+def read_toml(path: str | Path, what: str) -> dict:
+    """Parse a TOML file; unreadable, non-UTF-8 or invalid TOML is a one-line UserError."""
     path = Path(path)
     try:
         text = path.read_text()
     except OSError as e:
-        raise UserError(f"{path}: cannot read scenario file ({e.strerror})") from None
+        raise UserError(f"{path}: cannot read {what} file ({e.strerror or e})") from None
     except UnicodeDecodeError:
-        raise UserError(f"{path}: not a text (UTF-8) file") from None
+        raise UserError(f"{path}: {what} file is not UTF-8 text") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise UserError(f"{path}: not valid TOML ({e})") from None
+        raise UserError(" ".join(f"{path}: not valid TOML ({e})".split())) from None
+
+
+def load_scenario(path: str | Path, overrides: list[str] = ()) -> Scenario:
+    """Read and validate a scenario file; any problem is a one-line UserError."""
+    path = Path(path)
+    data = read_toml(path, "scenario")
     data.setdefault("name", path.stem)
     data.setdefault("base_dir", str(path.parent.resolve()))
     return scenario_from_dict(data, str(path), overrides)

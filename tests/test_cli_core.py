@@ -170,8 +170,10 @@ def test_sim_run_directory_format(results, problem):
     assert [r["round"] for r in rows] == list(range(5))
     for r in rows:
         assert ROW_KEYS <= set(r)
-        assert np.isfinite([r["J"], r["grad_norm"], r["consensus_error"], r["td_error"], r["wall_s"]]).all()
+        assert np.isfinite([r["J"], r["consensus_error"], r["td_error"], r["wall_s"]]).all()
         assert -0.5 <= r["J"] <= 0
+    # ||grad J|| is exact every train.grad_every rounds and always in the last row
+    assert np.isfinite(rows[-1]["grad_norm"]) and rows[-1]["grad_norm"] > 0
     assert [r["wall_s"] for r in rows] == sorted(r["wall_s"] for r in rows)
     assert summary["J_final"] == rows[-1]["J"]
     assert summary["J_star"] == pytest.approx(-0.092222222222, abs=1e-9)

@@ -23,7 +23,6 @@ Every problem in a file is a one-line :class:`~dnpg.errors.UserError` naming the
 """
 from __future__ import annotations
 
-import tomllib
 import warnings
 from dataclasses import dataclass
 from functools import lru_cache
@@ -293,16 +292,8 @@ def from_file(path: str | Path, n: int) -> Schedule:
     """Read a topology TOML file for ``n`` agents; any problem is a one-line UserError."""
     _check_n(n)
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise UserError(f"{path}: cannot read topology file ({e.strerror or e})") from None
-    except UnicodeDecodeError:
-        raise UserError(f"{path}: topology file is not UTF-8 text") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise UserError(_one_line(f"{path}: not valid TOML ({e})")) from None
+    from dnpg.config import read_toml  # config imports this module's users, not this module
+    data = read_toml(path, "topology")
     try:
         spec = _TopologyFile.model_validate(data, context={"n": n})
     except ValidationError as err:
