@@ -129,7 +129,7 @@ class ActorConfig(_Section):
 
     eta_a: float = Field(16000.0, gt=0, description="actor step size")
     batch: int = Field(64, ge=1, description="|B|, samples from the visitation measure per round")
-    warmup: int = Field(0, ge=0, description="rounds at the start with the critic step only (theta unchanged)")
+    warmup: int = Field(20, ge=0, description="rounds at the start with the critic step only (theta unchanged)")
     estimator: Literal["paper", "baseline"] = Field(
         "baseline", description="paper: Q_i * grad log pi_i; baseline: subtract E_{a_i'~pi_i} Q_i(s, a_i', a_-i)")
 
