@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: venv
-	$(BIN)/dnpg run scenarios/path-3-2-1.toml --out $(RUNS)/demo-3-2-1 --set train.rounds=200
+	$(BIN)/dnpg run scenarios/path-3-2-1.toml --out $(RUNS)/demo-3-2-1 --set train.rounds=100
 
 test: venv
 	$(BIN)/python -m pytest -q -m 'not slow' tests
