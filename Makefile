@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
 	# torch first, pinned to the CPU wheel on disk (a looser spec pulls a multi-GB CUDA build)
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[dev,plot,log]'
+	$(BIN)/pip install -q -e '.[dev,plot]'
 	touch $(STAMP)
 
 demo: venv

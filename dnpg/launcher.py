@@ -39,7 +39,7 @@ class Child:
 
     @property
     def name(self) -> str:
-        return self.role if self.role in ("router", "coordinator", "envserver") else f"{self.role} {self.ident}"
+        return self.role if self.role in ("router", "coordinator", "envserver", "recorder") else f"{self.role} {self.ident}"
 
 
 def _spawn(role: str, ident: int, args: list[str], rd: Path) -> Child:
@@ -55,7 +55,7 @@ def _spawn(role: str, ident: int, args: list[str], rd: Path) -> Child:
 
 def stop_children(children: list[Child], grace: float = 3.0) -> None:
     """SIGTERM every live child (agents first, router last), SIGKILL whatever is left after ``grace``."""
-    order = sorted(children, key=lambda c: ["agent", "envserver", "coordinator", "router"].index(c.role))
+    order = sorted(children, key=lambda c: ["agent", "envserver", "coordinator", "recorder", "router"].index(c.role))
     for c in order:
         if c.proc.poll() is None:
             try:
@@ -74,7 +74,8 @@ def stop_children(children: list[Child], grace: float = 3.0) -> None:
             c.proc.wait(2)
 
 
-def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = True) -> dict:
+def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = True,
+           record: str = "off", record_every: int = 10) -> dict:
     from dnpg.config import load_scenario
     from dnpg.problem import Problem
     from dnpg.progress import Progress
@@ -103,15 +104,30 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
         if router.proc.poll() is not None:
             raise UserError(f"router exited with status {router.proc.returncode} (see {router.log_path})")
         common = ["--connect", endpoint, "--run-dir", str(rd.path), "--run", run]
-        children.append(_spawn("coordinator", 0, common, rd.path))
+        # message log (dnpg.recorder): the recorder starts first and the coordinator (which starts round 0) only
+        # once the recorder's subscriber is declared (logs/recorder.ready), so the log holds round 0;
+        # envserver and agents start meanwhile
+        (rd.path / "messages.mcap").unlink(missing_ok=True)
+        recorder = None
+        if record != "off":
+            rec_ready = rd.path / "logs" / "recorder.ready"
+            rec_ready.unlink(missing_ok=True)
+            recorder = _spawn("recorder", 0, common + ["--record", record, "--every", str(record_every),
+                                                       "--ready-file", str(rec_ready)], rd.path)
+            children.append(recorder)
         children.append(_spawn("envserver", 0, common, rd.path))
         for i in range(1, problem.n + 1):
             children.append(_spawn("agent", i, common + ["--id", str(i)], rd.path))
+        if recorder is not None:
+            _wait(lambda: rec_ready.exists() or recorder.proc.poll() is not None, 30, interrupted, "the recorder")
+            if recorder.proc.poll() is not None:
+                raise UserError(f"recorder exited with status {recorder.proc.returncode} (see {recorder.log_path})")
+        children.append(_spawn("coordinator", 0, common, rd.path))
         rd.write_json("processes.json", [{"role": c.role, "id": c.ident, "pid": c.proc.pid, "host": socket.gethostname(),
                                           "port": c.port, "log": str(c.log_path.relative_to(rd.path))}
                                          for c in children])
         bar = Progress(sc.train.rounds, f"run {sc.name}", enabled=progress)
-        coord = children[1]
+        coord = next(c for c in children if c.role == "coordinator")  # message log: no longer children[1]
         seen = 0
         while True:
             if interrupted["flag"]:
@@ -158,13 +174,13 @@ def _status(code: int) -> str:
     return str(code)
 
 
-def _wait(pred, timeout: float, interrupted: dict) -> None:
+def _wait(pred, timeout: float, interrupted: dict, what: str = "the router") -> None:
     deadline = time.monotonic() + timeout
     while not pred():
         if interrupted["flag"]:
             raise KeyboardInterrupt
         if time.monotonic() > deadline:
-            raise UserError(f"timed out after {timeout:.0f} s waiting for the router")
+            raise UserError(f"timed out after {timeout:.0f} s waiting for {what}")
         time.sleep(0.02)
 
 
@@ -183,9 +199,15 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def run(scenario: Path, out: Path = typer.Option(..., "--out", help="run directory to write"),
             set_: Optional[List[str]] = typer.Option(None, "--set", help="override: section.key=value"),
-            quiet: bool = typer.Option(False, "--quiet", help="no progress line")):
+            quiet: bool = typer.Option(False, "--quiet", help="no progress line"),
+            # message log (dnpg.recorder): a recorder process writes RUN_DIR/messages.mcap
+            record: str = typer.Option("off", "--record", help="message log RUN_DIR/messages.mcap: sample | all | off"),
+            record_every: int = typer.Option(10, "--record-every",
+                                             help="with --record sample: full vectors every R-th round")):
         """Run Algorithm 1 with one OS process per agent, an envserver, a coordinator and a Zenoh router."""
-        s = launch(scenario, out, set_ or [], progress=not quiet)
+        from dnpg.recorder import check_record_options
+        check_record_options(record, record_every)
+        s = launch(scenario, out, set_ or [], progress=not quiet, record=record, record_every=record_every)
         print_summary(out, s)
 
     @app.command()
@@ -207,6 +229,20 @@ def register(app: typer.Typer) -> None:
         """The world: samples transitions, routes private rewards, evaluates J."""
         from dnpg.roles import envserver_main
         raise typer.Exit(envserver_main(run_dir, connect, run))
+
+    # message log (dnpg.recorder, dnpg.logs): the recorder process and `dnpg logs info/echo/stats`
+    @app.command(hidden=True)
+    def recorder(connect: List[str] = ConnectOpt, run_dir: Path = RunDirOpt, run: Optional[str] = RunOpt,
+                 record: str = typer.Option("sample", "--record", help="sample | all"),
+                 every: int = typer.Option(10, "--every", help="with --record sample: full vectors every R-th round"),
+                 ready_file: Optional[str] = typer.Option(None, "--ready-file"),
+                 out_file: Optional[Path] = typer.Option(None, "--out", help="log file (default RUN_DIR/messages.mcap)")):
+        """The message recorder: every message of the run to RUN_DIR/messages.mcap."""
+        from dnpg.recorder import recorder_main
+        raise typer.Exit(recorder_main(run_dir, connect, run, record, every, ready_file, out_file))
+
+    from dnpg.logs import register as register_logs
+    register_logs(app)
 
     @app.command()
     def agent(id_: int = typer.Option(..., "--id", help="agent id, 1..N"), connect: List[str] = ConnectOpt,

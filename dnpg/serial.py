@@ -20,14 +20,16 @@ from dnpg import protocol as pr
 from dnpg.bus import Bus
 from dnpg.problem import Problem
 from dnpg.progress import Progress
+from dnpg.recorder import BusTap, open_serial_log  # message log
 from dnpg.rundir import RunDir
 from envserver.core import EnvCore
 
 
 def run_serial(problem: Problem, out: str | Path, run: str | None = None, progress: bool = True,
-               wire: bool = False) -> dict:
+               wire: bool = False, record: str = "off", record_every: int = 10) -> dict:
     """Run to the end and write the run directory. ``wire``: encode/decode every message with the
-    real codec (slower; the result is the same bits, asserted by the tests)."""
+    real codec (slower; the result is the same bits, asserted by the tests). ``record`` (sample | all |
+    off) and ``record_every``: the message log RUN_DIR/messages.mcap (dnpg.recorder)."""
     torch.set_num_threads(1)
     run = run or f"sim-{uuid.uuid4().hex[:8]}"
     rd = RunDir(out).create(problem.scenario)
@@ -38,6 +40,10 @@ def run_serial(problem: Problem, out: str | Path, run: str | None = None, progre
     agents = [AgentCore(problem, i, run) for i in range(1, problem.n + 1)]
     bar = Progress(problem.scenario.train.rounds, f"sim {problem.scenario.name}", enabled=progress)
     keys = pr.Keys(run)
+    # message log (dnpg.recorder): a bus tap sees every delivered message, as the recorder process does on Zenoh
+    mlog = open_serial_log(rd.path, run, record, record_every, problem.scenario.train.rounds)
+    if mlog is not None:
+        bus.taps.append(BusTap(mlog))
 
     def connect(core, with_clock: bool = False):
         def handler(key: str, payload) -> None:
@@ -63,6 +69,10 @@ def run_serial(problem: Problem, out: str | Path, run: str | None = None, progre
             r = rows[-1]
             bar.update(r["round"] + 1, J=f"{r['J']:.5f}" if r["J"] is not None else "-")
     bar.close()
+    if mlog is not None:  # message log: what is still queued (the final Stop) is logged, then the file is finished
+        for key, payload in bus.queue:
+            BusTap(mlog)(key, payload)
+        mlog.close()
     if not coord.finished:
         raise RuntimeError("serial run stalled: the bus ran dry before the last round")
     wall = time.perf_counter() - t0

@@ -75,7 +75,7 @@ def test_dead_child_is_reported(tmp_path):
 def test_hostile_messages_rejected_and_result_unchanged(tmp_path):
     """Malformed messages on the run's keys are rejected and counted; the run's digests do not change."""
     run_dir, sim_dir = tmp_path / "run", tmp_path / "sim"
-    rounds = 80
+    rounds = 300
     proc = start("run", "scenarios/path-1-1.toml", "--out", str(run_dir), "--set", f"train.rounds={rounds}", "--set", "critic.T_c=20",
                  "--quiet")
     try:

@@ -1,0 +1,196 @@
+"""The message log (dnpg.recorder, dnpg logs): counts, bit-identical vectors across modes, a valid MCAP file.
+
+One module fixture records three short 3-2-1 runs (3 rounds, T_c = 10) up front: ``dnpg sim --record
+all``, ``dnpg run --record all`` and ``dnpg run`` with agents 2 and 5 isolated (default: sample).
+"""
+from __future__ import annotations
+
+import json
+import signal
+import stat
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.e2e import alive, dnpg, kill_all, metrics_rows, pids, start, wait_for
+
+pytestmark = pytest.mark.e2e
+
+ROUNDS, T_C, N = 3, 10, 6
+SHORT = ["--set", f"train.rounds={ROUNDS}", "--set", f"critic.T_c={T_C}", "--quiet"]
+ISOLATE = [2, 5]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("logs")
+    d = {"sim": base / "sim", "run": base / "run", "iso": base / "iso"}
+    dnpg("sim", "scenarios/path-3-2-1.toml", "--out", str(d["sim"]), "--record", "all", *SHORT, timeout=120)
+    try:
+        dnpg("run", "scenarios/path-3-2-1.toml", "--out", str(d["run"]), "--record", "all", *SHORT, timeout=120)
+    finally:
+        kill_all(d["run"])
+    try:
+        dnpg("run", "scenarios/path-3-2-1.toml", "--out", str(d["iso"]), "--set", f"topology.isolate={ISOLATE}",
+             *SHORT, timeout=120)
+    finally:
+        kill_all(d["iso"])
+    return d
+
+
+def records(run_dir: Path, expr: str = "**"):
+    from dnpg.logs import Log
+    with Log(run_dir) as lg:
+        return [(lg.rel(r.key), r) for r in lg.records(f"{lg.root}/{expr}")]
+
+
+def W_by_step(run_dir: Path) -> dict:
+    return {(key, r.doc["round"], r.doc["step"]): r for key, r in records(run_dir, "agent/*/W")}
+
+
+def test_serial_log_counts_and_mode(runs):
+    path = runs["sim"] / "messages.mcap"
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    assert not (runs["sim"] / "messages.mcap.partial").exists()
+    W = W_by_step(runs["sim"])
+    assert len(W) == N * ROUNDS * T_C  # matchings, no isolation: every agent has a partner at every step
+    assert all(r.doc["W"]["stored"] and r.vectors["W"].size == 6 * 16 * 39 for r in W.values())
+    kinds = [r.kind for _, r in records(runs["sim"])]
+    assert kinds.count("theta") == N * (ROUNDS + 1) and kinds.count("stop") == 1 and kinds.count("rejected") == 0
+
+
+def test_distributed_log_equals_serial_bit_for_bit(runs):
+    """--record all in both modes: the same W messages (key, round, step) with the same float64 bytes."""
+    run_W, sim_W = W_by_step(runs["run"]), W_by_step(runs["sim"])
+    assert len(run_W) == N * ROUNDS * T_C
+    assert run_W.keys() == sim_W.keys()
+    for k, r in run_W.items():
+        assert r.vectors["W"].tobytes() == sim_W[k].vectors["W"].tobytes(), k
+        assert r.doc["W"]["sha256"] == sim_W[k].doc["W"]["sha256"]
+    # the final round's theta messages carry theta_i(K) and W_i: their digests are the run's summary digests
+    summary = json.loads((runs["run"] / "summary.json").read_text())
+    final = {int(key.split("/")[1]): r for key, r in records(runs["run"], "agent/*/theta") if r.doc["round"] == ROUNDS}
+    assert sorted(final) == list(range(1, N + 1))
+    import hashlib
+    for i, r in final.items():
+        assert hashlib.sha256(r.vectors["theta"].tobytes()).hexdigest() == summary["digests"][str(i)]["theta"]
+        assert r.doc["W"]["sha256"] == summary["digests"][str(i)]["W"]
+    stamped = [r for _, r in records(runs["run"]) if r.pub_ns != r.log_ns]
+    assert stamped  # publish times come from the Zenoh timestamps
+
+
+def test_isolated_agents_publish_no_W(runs):
+    from dnpg.config import load_scenario
+    from dnpg.problem import Problem
+    problem = Problem(load_scenario(runs["iso"] / "config.toml"))
+    sched, iso = problem.schedule, frozenset(ISOLATE)
+    expected = {(f"agent/{i}/W", k, t) for k in range(ROUNDS) for t in range(T_C)
+                for i in range(1, N + 1) if i not in iso and sched.graph_at(k * T_C + t, iso).degree(i) > 0}
+    W = W_by_step(runs["iso"])
+    assert set(W) == expected and len(expected) == 2 * ROUNDS * T_C  # 3-4 at even steps, 1-6 at odd steps
+    # --record sample, every 10: full vectors in round 0 and the last round (K-1 = 2), digests only in round 1
+    for (key, k, t), r in W.items():
+        assert r.doc["W"]["stored"] == (k != 1) and ("W" in r.vectors) == (k != 1)
+
+
+def test_mcap_summary_is_valid(runs):
+    from mcap.reader import make_reader
+    from mcap.stream_reader import StreamReader
+    with open(runs["run"] / "messages.mcap", "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        st = summary.statistics
+        counts: dict[int, int] = {}
+        times = []
+        for schema, ch, m in reader.iter_messages():
+            counts[ch.id] = counts.get(ch.id, 0) + 1
+            times.append(m.log_time)
+            if ch.message_encoding == "json":
+                assert schema is not None and schema.encoding == "jsonschema"
+                json.loads(schema.data), json.loads(m.data)
+            else:
+                assert ch.message_encoding == "raw-f64le" and len(m.data) % 8 == 0
+        assert st.message_count == sum(counts.values()) > 0
+        assert dict(st.channel_message_counts) == counts
+        assert st.channel_count == len(summary.channels) and st.schema_count == len(summary.schemas)
+        assert (st.message_start_time, st.message_end_time) == (min(times), max(times))
+        assert summary.chunk_indexes and {m.name for m in reader.iter_metadata()} == {"dnpg.run", "dnpg.totals"}
+    with open(runs["run"] / "messages.mcap", "rb") as f:  # a linear read checks every record and the footer
+        assert sum(1 for _ in StreamReader(f, skip_magic=False).records) > st.message_count
+
+
+def test_cli_info_echo_stats(runs):
+    rd = str(runs["run"])
+    info = dnpg("logs", "info", rd).stdout
+    assert "(mode 0600)" in info and "Messages:   " in info
+    line = next(l for l in info.splitlines() if l.split()[:1] == ["agent/1/W"])
+    assert line.split()[1:3] == ["dnpg.W", str(ROUNDS * T_C)] and "raw-f64le" in line
+    echo = dnpg("logs", "echo", rd, "agent/1/W", "--once", "-l", "3").stdout
+    assert echo.count("---") == 1 and "sender: agent/1" in echo and "'...'" in echo and "sha256:" in echo
+    norms = dnpg("logs", "echo", rd, "agent/*/W", "--round", "1:1", "--agent", "3", "--field", "W.norm").stdout
+    vals = [l for l in norms.splitlines() if l != "---"]
+    assert len(vals) == T_C and all(float(v) > 0 for v in vals)
+    st = dnpg("logs", "stats", rd).stdout
+    rows = {l.split()[0]: l.split() for l in st.splitlines() if l.startswith("  agent/")}
+    assert rows["agent/3/W"][1] == str(ROUNDS * T_C) and rows["agent/3/W"][-2:] == ["0", "0"]  # rejected, missing
+    assert rows["agent/3"][1] == str(ROUNDS * T_C + ROUNDS + ROUNDS + 1)  # W, reports, theta of rounds 0..K
+
+
+def test_cli_stats_isolated_and_errors(runs, tmp_path, capsys, monkeypatch):
+    from dnpg import cli
+
+    def call(*args: str) -> tuple[int, str, str]:
+        monkeypatch.setattr(sys, "argv", ["dnpg", *args])
+        try:
+            cli.main()
+            rc = 0
+        except SystemExit as e:
+            rc = e.code
+        out = capsys.readouterr()
+        return rc, out.out, out.err
+
+    rc, out, _ = call("logs", "stats", str(runs["iso"]))
+    senders = {l.split()[0]: l.split() for l in out.splitlines() if l.startswith("  agent/") and l.count("/") == 1}
+    assert senders["agent/2"][1] == str(2 * ROUNDS + 1) and senders["agent/2"][-1] == "0"  # theta + reports, no W
+    assert all(s[-1] == "0" for s in senders.values())
+    (tmp_path / "empty").mkdir()
+    for args, fragment in [(("logs", "info", str(tmp_path / "nope")), "not a run directory"),
+                           (("logs", "info", str(tmp_path / "empty")), "not a run directory"),
+                           (("logs", "stats", str(runs["sim"] / "logs")), "not a run directory"),
+                           (("logs", "echo", str(runs["run"]), "agent/1/W", "--round", "5:2"), "range is empty"),
+                           (("logs", "echo", str(runs["run"]), "agent/9/W"), "no key"),
+                           (("run", "x.toml", "--out", str(tmp_path / "o"), "--record", "some"), "--record")]:
+        rc, out, err = call(*args)
+        assert rc == 2 and fragment in err and len(err.strip().splitlines()) == 1, (args, err)
+    (tmp_path / "cfg").mkdir()
+    (tmp_path / "cfg" / "config.toml").write_text("")
+    rc, _, err = call("logs", "info", str(tmp_path / "cfg"))
+    assert rc == 2 and "no messages.mcap" in err
+
+
+def test_record_off_and_stale_log(tmp_path, problem):
+    from dnpg.serial import run_serial
+    p = problem("path-3-2-1", f"train.rounds=1", "critic.T_c=2")
+    run_serial(p, tmp_path, progress=False, record="sample")
+    assert (tmp_path / "messages.mcap").exists()
+    run_serial(p, tmp_path, progress=False, record="off")
+    assert not (tmp_path / "messages.mcap").exists()
+
+
+def test_sigint_finishes_the_log(tmp_path):
+    """Ctrl-C on dnpg run: the recorder gets SIGTERM and still writes a complete, readable log."""
+    run_dir = tmp_path / "run"
+    proc = start("run", "scenarios/path-3-2-1.toml", "--out", str(run_dir), "--set", "train.rounds=100000",
+                 "--set", f"critic.T_c={T_C}", "--quiet")
+    try:
+        wait_for(lambda: metrics_rows(run_dir) >= 2, 120, "two rounds")
+        started = pids(run_dir)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=10)
+        wait_for(lambda: not any(alive(p) for p in started), 5, "every child to exit")
+    finally:
+        kill_all(run_dir, proc)
+    assert (run_dir / "messages.mcap").exists() and not (run_dir / "messages.mcap.partial").exists()
+    W = W_by_step(run_dir)
+    assert len({k for _, k, _ in W}) >= 2 and all(r.doc["W"]["sha256"] for r in W.values())
