@@ -1,7 +1,7 @@
 """The message log (dnpg.recorder, dnpg logs): counts, bit-identical vectors across modes, a valid MCAP file.
 
 One module fixture records three short 3-2-1 runs (3 rounds, T_c = 10) up front: ``dnpg sim --record
-all``, ``dnpg run --record all`` and ``dnpg run`` with agents 2 and 5 isolated (default: sample).
+all``, ``dnpg run --record all`` and ``dnpg run --record sample`` with agents 2 and 5 isolated.
 """
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ def runs(tmp_path_factory):
         kill_all(d["run"])
     try:
         dnpg("run", "scenarios/path-3-2-1.toml", "--out", str(d["iso"]), "--set", f"topology.isolate={ISOLATE}",
-             *SHORT, timeout=120)
+             "--record", "sample", *SHORT, timeout=120)
     finally:
         kill_all(d["iso"])
     return d
@@ -182,7 +182,7 @@ def test_sigint_finishes_the_log(tmp_path):
     """Ctrl-C on dnpg run: the recorder gets SIGTERM and still writes a complete, readable log."""
     run_dir = tmp_path / "run"
     proc = start("run", "scenarios/path-3-2-1.toml", "--out", str(run_dir), "--set", "train.rounds=100000",
-                 "--set", f"critic.T_c={T_C}", "--quiet")
+                 "--set", f"critic.T_c={T_C}", "--record", "sample", "--quiet")
     try:
         wait_for(lambda: metrics_rows(run_dir) >= 2, 120, "two rounds")
         started = pids(run_dir)
