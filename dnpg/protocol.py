@@ -140,8 +140,38 @@ Message = Annotated[Union[RoundStart, Stop, Theta, Batch, Reward, WMsg, Report, 
 _ADAPTER: TypeAdapter = TypeAdapter(Message)
 
 
+def _plain(msg: BaseModel) -> dict:
+    """The field dict of a message, nested tensors as plain dicts (what model_dump gives, cheaper)."""
+    return {k: (_plain(v) if isinstance(v, BaseModel) else v) for k, v in msg.__dict__.items()}
+
+
 def encode(msg: Header) -> bytes:
-    return msgpack.packb(msg.model_dump(mode="python"), use_bin_type=True)
+    return msgpack.packb(_plain(msg), use_bin_type=True)
+
+
+_W_FIELDS = frozenset(WMsg.model_fields)
+_T_FIELDS = frozenset(Tensor.model_fields)
+
+
+def _nonneg_int(x) -> bool:
+    return type(x) is int and x >= 0
+
+
+def _fast_W(data: dict) -> WMsg | None:
+    """The hot path: a W message checked by hand exactly as the models would (None: let pydantic decide)."""
+    if data.keys() != _W_FIELDS:
+        return None
+    t = data["W"]
+    run, sender = data["run"], data["sender"]
+    if not (type(run) is str and len(run) <= 128 and type(sender) is str and len(sender) <= 64
+            and _nonneg_int(data["round"]) and _nonneg_int(data["step"]) and _nonneg_int(data["seq"])
+            and type(t) is dict and t.keys() == _T_FIELDS and t["dtype"] == "<f8" and type(t["data"]) is bytes
+            and type(t["shape"]) is list and len(t["shape"]) <= 4 and all(_nonneg_int(x) for x in t["shape"])
+            and len(t["data"]) == math.prod(t["shape"]) * 8
+            and np.isfinite(np.frombuffer(t["data"], "<f8")).all()):
+        return None
+    return WMsg.model_construct(run=run, sender=sender, round=data["round"], step=data["step"], seq=data["seq"],
+                                W=Tensor.model_construct(dtype="<f8", shape=t["shape"], data=t["data"]))
 
 
 def decode(payload: bytes) -> Header:
@@ -155,6 +185,10 @@ def decode(payload: bytes) -> Header:
         raise ProtocolError("schema", "not a map")
     if data.get("v") != VERSION:
         raise ProtocolError("version", repr(data.get("v"))[:20])
+    if data.get("kind") == "W":
+        fast = _fast_W(data)
+        if fast is not None:
+            return fast
     try:
         return _ADAPTER.validate_python(data)
     except ValidationError as e:
