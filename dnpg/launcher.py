@@ -7,7 +7,6 @@ reported by role, id and exit status, and the run fails.
 """
 from __future__ import annotations
 
-import json
 import os
 import signal
 import socket
