@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import sys
 import time
 from collections import Counter
 from typing import Callable
@@ -26,6 +27,9 @@ class Node:
     def __init__(self, core, role: str, ident: int | str, connect: list[str], run: str,
                  lease_ms: int | None = None, extra_json5: dict | None = None):
         torch.set_num_threads(1)
+        # Zenoh delivers on its own threads, which need the GIL to hand a sample over: a short switch
+        # interval (default 5 ms) keeps that hand-over from waiting behind the main thread's compute.
+        sys.setswitchinterval(0.0002)
         self.core, self.role, self.ident = core, role, ident
         self.keys = pr.Keys(run)
         self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()

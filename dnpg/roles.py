@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -43,6 +44,16 @@ def load_run(run_dir: Path, run: str | None) -> tuple[Problem, str]:
     return problem, run
 
 
+def _profiler():
+    """DNPG_PROFILE=PATH: profile the main loop with cProfile into PATH.<role>-<id> (development aid)."""
+    if not os.environ.get("DNPG_PROFILE"):
+        return None
+    import cProfile
+    prof = cProfile.Profile()
+    prof.enable()
+    return prof
+
+
 def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None = None) -> int:
     from agent.core import AgentCore
     from dnpg.node import Node
@@ -70,9 +81,14 @@ def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None
 
     try:
         node.announce()
+        prof = _profiler()
         node.loop(core.handle, tick, interval=0.02)
-        log.info("stopped (%s) after round %d; W sent %d, received %d", node.stopped_by, core.round,
-                 core.stats["W_sent"], core.stats["W_received"])
+        if prof is not None:
+            prof.disable()
+            prof.dump_stats(f"{os.environ['DNPG_PROFILE']}.agent-{agent_id}")
+        cpu = os.times()
+        log.info("stopped (%s) after round %d; W sent %d, received %d; cpu user %.2f s sys %.2f s", node.stopped_by,
+                 core.round, core.stats["W_sent"], core.stats["W_received"], cpu.user, cpu.system)
     finally:
         node.close()
     return 0
