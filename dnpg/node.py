@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import queue
 import sys
+import threading
 import time
 from collections import Counter
 from typing import Callable
@@ -38,6 +39,9 @@ class Node:
             core.rejected = self.rejected
         self.accepted = 0
         self.stopped_by: str | None = None
+        self.lock = threading.Lock()
+        self.inline_handler: Callable[[pr.Header], list] | None = None
+        self.stop_received = threading.Event()
         self.shell = Shell(client_config(connect, lease_ms=lease_ms, **(extra_json5 or {})))
         for expr in core.subscriptions():
             self.shell.subscribe(expr, self._on_sample)
@@ -47,8 +51,24 @@ class Node:
         """Declare the liveliness token once every subscriber is in place."""
         self.shell.token(self.keys.alive(self.role, self.ident))
 
-    def _on_sample(self, sample) -> None:  # Zenoh thread: enqueue only
-        self.inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
+    def _on_sample(self, sample) -> None:  # Zenoh thread
+        key, payload = str(sample.key_expr), sample.payload.to_bytes()
+        with self.lock:
+            if self.inline_handler is None:  # not looping inline (yet): the main thread handles it
+                self.inbox.put((key, payload))
+                return
+            self._deliver(key, payload)
+
+    def _deliver(self, key: str, payload: bytes) -> None:
+        """Inline mode, under the lock: validate, hand to the core, publish its answer at once."""
+        msg = self._validate(key, payload)
+        if msg is None:
+            return
+        outs = self.inline_handler(msg)
+        self.publish(outs)
+        if isinstance(msg, pr.Stop):
+            self.stopped_by = "stop"
+            self.stop_received.set()
 
     def publish(self, outs) -> None:
         for o in outs:
@@ -63,16 +83,38 @@ class Node:
                 key, payload = self.inbox.get(timeout=max(left, 0.0)) if left > 0 else self.inbox.get_nowait()
             except queue.Empty:
                 return None
-            try:
-                msg = pr.decode(payload)
-                pr.check(self.keys, key, msg)
-            except pr.ProtocolError as e:
-                self.rejected[e.reason] += 1
-                if self.rejected[e.reason] <= 20 or self.rejected[e.reason] % 1000 == 0:
-                    log.warning("rejected message on %s: %s (%d so far)", key, e, self.rejected[e.reason])
-                continue
-            self.accepted += 1
-            return msg
+            msg = self._validate(key, payload)
+            if msg is not None:
+                return msg
+
+    def _validate(self, key: str, payload: bytes) -> pr.Header | None:
+        try:
+            msg = pr.decode(payload)
+            pr.check(self.keys, key, msg)
+        except pr.ProtocolError as e:
+            self.rejected[e.reason] += 1
+            if self.rejected[e.reason] <= 20 or self.rejected[e.reason] % 1000 == 0:
+                log.warning("rejected message on %s: %s (%d so far)", key, e, self.rejected[e.reason])
+            return None
+        self.accepted += 1
+        return msg
+
+    def loop_inline(self, handle: Callable[[pr.Header], list], tick: Callable[[], list] | None = None,
+                    interval: float = 0.02) -> None:
+        """Like ``loop``, but messages are handled on the Zenoh thread that delivers them (one thread
+        hop less per message on the critical path); the main thread only runs ``tick`` under the lock."""
+        with self.lock:
+            self.inline_handler = handle
+            while not self.inbox.empty() and not self.stop_received.is_set():
+                self._deliver(*self.inbox.get_nowait())
+        while not self.shell.stop.is_set() and not self.stop_received.wait(interval):
+            if tick is not None:
+                with self.lock:
+                    self.publish(tick())
+        with self.lock:
+            self.inline_handler = None
+        if self.shell.stop.is_set() and self.stopped_by is None:
+            self.stopped_by = "signal"
 
     def loop(self, handle: Callable[[pr.Header], list], tick: Callable[[], list] | None = None,
              done: Callable[[], bool] = lambda: False, interval: float = 0.05) -> None:

@@ -82,7 +82,7 @@ def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None
     try:
         node.announce()
         prof = _profiler()
-        node.loop(core.handle, tick, interval=0.02)
+        node.loop_inline(core.handle, tick, interval=0.02)
         if prof is not None:
             prof.disable()
             prof.dump_stats(f"{os.environ['DNPG_PROFILE']}.agent-{agent_id}")
