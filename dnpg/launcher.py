@@ -237,7 +237,7 @@ def register(app: typer.Typer) -> None:
                  ready_file: Optional[str] = typer.Option(None, "--ready-file"),
                  out_file: Optional[Path] = typer.Option(None, "--out", help="log file (default RUN_DIR/messages.mcap)")):
         """The message recorder: every message of the run to RUN_DIR/messages.mcap."""
-        from dnpg.recorder import recorder_main
+        from dnpg.recorder_proc import recorder_main
         raise typer.Exit(recorder_main(run_dir, connect, run, record, every, ready_file, out_file))
 
     from dnpg.logs import register as register_logs
