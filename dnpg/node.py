@@ -43,9 +43,9 @@ class Node:
         self.inline_handler: Callable[[pr.Header], list] | None = None
         self.stop_received = threading.Event()
         self.shell = Shell(client_config(connect, lease_ms=lease_ms, **(extra_json5 or {})))
-        for expr in core.subscriptions():
+        exprs = core.subscriptions()
+        for expr in exprs + ([] if self.keys.stop in exprs else [self.keys.stop]):  # every process hears Stop once
             self.shell.subscribe(expr, self._on_sample)
-        self.shell.subscribe(self.keys.stop, self._on_sample)
 
     def announce(self) -> None:
         """Declare the liveliness token once every subscriber is in place."""
