@@ -88,7 +88,7 @@ class CoordCore(Emitter):
             })
             self.written = k
             self.reports.pop(k, None)
-            self.evals.pop(k, None) if k > 0 else None
+            self.evals.pop(k, None)  # Eval(0)'s J is kept as J_initial
 
     def drain_rows(self) -> list[dict]:
         rows, self.rows = self.rows, []

@@ -17,6 +17,7 @@ import torch
 
 from dnpg import networks as nw
 from dnpg.features import action_features
+from envserver.sampler import PolicySampler
 from envserver.world import PathNetwork
 
 
@@ -139,11 +140,6 @@ class ExactEvaluator:
         (grad,) = torch.autograd.grad(J, th)
         return float(J.detach()), grad, pi.detach()
 
-    def forward_probs(self, thetas: torch.Tensor) -> list[list[float]]:
-        """Per agent, pi_i(a|s_0) at the start state (plots: forward-move probability = 1 - pi(stay))."""
-        with torch.no_grad():
-            pi = self.local_policies(thetas)[:, self.world.start_index]
-        return pi.tolist()
 
 
 def uniform_J(world: PathNetwork) -> float:
@@ -176,6 +172,7 @@ def monte_carlo_J(world: PathNetwork, feature_name: str, init: nw.Init, thetas: 
     """Unbiased rollouts of pi_theta from zeta, truncated when gamma^t < tol (bias < tol)."""
     g = world.gamma
     horizon = int(math.ceil(math.log(tol) / math.log(g)))
+    pol = PolicySampler(world, feature_name, init, thetas)
     s = np.broadcast_to(world.start, (episodes, world.n_agents)).copy()
     ret = np.zeros(episodes)
     disc = 1.0
@@ -184,7 +181,7 @@ def monte_carlo_J(world: PathNetwork, feature_name: str, init: nw.Init, thetas: 
             live = (s != world.dest).any(1)
             if not live.any():
                 break
-            a = sample_actions(world, feature_name, init, thetas, s[live], rng)
+            a = pol.act(s[live], rng)
             s_next, r = world.step(s[live], a)
             ret[live] += disc * r.mean(1)
             s[live] = s_next
@@ -192,15 +189,3 @@ def monte_carlo_J(world: PathNetwork, feature_name: str, init: nw.Init, thetas: 
     ret *= 1 - g
     hw = 1.96 * ret.std(ddof=1) / math.sqrt(episodes) if episodes > 1 else math.inf
     return MCEstimate(float(ret.mean()), float(hw), episodes)
-
-
-def sample_actions(world: PathNetwork, feature_name: str, init: nw.Init, thetas: torch.Tensor,
-                   states: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """a ~ pi_theta(.|s) for states (B, N): inverse-CDF with one uniform per robot, in robot order."""
-    Xa = action_features(feature_name, world, states)
-    valid = torch.from_numpy(world.valid(states))
-    pis = [nw.policy(thetas[i], Xa[:, i], valid[:, i], init.b[i], init.scale) for i in range(world.n_agents)]
-    cdf = torch.stack(pis, 1).cumsum(-1).numpy()  # (B, N, A)
-    u = rng.random(states.shape)
-    a = (u[..., None] >= cdf).sum(-1)
-    return np.minimum(a, world.n_actions[states] - 1)
