@@ -6,8 +6,9 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
+
+from dnpg.transport import wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 DNPG = [sys.executable, "-m", "dnpg.cli"]
@@ -24,14 +25,12 @@ def start(*args: str) -> subprocess.Popen:
     return subprocess.Popen([*DNPG, *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def wait_for(pred, timeout: float, what: str, interval: float = 0.05):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+def wait_for(pred, timeout: float, what: str, interval: float = 0.05) -> None:
+    """Poll ``pred`` until true; fail the test after ``timeout`` s (dnpg.transport.wait_until)."""
+    try:
+        wait_until(pred, timeout, interval=interval, what=what)
+    except TimeoutError as e:
+        raise AssertionError(str(e)) from None
 
 
 def metrics_rows(run_dir: Path) -> int:
