@@ -33,13 +33,15 @@ class AgentCore(Emitter):
         self.T_c, self.gamma = sc.critic.T_c, sc.env.gamma
         self.round = -1
         self.isolated: frozenset[int] = frozenset()
+        self.dead: frozenset[int] = frozenset()  # agents out of this round (not live at its start, or died in it)
+        self.resumed_from = -1  # the checkpointed round this process resumed from (-1: a fresh start)
         self.batch: pr.Batch | None = None
         self.reward: pr.Reward | None = None
         self.t = -1  # critic step in progress (-1: not started)
         self.inbox: dict[tuple[int, int], dict[int, pr.Tensor]] = {}  # (round, step) -> sender -> W_j(t)
         self.missing: dict[int, frozenset[int]] = {}  # step -> neighbours given up on (deadline)
         self.done_round = -1
-        self.stats = {"W_sent": 0, "W_received": 0, "missed": 0}
+        self.stats = {"W_sent": 0, "W_received": 0, "W_mixed": 0, "missed": 0}
         self.rejected: dict[str, int] = {}  # the shell's rejection counters (shared object), for reports
         self._rows: dict[tuple, list[tuple[int, float]]] = {}  # mixing rows by (phase, isolated, missing)
 
@@ -48,7 +50,20 @@ class AgentCore(Emitter):
         k = self.keys
         cut = set(self.p.scenario.topology.isolate)  # isolated for the whole run: no link at all
         nbrs = [] if self.i in cut else sorted({j for g in self.p.schedule.graphs for j in g.neighbours(self.i)} - cut)
-        return [k.round, k.stop, k.batch, k.reward(self.i)] + [k.W(j) for j in nbrs]
+        return [k.round, k.stop, k.live, k.batch, k.reward(self.i)] + [k.W(j) for j in nbrs]
+
+    # ---- checkpoint (written by the shell after every round; a restarted agent resumes from it) --
+    def checkpoint(self) -> dict:
+        """The state at the end of round ``done_round``: theta_i(k+1), W_i(T_c), counters. Nothing else
+        survives a round (W_out's accumulators restart at every round; the agent draws no random numbers)."""
+        return {"round": self.done_round, "theta": self.theta.numpy().tobytes(), "W": self.W.numpy().tobytes(),
+                "stats": dict(self.stats)}
+
+    def restore(self, state: dict) -> None:
+        as_t = lambda b, like: torch.frombuffer(bytearray(b), dtype=torch.float64).reshape(like.shape).clone()
+        self.theta, self.W = as_t(state["theta"], self.theta0), as_t(state["W"], self.init.W0)
+        self.round = self.done_round = self.resumed_from = int(state["round"])
+        self.stats.update(state["stats"])
 
     # ---- validation of what decoded fine but does not fit this run ---------------------------
     def _reject(self, reason: str) -> list[Out]:
@@ -88,6 +103,8 @@ class AgentCore(Emitter):
             return self._reject(reason)
         if isinstance(msg, pr.RoundStart):
             return self._on_round(msg)
+        if isinstance(msg, pr.Live):
+            return self._on_live(msg)
         if isinstance(msg, pr.Batch):
             if msg.round == self.round and self.batch is None:
                 self.batch = msg
@@ -121,12 +138,29 @@ class AgentCore(Emitter):
             return []
         self.round = msg.round
         self.isolated = frozenset(msg.isolated)
+        self.dead = frozenset(range(1, self.p.n + 1)) - frozenset(msg.live)
         self.batch = self.reward = None
         self.t = -1
         self.missing = {}
         self.inbox = {key: v for key, v in self.inbox.items() if key[0] >= msg.round}
+        if self.i in self.dead:  # not live in this round (e.g. restarted during it): sit it out
+            self.t, self.done_round = self.T_c, self.round
+            return []
         return [self._out(self.keys.theta(self.i), pr.Theta, round=self.round,
                           theta=pr.Tensor.of(self.theta), W=pr.Tensor.of(self.W))]
+
+    def _on_live(self, msg: pr.Live) -> list[Out]:
+        """Agents died during this round: drop their edges from the current step on (DESIGN.md, failure rules)."""
+        if msg.round != self.round:
+            return []
+        dead = frozenset(range(1, self.p.n + 1)) - frozenset(msg.live)
+        if dead <= self.dead:
+            return []
+        self.dead = self.dead | dead
+        if self.i in dead:  # counted out (frozen past its lease): no actor step, no report this round
+            self.t, self.done_round = self.T_c, self.round
+            return []
+        return self._advance()
 
     # ---- the distributed critic step -------------------------------------------------------
     def _maybe_start(self) -> list[Out]:
@@ -150,7 +184,8 @@ class AgentCore(Emitter):
     def _row(self, t: int) -> list[tuple[int, float]]:
         sched = self.p.schedule
         phase = (self.round * self.T_c + t) % sched.period
-        missing = frozenset((min(self.i, j), max(self.i, j)) for j in self.missing.get(t, ()))
+        gone = self.missing.get(t, frozenset()) | self.dead
+        missing = frozenset((min(self.i, j), max(self.i, j)) for j in gone if j != self.i)
         key = (phase, self.isolated, missing)
         row = self._rows.get(key)
         if row is None:
@@ -182,6 +217,7 @@ class AgentCore(Emitter):
                 break
             got = self.inbox.pop((self.round, t), {})
             Ws = {j: (self.W if j == self.i else got[j].torch()) for j, _ in row}
+            self.stats["W_mixed"] += len(row) - 1
             eta = steps.step_size(t, sc.critic.eta_c, sc.critic.schedule, self.gamma)
             self.acc.add_(self.W, alpha=eta)  # W_i,out accumulates W_i(t), t = 0..T_c-1
             self.eta_sum += eta
@@ -193,6 +229,10 @@ class AgentCore(Emitter):
         if self.t == self.T_c and self.done_round < self.round:
             out += self._actor()
         return out
+
+    def _take_resumed(self) -> int:
+        r, self.resumed_from = self.resumed_from, -1
+        return r
 
     # ---- the decentralized actor step ------------------------------------------------------
     def _actor(self) -> list[Out]:
@@ -211,5 +251,6 @@ class AgentCore(Emitter):
         t2 = time.perf_counter()
         return [self._out(self.keys.report(self.i), pr.Report, round=self.round, td_error=self.td_abs / self.T_c,
                           critic_s=t1 - self.t0, actor_s=t2 - t1, missed=self.stats["missed"],
+                          W_mixed=self.stats["W_mixed"], resumed_from=self._take_resumed(),
                           rejected=dict(self.rejected),
                           theta_digest=digest(self.theta), W_digest=digest(self.W))]

@@ -1,17 +1,26 @@
-"""The coordinator's sans-IO core: clocks rounds, collects reports and evaluations into rows.
+"""The coordinator's sans-IO core: clocks rounds, keeps the live set, collects reports into rows.
 
-It never touches W, theta or rewards. Round k is started when every report of round k-1 is
-in; row k of metrics.jsonl is complete when Eval(k+1) (J of theta(k+1)) and every Report(k)
-have arrived. After round K-1 it starts the final round K (agents publish theta(K), the
+It never touches W, theta or rewards. Round k starts when every agent live in round k-1 has
+reported it (an agent that dies mid-round leaves the round's live set: ``Live``); row k of
+metrics.jsonl is complete when Eval(k+1) (J of theta(k+1)) and the reports of round k's live
+agents are in. After round K-1 it starts the final round K (agents publish theta(K), the
 envserver evaluates it, nobody trains) and then publishes Stop.
+
+Liveness comes from outside (the shell watches Zenoh liveliness tokens): ``agent_down`` /
+``agent_up``. A restarted agent rejoins at the next round boundary. Isolation is a plan over
+rounds (``topology.isolate``, ``[[faults]]`` isolate/heal, live ``Control`` requests) applied at
+round boundaries. ``tick`` re-requests a stalled round (``Resend``) so that nothing lost while a
+process or the router was down is waited for forever.
 """
 from __future__ import annotations
 
 import math
+import statistics
 
 from dnpg import protocol as pr
 from dnpg.emit import Emitter, Out
 from dnpg.problem import Problem
+from coordinator.isolation import IsolationPlan
 
 
 class CoordCore(Emitter):
@@ -20,44 +29,94 @@ class CoordCore(Emitter):
         self.p = problem
         sc = problem.scenario
         self.K = sc.train.rounds
-        self.live = list(range(1, problem.n + 1))
-        self.isolated = sorted(sc.topology.isolate)
+        self.n = problem.n
+        self.resend_s = sc.runtime.resend_s
+        self.alive: set[int] = set(range(1, problem.n + 1))  # the shell replaces this from liveliness tokens
+        self.plan = IsolationPlan(sc.topology.isolate, sc.faults)
         self.round = -1
+        self.round_live: dict[int, list[int]] = {}
+        self.round_iso: dict[int, list[int]] = {}
+        self.round_t: dict[int, list[float]] = {}  # round -> [started, completed]
+        self.durations: list[float] = []
+        self.max_stall = 0.0
         self.reports: dict[int, dict[int, pr.Report]] = {}
         self.evals: dict[int, pr.Eval] = {}
         self.rows: list[dict] = []  # drained by the shell (written to metrics.jsonl)
         self.written = -1
         self.t_start: float | None = None
+        self.t_progress = 0.0
         self.last_digests: dict[int, dict[str, str]] = {}
+        self.agent_stats: dict[int, dict[str, int]] = {}
+        self.events: list[dict] = []  # every fault event with its round (summary.json)
+        self.pending_start: int | None = None  # a round that waits for a live agent
         self.finished = False
         self.J_initial: float | None = None
         self.J_final: float | None = None
+        self.last_J: float | None = None
 
     def subscriptions(self) -> list[str]:
-        return [self.keys.report("*"), self.keys.eval]
+        return [self.keys.report("*"), self.keys.eval, self.keys.control("request")]
 
-
+    # ---- rounds ------------------------------------------------------------------------------
     def start(self, now: float) -> list[Out]:
         self.t_start = now
-        return self._start_round(0)
+        return self._start_round(0, now)
 
-    def _start_round(self, k: int) -> list[Out]:
+    def _start_round(self, k: int, now: float) -> list[Out]:
         self.round = k
-        return [self._out(self.keys.round, pr.RoundStart, round=k, live=self.live, isolated=self.isolated,
-                          final=k >= self.K)]
+        self.t_progress = now
+        live = sorted(self.alive)
+        if not live and k < self.K:  # nobody to train: wait for an agent to come back (agent_up)
+            self.pending_start = k
+            return []
+        self.pending_start = None
+        iso = sorted(self.plan.at(k))
+        old, new = set(self.round_iso.get(k - 1, ())), set(iso)
+        if new - old:
+            self._event(k, now, "isolated", agents=sorted(new - old))
+        if old - new:
+            self._event(k, now, "healed", agents=sorted(old - new))
+        self.round_live[k], self.round_iso[k], self.round_t[k] = live, iso, [now, math.nan]
+        return [self._round_msg(k)]
+
+    def _round_msg(self, k: int) -> Out:
+        return self._out(self.keys.round, pr.RoundStart, round=k, live=self.round_live[k],
+                         isolated=self.round_iso[k], final=k >= self.K)
+
+    def _complete(self, k: int) -> bool:
+        return k in self.round_live and set(self.round_live[k]) <= self.reports.get(k, {}).keys()
+
+    def _maybe_next(self, now: float) -> list[Out]:
+        if self.round < self.K and self.pending_start is None and self._complete(self.round):
+            t = self.round_t[self.round]
+            t[1] = now
+            return self._start_round(self.round + 1, now)
+        return []
 
     def handle(self, msg: pr.Header, now: float) -> list[Out]:
         out: list[Out] = []
         if isinstance(msg, pr.Report):
             i = int(msg.sender.split("/")[1])
+            if msg.round <= self.written or i in self.reports.get(msg.round, {}):
+                return []  # a duplicate (Resend) or a report of a round already written
             self.reports.setdefault(msg.round, {})[i] = msg
             self.last_digests[i] = {"theta": msg.theta_digest, "W": msg.W_digest}
-            if msg.round == self.round and len(self.reports[msg.round]) == len(self.live):
-                out += self._start_round(self.round + 1)
+            self.agent_stats[i] = {"W_mixed": msg.W_mixed, "missed": msg.missed}
+            if msg.resumed_from >= 0:
+                self._event(msg.round, now, "resumed", agents=[i], checkpoint_round=msg.resumed_from)
+            self.t_progress = now
+            out += self._maybe_next(now)
         elif isinstance(msg, pr.Eval):
+            if msg.round in self.evals or msg.round <= self.written:
+                return []
             self.evals[msg.round] = msg
             if msg.round == 0:
                 self.J_initial = msg.J
+            if msg.J is not None:
+                self.last_J = msg.J
+            self.t_progress = now
+        elif isinstance(msg, pr.Control):
+            return self._control(msg, now)
         else:
             return []
         self._rows(now)
@@ -71,28 +130,130 @@ class CoordCore(Emitter):
             out.append(self._out(self.keys.stop, pr.Stop, round=0, reason="done"))
         return out
 
+    # ---- liveness (from the shell's liveliness tokens) ------------------------------------------
+    def agent_down(self, i: int, now: float) -> list[Out]:
+        if i not in self.alive:
+            return []
+        self.alive.discard(i)
+        k = self.round
+        self._event(max(k, 0), now, "dead", agents=[i])
+        live = self.round_live.get(k)
+        if live is None or i not in live or i in self.reports.get(k, {}) or self.finished:
+            return []
+        self.round_live[k] = [j for j in live if j != i]
+        out = [self._out(self.keys.live, pr.Live, round=k, live=self.round_live[k])]
+        return out + self._maybe_next(now)
+
+    def agent_up(self, i: int, now: float) -> list[Out]:
+        if i in self.alive:
+            return []
+        self.alive.add(i)
+        self._event(max(self.round, 0) + (self.pending_start is None), now, "rejoins", agents=[i])
+        if self.pending_start is not None and not self.finished:
+            return self._start_round(self.pending_start, now)
+        return []
+
+    def tick(self, now: float) -> list[Out]:
+        """No progress for ``resend_s``: publish the round again and ask everyone to resend theirs."""
+        if self.finished or self.round < 0 or self.pending_start is not None or now - self.t_progress < self.resend_s:
+            return []
+        self.t_progress = now
+        k = self.round
+        self._event(k, now, "resend")
+        return [self._round_msg(k), self._out(self.keys.live, pr.Live, round=k, live=self.round_live[k]),
+                self._out(self.keys.resend, pr.Resend, round=k)]
+
+    # ---- isolation requests (dnpg isolate / heal) -----------------------------------------------
+    def _control(self, msg: pr.Control, now: float) -> list[Out]:
+        first = max(self.round + 1, msg.first if msg.first is not None else 0)
+        bad = [i for i in msg.agents if not 1 <= i <= self.n]
+        if bad or not msg.agents:
+            detail = f"unknown agent id {bad[0]} (agents are 1..{self.n})" if bad else "no agents"
+            return [self._out(self.keys.ack, pr.Ack, round=max(self.round, 0), request=msg.request, ok=False,
+                              detail=detail)]
+        if msg.action == "isolate":
+            if msg.last is not None and msg.last <= first:
+                return [self._out(self.keys.ack, pr.Ack, round=max(self.round, 0), request=msg.request, ok=False,
+                                  detail=f"round range {first}:{msg.last} is empty (the next round is {self.round + 1})")]
+            self.plan.isolate(msg.agents, first, msg.last)
+        else:
+            self.plan.heal(msg.agents, first)
+        self._event(first, now, f"{msg.action} requested", agents=sorted(msg.agents), until=msg.last)
+        return [self._out(self.keys.ack, pr.Ack, round=max(self.round, 0), request=msg.request, ok=True, first=first)]
+
+    # ---- rows, events, checkpoint ---------------------------------------------------------------
+    def _event(self, k: int, now: float, event: str, **fields) -> None:
+        self.events.append({"round": k, "event": event, **fields, "at_s": round(now - (self.t_start or 0.0), 3)})
+
     def _rows(self, now: float) -> None:
         while True:
             k = self.written + 1
             reps, ev = self.reports.get(k, {}), self.evals.get(k + 1)
-            if k >= self.K or ev is None or len(reps) < len(self.live):
+            if k >= self.K or ev is None or not self._complete(k):
                 return
+            t0, t1 = self.round_t.get(k, [now, now])
+            dur = (t1 if t1 == t1 else now) - t0
+            recent = self.durations[-20:]
+            stall = max(0.0, dur - statistics.median(recent)) if recent else 0.0
+            self.durations.append(dur)
+            self.max_stall = max(self.max_stall, stall)
             td = [r.td_error for r in reps.values()]
             self.rows.append({
-                "round": k, "wall_s": now - (now if self.t_start is None else self.t_start), "J": ev.J, "J_half_width": ev.J_half_width,
-                "grad_norm": ev.grad_norm, "consensus_error": ev.consensus_error,
+                "round": k, "wall_s": now - (now if self.t_start is None else self.t_start), "J": ev.J,
+                "J_half_width": ev.J_half_width, "grad_norm": ev.grad_norm, "consensus_error": ev.consensus_error,
                 "td_error": sum(td) / len(td) if td else math.nan,
                 "critic_s": max((r.critic_s for r in reps.values()), default=0.0),
                 "rejected": _sum_counts(r.rejected for r in reps.values()),
-                "forward_prob": ev.forward_prob, "live": list(self.live), "isolated": list(self.isolated),
+                "forward_prob": ev.forward_prob, "live": list(self.round_live.get(k, [])),
+                "isolated": list(self.round_iso.get(k, [])), "round_s": dur, "stall_s": stall,
+                "resumed": {str(i): r.resumed_from for i, r in sorted(reps.items()) if r.resumed_from >= 0},
             })
             self.written = k
             self.reports.pop(k, None)
             self.evals.pop(k, None)  # Eval(0)'s J is kept as J_initial
+            for d in (self.round_live, self.round_iso, self.round_t):
+                for old in [r for r in d if r < k - 1]:
+                    del d[old]
 
     def drain_rows(self) -> list[dict]:
         rows, self.rows = self.rows, []
         return rows
+
+    def checkpoint(self, now: float) -> dict:
+        return {"round": self.round, "written": self.written, "elapsed": now - (self.t_start or now),
+                "J_initial": self.J_initial, "last_J": self.last_J,
+                "round_live": {str(k): v for k, v in self.round_live.items()},
+                "round_iso": {str(k): v for k, v in self.round_iso.items()},
+                "round_t": {str(k): [t - (self.t_start or 0.0) for t in v] for k, v in self.round_t.items()},
+                "durations": self.durations[-20:], "max_stall": self.max_stall, "plan": self.plan.state(), "events": self.events,
+                "digests": {str(i): d for i, d in self.last_digests.items()},
+                "agent_stats": {str(i): d for i, d in self.agent_stats.items()},
+                "reports": [pr.encode(r) for rs in self.reports.values() for r in rs.values()],
+                "evals": [pr.encode(e) for e in self.evals.values()]}
+
+    def restore(self, state: dict, now: float, written: int) -> None:
+        """Resume a restarted coordinator; ``written`` is the last row in metrics.jsonl (the truth)."""
+        self.t_start = now - state["elapsed"]
+        self.round, self.written = state["round"], written
+        self.J_initial, self.last_J = state["J_initial"], state["last_J"]
+        self.round_live = {int(k): v for k, v in state["round_live"].items()}
+        self.round_iso = {int(k): v for k, v in state["round_iso"].items()}
+        self.round_t = {int(k): [t + self.t_start for t in v] for k, v in state["round_t"].items()}
+        self.durations, self.events = list(state["durations"]), list(state["events"])
+        self.max_stall = state["max_stall"]
+        self.plan.restore(state["plan"])
+        self.last_digests = {int(i): d for i, d in state["digests"].items()}
+        self.agent_stats = {int(i): d for i, d in state["agent_stats"].items()}
+        for b in state["reports"]:
+            r = pr.decode(b)
+            if r.round > written:
+                self.reports.setdefault(r.round, {})[int(r.sender.split("/")[1])] = r
+        for b in state["evals"]:
+            e = pr.decode(b)
+            if e.round > written:
+                self.evals[e.round] = e
+        self.t_progress = -math.inf  # re-request the round at once (tick)
+        self._event(max(self.round, 0), now, "coordinator restarted")
 
 
 def _sum_counts(counts) -> dict[str, int]:

@@ -77,6 +77,8 @@ def _register_runtime() -> None:
     except ImportError:  # the distributed runtime is optional at import time of this module
         return
     launcher.register(app)
+    from dnpg import control  # live control: kill, restart, isolate, heal, status
+    control.register(app)
 
 
 def main() -> None:

@@ -171,6 +171,36 @@ class RuntimeConfig(_Section):
     step_timeout_s: float = Field(10.0, gt=0, description="deadline for a neighbour's W_j(t)")
     round_timeout_s: float = Field(60.0, gt=0, description="deadline for a round's reports")
     start_timeout_s: float = Field(60.0, gt=0, description="deadline for every process to announce itself")
+    lease_s: float = Field(2.0, gt=0, description="Zenoh lease: a frozen process counts as dead after this long")
+    resend_s: float = Field(2.0, gt=0, description="a round with no progress for this long is re-requested (Resend)")
+    dead_timeout_s: float = Field(120.0, gt=0,
+                                  description="dnpg run fails when the router, coordinator or envserver stays dead this long")
+
+
+class Fault(_Section):
+    """One entry of ``[[faults]]``: at the start of round ``round``, do ``action`` to ``agents``.
+
+    kill / restart act on OS processes (``dnpg run`` does them; ``target`` may name the router,
+    coordinator or envserver instead of agents); isolate / heal change the graph at that round
+    boundary (the coordinator applies them). The paper's whole-run isolation is isolate at round 0.
+    """
+
+    round: int = Field(ge=0, description="round at whose start the fault happens")
+    action: Literal["kill", "restart", "isolate", "heal"]
+    agents: list[int] = Field(default_factory=list, description="agent ids (1..N)")
+    target: Literal["agents", "router", "coordinator", "envserver"] = Field(
+        "agents", description="kill / restart: which process (default: the listed agents)")
+    until: int | None = Field(None, ge=1, description="isolate: heal again at the start of this round")
+
+    @model_validator(mode="after")
+    def _check(self) -> "Fault":
+        if self.target == "agents" and not self.agents:
+            raise ValueError(f"{self.action} at round {self.round}: no agents listed")
+        if self.target != "agents" and self.action not in ("kill", "restart"):
+            raise ValueError(f"{self.action}: only kill / restart take target = {self.target!r}")
+        if self.until is not None and (self.action != "isolate" or self.until <= self.round):
+            raise ValueError(f"until = {self.until}: only for isolate, and after round {self.round}")
+        return self
 
 
 class Scenario(_Section):
@@ -182,6 +212,7 @@ class Scenario(_Section):
     train: TrainConfig = Field(default_factory=TrainConfig)
     baseline: BaselineConfig = Field(default_factory=BaselineConfig)
     runtime: RuntimeConfig = Field(default_factory=RuntimeConfig)
+    faults: list[Fault] = Field(default_factory=list, description="[[faults]]: kill / restart / isolate / heal at given rounds")
     name: str = Field("scenario", description="scenario name (defaults to the file stem)")
     base_dir: str = Field(".", description="directory the scenario was loaded from (for relative paths)")
 
@@ -191,6 +222,10 @@ class Scenario(_Section):
         for i in self.topology.isolate:
             if not 1 <= i <= n:
                 raise ValueError(f"topology.isolate: unknown agent id {i} (agents are 1..{n})")
+        for f in self.faults:
+            for i in f.agents:
+                if not 1 <= i <= n:
+                    raise ValueError(f"faults: {f.action} at round {f.round}: unknown agent id {i} (agents are 1..{n})")
         return self
 
     @property

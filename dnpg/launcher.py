@@ -2,25 +2,23 @@
 
 ``dnpg run`` starts every role as its own OS process (subprocess, never fork) on loopback
 with a free port, writes processes.json, shows a progress line read from metrics.jsonl, and
-ends with the summary. Ctrl-C stops every child within 5 s. A child that dies unexpectedly is
-reported by role, id and exit status, and the run fails.
+ends with the summary. Ctrl-C stops every child within 5 s. A child that dies is reported by
+role, id and exit status and the run goes on (dnpg.supervisor: restarts, scheduled faults, chaos).
 """
 from __future__ import annotations
 
 import os
+import shutil
 import signal
-import socket
-import subprocess
-import sys
 import time
 import uuid
-from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
 from dnpg.errors import UserError
+from dnpg.supervisor import Supervisor, chaos_faults, spawn, stop_children
 from dnpg.transport import free_port
 
 ConnectOpt = typer.Option(..., "--connect", help="router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
@@ -28,53 +26,8 @@ RunDirOpt = typer.Option(..., "--run-dir", help="run directory holding config.to
 RunOpt = typer.Option(None, "--run", help="run id (default: from RUN_DIR/run.json)")
 
 
-@dataclass
-class Child:
-    role: str
-    ident: int
-    proc: subprocess.Popen
-    log_path: Path
-    port: int | None = None
-
-    @property
-    def name(self) -> str:
-        return self.role if self.role in ("router", "coordinator", "envserver", "recorder") else f"{self.role} {self.ident}"
-
-
-def _spawn(role: str, ident: int, args: list[str], rd: Path) -> Child:
-    log_path = rd / "logs" / f"{role}-{ident}.log"
-    logf = open(log_path, "ab")
-    cmd = [sys.executable, "-m", "dnpg.cli", role, *args]
-    # own process group: a Ctrl-C on the terminal reaches `dnpg run` only, which stops the children in order
-    proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                            start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    logf.close()
-    return Child(role, ident, proc, log_path)
-
-
-def stop_children(children: list[Child], grace: float = 3.0) -> None:
-    """SIGTERM every live child (agents first, router last), SIGKILL whatever is left after ``grace``."""
-    order = sorted(children, key=lambda c: ["agent", "envserver", "coordinator", "recorder", "router"].index(c.role))
-    for c in order:
-        if c.proc.poll() is None:
-            try:
-                c.proc.send_signal(signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-    deadline = time.monotonic() + grace
-    for c in order:
-        try:
-            c.proc.wait(max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            pass
-    for c in order:
-        if c.proc.poll() is None:
-            c.proc.kill()
-            c.proc.wait(2)
-
-
 def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = True,
-           record: str = "off", record_every: int = 10) -> dict:
+           record: str = "off", record_every: int = 10, chaos: int | None = None, chaos_kills: int = 5) -> dict:
     from dnpg.config import load_scenario
     from dnpg.problem import Problem
     from dnpg.progress import Progress
@@ -84,21 +37,27 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
     sc = problem.scenario
     run = f"run-{uuid.uuid4().hex[:8]}"
     rd = RunDir(out).create(sc)
-    (rd.path / "summary.json").unlink(missing_ok=True)
+    for stale in ("summary.json", "status.json", "messages.mcap"):
+        (rd.path / stale).unlink(missing_ok=True)
+    shutil.rmtree(rd.path / "checkpoints", ignore_errors=True)  # a new run never resumes an old one's state
+    shutil.rmtree(rd.path / "control", ignore_errors=True)
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    rd.write_json("run.json", {"run": run, "router": endpoint, "scenario": str(scenario)})
-    children: list[Child] = []
+    rd.write_json("run.json", {"run": run, "router": endpoint, "scenario": str(scenario), "launcher_pid": os.getpid()})
+    faults = [f.model_dump() for f in sc.faults if f.action in ("kill", "restart")]
+    if chaos is not None:
+        faults += chaos_faults(chaos, problem.n, sc.train.rounds, chaos_kills)
+    sup = Supervisor(rd, problem.n, faults, sc.runtime.dead_timeout_s)
+    lease = ["--lease-ms", str(int(sc.runtime.lease_s * 1000))]
     interrupted = {"flag": False}
     old = signal.signal(signal.SIGINT, lambda *_: interrupted.__setitem__("flag", True))
     old_term = signal.signal(signal.SIGTERM, lambda *_: interrupted.__setitem__("flag", True))
-    t0 = time.monotonic()
     try:
         ready = rd.path / "logs" / "router.ready"
         ready.unlink(missing_ok=True)
-        router = _spawn("router", 0, ["--listen", endpoint, "--ready-file", str(ready)], rd.path)
+        router = spawn("router", 0, ["--listen", endpoint, "--ready-file", str(ready), *lease], rd.path)
         router.port = port
-        children.append(router)
+        sup.add(router)
         _wait(lambda: ready.exists() or router.proc.poll() is not None, 30, interrupted)
         if router.proc.poll() is not None:
             raise UserError(f"router exited with status {router.proc.returncode} (see {router.log_path})")
@@ -106,71 +65,54 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
         # message log (dnpg.recorder): the recorder starts first and the coordinator (which starts round 0) only
         # once the recorder's subscriber is declared (logs/recorder.ready), so the log holds round 0;
         # envserver and agents start meanwhile
-        (rd.path / "messages.mcap").unlink(missing_ok=True)
         recorder = None
         if record != "off":
             rec_ready = rd.path / "logs" / "recorder.ready"
             rec_ready.unlink(missing_ok=True)
-            recorder = _spawn("recorder", 0, common + ["--record", record, "--every", str(record_every),
-                                                       "--ready-file", str(rec_ready)], rd.path)
-            children.append(recorder)
-        children.append(_spawn("envserver", 0, common, rd.path))
+            recorder = sup.add(spawn("recorder", 0, common + ["--record", record, "--every", str(record_every),
+                                                              "--ready-file", str(rec_ready)], rd.path))
+        sup.add(spawn("envserver", 0, common, rd.path))
         for i in range(1, problem.n + 1):
-            children.append(_spawn("agent", i, common + ["--id", str(i)], rd.path))
+            sup.add(spawn("agent", i, common + ["--id", str(i)], rd.path))
         if recorder is not None:
             _wait(lambda: rec_ready.exists() or recorder.proc.poll() is not None, 30, interrupted, "the recorder")
             if recorder.proc.poll() is not None:
                 raise UserError(f"recorder exited with status {recorder.proc.returncode} (see {recorder.log_path})")
-        children.append(_spawn("coordinator", 0, common, rd.path))
-        rd.write_json("processes.json", [{"role": c.role, "id": c.ident, "pid": c.proc.pid, "host": socket.gethostname(),
-                                          "port": c.port, "log": str(c.log_path.relative_to(rd.path))}
-                                         for c in children])
+        sup.add(spawn("coordinator", 0, common, rd.path))
         bar = Progress(sc.train.rounds, f"run {sc.name}", enabled=progress)
-        coord = next(c for c in children if c.role == "coordinator")  # message log: no longer children[1]
-        seen = 0
+        seen, t0 = 0, time.monotonic()
         while True:
             if interrupted["flag"]:
                 raise KeyboardInterrupt
+            coord = sup.current("coordinator")
             finished = (rd.path / "summary.json").exists()  # written by the coordinator before it sends Stop
-            dead = [c for c in children if c.proc.poll() is not None and not (finished and c.proc.returncode == 0)]
-            if dead:
-                c = dead[0]
-                raise UserError(f"{c.name} (pid {c.proc.pid}) exited unexpectedly with status "
-                                f"{_status(c.proc.returncode)}; run stopped (log: {c.log_path})")
+            sup.poll(finished)
+            if finished and coord.proc.poll() == 0:
+                break
             rows = rd.metrics() if (rd.path / "metrics.jsonl").exists() else []
             if len(rows) != seen:
                 seen = len(rows)
                 r = rows[-1]
-                live = sum(1 for c in children if c.role == "agent" and c.proc.poll() is None)
                 steps = seen * sc.critic.T_c / max(time.monotonic() - t0, 1e-9)
                 bar.update(seen, J=f"{r['J']:.5f}" if r.get("J") is not None else "-",
-                           steps_s=f"{steps:.0f}", live=f"{live}/{problem.n}")
-            if coord.proc.poll() == 0:
-                break
+                           steps_s=f"{steps:.0f}", live=f"{len(r.get('live', []))}/{problem.n}")
             time.sleep(0.1)
         bar.close()
         deadline = time.monotonic() + 10
-        while any(c.proc.poll() is None for c in children if c.role != "router") and time.monotonic() < deadline:
+        while any(c.proc.poll() is None for c in sup.children if c.role != "router") and time.monotonic() < deadline:
             time.sleep(0.05)
         summary = rd.read_json("summary.json")
-        summary["processes"] = len(children)
+        summary["processes"] = len(sup.children)
+        summary["process_events"] = sup.events
         rd.write_json("summary.json", summary)
         return summary
     except KeyboardInterrupt:
         raise UserError("interrupted: every process stopped", ) from None
     finally:
-        stop_children(children)
+        stop_children(sup.children)
+        sup.write_processes()
         signal.signal(signal.SIGINT, old)
         signal.signal(signal.SIGTERM, old_term)
-
-
-def _status(code: int) -> str:
-    if code < 0:
-        try:
-            return f"{code} (killed by {signal.Signals(-code).name})"
-        except ValueError:
-            return str(code)
-    return str(code)
 
 
 def _wait(pred, timeout: float, interrupted: dict, what: str = "the router") -> None:
@@ -202,11 +144,14 @@ def register(app: typer.Typer) -> None:
             # message log (dnpg.recorder): a recorder process writes RUN_DIR/messages.mcap
             record: str = typer.Option("off", "--record", help="message log RUN_DIR/messages.mcap: sample | all | off"),
             record_every: int = typer.Option(10, "--record-every",
-                                             help="with --record sample: full vectors every R-th round")):
+                                             help="with --record sample: full vectors every R-th round"),
+            chaos: Optional[int] = typer.Option(None, "--chaos", help="random agent kills and restarts from this seed"),
+            chaos_kills: int = typer.Option(5, "--chaos-kills", min=1, help="with --chaos: how many kills")):
         """Run Algorithm 1 with one OS process per agent, an envserver, a coordinator and a Zenoh router."""
         from dnpg.recorder import check_record_options
         check_record_options(record, record_every)
-        s = launch(scenario, out, set_ or [], progress=not quiet, record=record, record_every=record_every)
+        s = launch(scenario, out, set_ or [], progress=not quiet, record=record, record_every=record_every,
+                   chaos=chaos, chaos_kills=chaos_kills)
         print_summary(out, s)
 
     @app.command()

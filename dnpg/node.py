@@ -5,6 +5,10 @@ key, hands the message to the core and publishes what the core returns. A messag
 fails decoding or validation is rejected: counted per reason, logged, dropped — the process
 keeps running and the core never sees it. SIGINT/SIGTERM, a Stop message or the core's
 own end close the session (a process with callback subscribers must close it to exit).
+
+With ``replay=True`` the node remembers what it published for the last two rounds and publishes
+it again when the coordinator asks (``Resend``: a process restarted, or the router came back and
+puts made while it was down were lost); receivers drop duplicates.
 """
 from __future__ import annotations
 
@@ -26,7 +30,7 @@ log = logging.getLogger("dnpg.node")
 
 class Node:
     def __init__(self, core, role: str, ident: int | str, connect: list[str], run: str,
-                 lease_ms: int | None = None, extra_json5: dict | None = None):
+                 lease_ms: int | None = None, extra_json5: dict | None = None, replay: bool = False):
         torch.set_num_threads(1)
         # Zenoh delivers on its own threads, which need the GIL to hand a sample over: a short switch
         # interval (default 5 ms) keeps that hand-over from waiting behind the main thread's compute.
@@ -42,9 +46,12 @@ class Node:
         self.lock = threading.Lock()
         self.inline_handler: Callable[[pr.Header], list] | None = None
         self.stop_received = threading.Event()
+        self.replay: list[tuple[int, str, bytes]] | None = [] if replay else None
+        self.resent = 0
         self.shell = Shell(client_config(connect, lease_ms=lease_ms, **(extra_json5 or {})))
         exprs = core.subscriptions()
-        for expr in exprs + ([] if self.keys.stop in exprs else [self.keys.stop]):  # every process hears Stop once
+        extra = [k for k in (self.keys.stop, self.keys.resend if replay else None) if k and k not in exprs]
+        for expr in exprs + extra:  # every process hears Stop once
             self.shell.subscribe(expr, self._on_sample)
 
     def announce(self) -> None:
@@ -72,7 +79,22 @@ class Node:
 
     def publish(self, outs) -> None:
         for o in outs:
-            self.shell.put(o.key, pr.encode(o.msg))
+            payload = pr.encode(o.msg)
+            self.shell.put(o.key, payload)
+            if self.replay is not None:
+                self._remember(o.msg.round, o.key, payload)
+
+    def _remember(self, k: int, key: str, payload: bytes) -> None:
+        if self.replay and k > self.replay[-1][0]:
+            self.replay = [e for e in self.replay if e[0] >= k - 1]
+        self.replay.append((k, key, payload))
+
+    def _resend(self, msg: pr.Resend) -> None:
+        entries = [e for e in (self.replay or []) if e[0] >= msg.round - 1]
+        for _, key, payload in entries:
+            self.shell.put(key, payload)
+        self.resent += len(entries)
+        log.info("resend for round %d: published %d messages again", msg.round, len(entries))
 
     def receive(self, timeout: float) -> pr.Header | None:
         """Next valid message within ``timeout`` s (None if none); rejections are counted."""
@@ -97,6 +119,10 @@ class Node:
                 log.warning("rejected message on %s: %s (%d so far)", key, e, self.rejected[e.reason])
             return None
         self.accepted += 1
+        if isinstance(msg, pr.Resend):  # handled here, never by the core
+            if self.replay is not None:
+                self._resend(msg)
+            return None
         return msg
 
     def loop_inline(self, handle: Callable[[pr.Header], list], tick: Callable[[], list] | None = None,

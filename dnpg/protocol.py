@@ -83,6 +83,38 @@ class Stop(Header):
     reason: str = ""
 
 
+class Live(Header):
+    """coordinator -> all: the live set of round k changed mid-round (an agent's liveliness token is gone).
+    Its dead agents' edges are dropped for the rest of the round (weight to both diagonals)."""
+    kind: Literal["live"] = "live"
+    live: list[int]
+
+
+class Resend(Header):
+    """coordinator -> all: round k stalled (a process restarted, the router came back): publish again
+    everything you published for rounds >= k - 1. Receivers drop what they already have."""
+    kind: Literal["resend"] = "resend"
+
+
+class Control(Header):
+    """dnpg isolate / heal -> coordinator: applied at the next round boundary."""
+    kind: Literal["control"] = "control"
+    action: Literal["isolate", "heal"]
+    agents: list[Annotated[int, Field(ge=1)]] = Field(max_length=4096)
+    first: int | None = Field(None, ge=0)  # isolate rounds [first, last); None: from the next round
+    last: int | None = Field(None, ge=0)  # None: until healed
+    request: str = Field(max_length=64)
+
+
+class Ack(Header):
+    """coordinator -> dnpg isolate / heal: the request was applied (or refused, with the reason)."""
+    kind: Literal["ack"] = "ack"
+    request: str = Field(max_length=64)
+    ok: bool
+    detail: str = Field("", max_length=400)
+    first: int = 0  # the round the change takes effect
+
+
 class Theta(Header):
     """agent i -> envserver: theta_i(k) and W_i at the start of round k."""
     kind: Literal["theta"] = "theta"
@@ -121,6 +153,8 @@ class Report(Header):
     critic_s: float = Field(ge=0)
     actor_s: float = Field(ge=0)
     missed: int = Field(0, ge=0)
+    W_mixed: int = Field(0, ge=0)  # neighbours' W_j(t) that entered a critic step so far
+    resumed_from: int = Field(-1, ge=-1)  # first report after a restart: the checkpointed round
     rejected: dict[str, int] = {}  # messages this agent's shell rejected so far, by reason
     theta_digest: str = Field(max_length=64)
     W_digest: str = Field(max_length=64)
@@ -136,7 +170,7 @@ class Eval(Header):
     forward_prob: list[float] = []  # per agent, 1 - pi_i(stay | s_0)
 
 
-Message = Annotated[Union[RoundStart, Stop, Theta, Batch, Reward, WMsg, Report, Eval], Field(discriminator="kind")]
+Message = Annotated[Union[RoundStart, Stop, Live, Resend, Control, Ack, Theta, Batch, Reward, WMsg, Report, Eval], Field(discriminator="kind")]
 _ADAPTER: TypeAdapter = TypeAdapter(Message)
 
 
@@ -207,6 +241,9 @@ class Keys:
 
     round = property(lambda self: f"{self.root}/clock/round")
     stop = property(lambda self: f"{self.root}/clock/stop")
+    live = property(lambda self: f"{self.root}/clock/live")
+    resend = property(lambda self: f"{self.root}/clock/resend")
+    ack = property(lambda self: f"{self.root}/control/ack")
     batch = property(lambda self: f"{self.root}/env/batch")
     eval = property(lambda self: f"{self.root}/env/eval")
     all = property(lambda self: f"{self.root}/**")
@@ -241,6 +278,10 @@ def expected_sender(keys: Keys, key: str) -> str | None:
         return "env"
     if rel[:1] == ["agent"] and len(rel) == 3:
         return f"agent/{rel[1]}"
+    if rel == ["control", "ack"]:
+        return "coord"
+    if rel[:1] == ["control"] and len(rel) == 2:
+        return "cli"
     return None
 
 

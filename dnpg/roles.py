@@ -54,17 +54,35 @@ def _profiler():
     return prof
 
 
+def _lease_ms(problem: Problem) -> int:
+    return int(problem.scenario.runtime.lease_s * 1000)
+
+
 def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None = None) -> int:
     from agent.core import AgentCore
+    from dnpg.checkpoint import Checkpoints
     from dnpg.node import Node
     problem, run = load_run(run_dir, run)
     if not 1 <= agent_id <= problem.n:
         raise UserError(f"unknown agent id {agent_id} (agents are 1..{problem.n})")
     setup_logging("agent", agent_id)
     core = AgentCore(problem, agent_id, run)
+    ckpt = Checkpoints(run_dir, run, f"agent-{agent_id}")
+    state = ckpt.load()
+    if state is not None:
+        core.restore(state)
+        log.info("resumed from checkpoint of round %d; rejoining at the next round boundary", core.round)
     timeout = problem.scenario.runtime.step_timeout_s
-    node = Node(core, "agent", agent_id, connect, run)
+    node = Node(core, "agent", agent_id, connect, run, lease_ms=_lease_ms(problem), replay=True)
     since = {"step": (core.round, core.t), "at": time.monotonic()}
+
+    def handle_outs(outs: list) -> list:
+        if any(isinstance(o.msg, pr.Report) for o in outs):  # the round is done: checkpoint, then report
+            ckpt.write(core.checkpoint())
+        return outs
+
+    def handle(msg) -> list:
+        return handle_outs(core.handle(msg))
 
     def tick() -> list:
         now, step = time.monotonic(), (core.round, core.t)
@@ -76,34 +94,51 @@ def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None
             log.warning("round %d step %d: no W from %s within %.1f s; mixing without them",
                         core.round, core.t, sorted(waiting), timeout)
             since["at"] = now
-            return core.give_up(core.t, waiting)
+            return handle_outs(core.give_up(core.t, waiting))
         return []
 
     try:
         node.announce()
         prof = _profiler()
-        node.loop_inline(core.handle, tick, interval=0.02)
+        node.loop_inline(handle, tick, interval=0.02)
         if prof is not None:
             prof.disable()
             prof.dump_stats(f"{os.environ['DNPG_PROFILE']}.agent-{agent_id}")
         cpu = os.times()
-        log.info("stopped (%s) after round %d; W sent %d, received %d; cpu user %.2f s sys %.2f s", node.stopped_by,
-                 core.round, core.stats["W_sent"], core.stats["W_received"], cpu.user, cpu.system)
+        log.info("stopped (%s) after round %d; W sent %d, received %d, mixed %d; cpu user %.2f s sys %.2f s",
+                 node.stopped_by, core.round, core.stats["W_sent"], core.stats["W_received"], core.stats["W_mixed"],
+                 cpu.user, cpu.system)
     finally:
         node.close()
     return 0
 
 
 def envserver_main(run_dir: Path, connect: list[str], run: str | None = None) -> int:
+    from dnpg.checkpoint import Checkpoints
     from dnpg.node import Node
     from envserver.core import EnvCore
     problem, run = load_run(run_dir, run)
     setup_logging("envserver", 0)
     core = EnvCore(problem, run)
-    node = Node(core, "env", 0, connect, run)
+    ckpt = Checkpoints(run_dir, run, "envserver")
+    node = Node(core, "env", 0, connect, run, lease_ms=_lease_ms(problem), replay=True)
+    state = ckpt.load()
+    if state is not None:
+        core.restore(state["core"])
+        node.replay = [(k, key, bytes(p)) for k, key, p in state["replay"]]
+        log.info("resumed from checkpoint (rounds evaluated up to %d)", max(core.evaluated, default=-1))
+
+    def handle(msg) -> list:
+        outs = core.handle(msg)
+        if any(isinstance(o.msg, (pr.Batch, pr.Eval)) for o in outs):
+            node.publish(outs)  # published first (the replay buffer then holds them), then checkpointed
+            ckpt.write({"core": core.checkpoint(), "replay": node.replay})
+            return []
+        return outs
+
     try:
         node.announce()
-        node.loop(core.handle)
+        node.loop(handle)
         log.info("stopped (%s)", node.stopped_by)
     finally:
         node.close()
@@ -111,74 +146,7 @@ def envserver_main(run_dir: Path, connect: list[str], run: str | None = None) ->
 
 
 def coordinator_main(run_dir: Path, connect: list[str], run: str | None = None) -> int:
-    from coordinator.core import CoordCore
-    from coordinator.summary import build_summary
-    from dnpg.node import Node
-    from dnpg.rundir import RunDir
+    from coordinator.liveness import CoordinatorShell
     problem, run = load_run(run_dir, run)
     setup_logging("coordinator", 0)
-    sc = problem.scenario
-    rd = RunDir(run_dir)
-    (run_dir / "metrics.jsonl").write_text("")
-    core = CoordCore(problem, run)
-    node = Node(core, "coord", 0, connect, run)
-    alive: set[str] = set()
-    lost: list[str] = []
-    want = {"env/0"} | {f"agent/{i}" for i in range(1, problem.n + 1)}
-    root = pr.Keys(run).alive_prefix
-
-    def on_put(key: str) -> None:
-        alive.add(key.removeprefix(root))
-
-    def on_delete(key: str) -> None:
-        name = key.removeprefix(root)
-        alive.discard(name)
-        if name in want and not core.finished:
-            lost.append(name)
-
-    try:
-        node.announce()
-        node.shell.watch_liveliness(f"{root}**", on_put, on_delete)
-        t_wait = time.monotonic()
-        while not want <= alive:
-            if node.shell.stop.is_set():
-                return 130
-            if time.monotonic() - t_wait > sc.runtime.start_timeout_s:
-                missing = sorted(want - alive)
-                log.error("not announced within %.0f s: %s", sc.runtime.start_timeout_s, ", ".join(missing))
-                return EXIT_PEER_LOST
-            time.sleep(0.01)
-        t0 = time.monotonic()
-        node.publish(core.start(0.0))
-        last_progress = time.monotonic()
-        final: list = []
-        while not core.finished and not node.shell.stop.is_set():
-            if lost:
-                log.error("%s disappeared (liveliness token gone) during round %d; stopping the run",
-                          ", ".join(lost), core.round)
-                node.publish([core._out(core.keys.stop, pr.Stop, round=max(core.round, 0), reason="peer lost")])
-                return EXIT_PEER_LOST
-            msg = node.receive(0.05)
-            if msg is not None:
-                outs = core.handle(msg, time.monotonic() - t0)
-                final += [o for o in outs if isinstance(o.msg, pr.Stop)]  # sent once summary.json is written
-                node.publish([o for o in outs if not isinstance(o.msg, pr.Stop)])
-                rows = core.drain_rows()
-                if rows:
-                    rd.append_rows(rows)
-                    last_progress = time.monotonic()
-            if time.monotonic() - last_progress > sc.runtime.round_timeout_s:
-                log.error("round %d stalled: nothing completed within %.0f s", core.round, sc.runtime.round_timeout_s)
-                return EXIT_STALLED
-        if not core.finished:
-            return 130
-        summary = build_summary(problem, mode="distributed", run=run, rounds=sc.train.rounds,
-                                J_initial=core.J_initial, J_final=core.J_final, wall_s=time.monotonic() - t0,
-                                digests=core.last_digests, extra={"rejected": dict(node.rejected)})
-        rd.write_json("summary.json", summary)
-        node.publish(final)
-        log.info("finished %d rounds in %.1f s", sc.train.rounds, summary["wall_s"])
-        return 0
-    finally:
-        node.close()
-
+    return CoordinatorShell(problem, run, run_dir, connect, _lease_ms(problem)).main()

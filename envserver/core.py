@@ -26,12 +26,31 @@ class EnvCore(Emitter):
             if problem.world.enumerable else None
         self.thetas: dict[int, dict[int, pr.Theta]] = {}
         self.starts: dict[int, pr.RoundStart] = {}
+        self.live: dict[int, frozenset[int]] = {}  # round -> agents whose theta_i(k) it waits for
+        # the latest theta_i, W_i of every agent: a dead agent's robot keeps executing its last policy
+        self.last: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        self.last_round: dict[int, int] = {}
         self.evaluated: set[int] = set()
         self.sampled: set[int] = set()
         self.rejected: dict[str, int] = {}  # misfit messages (the shell shares its counter here)
 
     def subscriptions(self) -> list[str]:
-        return [self.keys.round, self.keys.stop, self.keys.theta("*")]
+        return [self.keys.round, self.keys.stop, self.keys.live, self.keys.theta("*")]
+
+    # ---- checkpoint (after every sampled round; a restarted envserver resumes from it) ----------
+    def checkpoint(self) -> dict:
+        keep = max(self.starts, default=0) - 1
+        return {"last": {str(i): (th.numpy().tobytes(), W.numpy().tobytes()) for i, (th, W) in self.last.items()},
+                "last_round": {str(i): k for i, k in self.last_round.items()},
+                "evaluated": sorted(k for k in self.evaluated if k >= keep),
+                "sampled": sorted(k for k in self.sampled if k >= keep)}
+
+    def restore(self, state: dict) -> None:
+        init = self.p.init
+        as_t = lambda b, shape: torch.frombuffer(bytearray(b), dtype=torch.float64).reshape(shape).clone()
+        self.last = {int(i): (as_t(th, init.W0.shape[1:]), as_t(W, init.W0.shape)) for i, (th, W) in state["last"].items()}
+        self.last_round = {int(i): k for i, k in state["last_round"].items()}
+        self.evaluated, self.sampled = set(state["evaluated"]), set(state["sampled"])
 
 
     def handle(self, msg: pr.Header) -> list[Out]:
@@ -40,27 +59,44 @@ class EnvCore(Emitter):
             if msg.theta.shape != list(init.W0.shape[1:]) or msg.W.shape != list(init.W0.shape):
                 self.rejected["shape"] = self.rejected.get("shape", 0) + 1
                 return []
-            if msg.round > max(self.starts, default=0) + 1:
+            if msg.round > max(max(self.starts, default=0), max(self.evaluated, default=0)) + 1:
                 self.rejected["window"] = self.rejected.get("window", 0) + 1
                 return []
             i = int(msg.sender.split("/")[1])
-            if msg.round not in self.evaluated:
+            if msg.round >= self.last_round.get(i, -1):
+                self.last[i], self.last_round[i] = (msg.theta.torch(), msg.W.torch()), msg.round
+            if not self._done(msg.round):
                 self.thetas.setdefault(msg.round, {})[i] = msg
         elif isinstance(msg, pr.RoundStart):
-            self.starts[msg.round] = msg
+            if msg.round not in self.starts:
+                self.starts[msg.round] = msg
+                self.live[msg.round] = frozenset(msg.live)
+                for k in [k for k in self.starts if k < msg.round - 2]:  # keep the window small
+                    del self.starts[k]
+                    self.live.pop(k, None)
+        elif isinstance(msg, pr.Live):
+            if msg.round in self.live:
+                self.live[msg.round] = self.live[msg.round] & frozenset(msg.live)
         else:
             return []
         return self._progress()
 
+    def _done(self, k: int) -> bool:
+        start = self.starts.get(k)
+        return k in self.evaluated and (k in self.sampled or (start is not None and start.final))
+
     def _progress(self) -> list[Out]:
         out: list[Out] = []
         n = self.p.n
-        for k in sorted(self.thetas):
-            got = self.thetas[k]
-            if len(got) < n or k not in self.starts:
+        for k in sorted(set(self.thetas) | set(self.live)):
+            got = self.thetas.get(k, {})
+            if k not in self.starts or self._done(k) or not self.live[k] <= got.keys():
                 continue
-            thetas = torch.stack([got[i].theta.torch() for i in range(1, n + 1)])
-            Ws = torch.stack([got[i].W.torch() for i in range(1, n + 1)])
+            # agents out of round k (dead): their robots keep executing their last published policy
+            init = self.p.init
+            old = {i: self.last.get(i, (init.theta0(i), init.W0)) for i in range(1, n + 1) if i not in got}
+            thetas = torch.stack([got[i].theta.torch() if i in got else old[i][0] for i in range(1, n + 1)])
+            Ws = torch.stack([got[i].W.torch() if i in got else old[i][1] for i in range(1, n + 1)])
             table = None
             if k not in self.evaluated:
                 ev, table = self.evaluate(k, thetas, Ws)
@@ -69,7 +105,7 @@ class EnvCore(Emitter):
             if not self.starts[k].final and k not in self.sampled:
                 out += self.sample_round(k, thetas, table)
                 self.sampled.add(k)
-            del self.thetas[k]
+            self.thetas.pop(k, None)
         return out
 
     def evaluate(self, k: int, thetas: torch.Tensor, Ws: torch.Tensor) -> tuple[Out, torch.Tensor | None]:
