@@ -166,6 +166,12 @@ class CoordCore(Emitter):
     # ---- isolation requests (dnpg isolate / heal) -----------------------------------------------
     def _control(self, msg: pr.Control, now: float) -> list[Out]:
         first = max(self.round + 1, msg.first if msg.first is not None else 0)
+        if msg.action == "stop":  # finish early: the current round is the last one trained
+            if not self.finished and self.round < self.K:
+                self.K = max(self.round + 1, 1)
+                self._event(self.round, now, "stop requested", rounds=self.K)
+            return [self._out(self.keys.ack, pr.Ack, round=max(self.round, 0), request=msg.request, ok=True,
+                              first=self.K)]
         bad = [i for i in msg.agents if not 1 <= i <= self.n]
         if bad or not msg.agents:
             detail = f"unknown agent id {bad[0]} (agents are 1..{self.n})" if bad else "no agents"

@@ -154,7 +154,7 @@ class CoordinatorShell:
                 return EXIT_STALLED
         if not core.finished:
             return 130
-        summary = build_summary(self.p, mode="distributed", run=self.run, rounds=sc.train.rounds,
+        summary = build_summary(self.p, mode="distributed", run=self.run, rounds=core.K,
                                 J_initial=core.J_initial, J_final=core.J_final,
                                 wall_s=time.monotonic() - self.t0 - (core.t_start or 0.0),
                                 digests=core.last_digests,
@@ -163,7 +163,7 @@ class CoordinatorShell:
         self.rd.write_json("summary.json", summary)
         self._status()
         node.publish(final)
-        log.info("finished %d rounds in %.1f s", sc.train.rounds, summary["wall_s"])
+        log.info("finished %d rounds in %.1f s", core.K, summary["wall_s"])
         return 0
 
     def _status(self) -> None:

@@ -5,6 +5,7 @@
   from its checkpoint and rejoins at the next round boundary)
 * ``dnpg isolate RUN_DIR AGENT... [--rounds A:B]`` / ``dnpg heal RUN_DIR AGENT...``  a Control
   message to the coordinator over Zenoh, applied at the next round boundary, acknowledged
+* ``dnpg stop RUN_DIR``    finish early: the current round is the last one trained
 * ``dnpg status RUN_DIR``  live / dead / isolated per agent, current round, last J, stalls
 
 WHO is an agent id (``3`` or ``agent-3``) or ``router``, ``coordinator``, ``envserver``. Bad input
@@ -211,6 +212,13 @@ def register(app: typer.Typer) -> None:
         if not ack["ok"]:
             raise UserError(ack["detail"])
         typer.echo(f"healed agents {', '.join(map(str, ids))} from round {ack['first']}")
+
+    @app.command()
+    def stop(run_dir: Path = RunArg):
+        """Finish a run early: the current round is the last one trained; everything written so far is kept."""
+        h = RunHandle(run_dir)
+        ack = send_control(h, "stop", [], None, None)
+        typer.echo(f"stopping after round {ack['first'] - 1}: {ack['first']} rounds")
 
     @app.command()
     def status(run_dir: Path = RunArg, as_json: bool = typer.Option(False, "--json", help="print JSON")):

@@ -97,9 +97,9 @@ class Resend(Header):
 
 
 class Control(Header):
-    """dnpg isolate / heal -> coordinator: applied at the next round boundary."""
+    """dnpg isolate / heal / stop -> coordinator: applied at the next round boundary."""
     kind: Literal["control"] = "control"
-    action: Literal["isolate", "heal"]
+    action: Literal["isolate", "heal", "stop"]
     agents: list[Annotated[int, Field(ge=1)]] = Field(max_length=4096)
     first: int | None = Field(None, ge=0)  # isolate rounds [first, last); None: from the next round
     last: int | None = Field(None, ge=0)  # None: until healed

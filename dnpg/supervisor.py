@@ -201,6 +201,8 @@ class Supervisor:
             raise UserError(f"unknown process {who!r}")
         if c.proc.poll() is None:
             raise UserError(f"{c.name} is still running (pid {c.proc.pid}); kill it first")
+        if (self.rd.path / "summary.json").exists():
+            raise UserError("the run has finished; nothing to restart")
         if c.role == "router":  # same endpoint: the clients reconnect by themselves
             ready = self.rd.path / "logs" / "router.ready"
             ready.unlink(missing_ok=True)

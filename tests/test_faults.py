@@ -1,0 +1,118 @@
+"""Robustness end to end: processes killed with kill -9 from outside, restarted, isolated, healed."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+
+import msgpack
+import pytest
+
+from tests.e2e import alive, dnpg, kill_all, metrics_rows, pids, start, wait_for
+
+pytestmark = pytest.mark.e2e
+FAST = ["--set", "critic.T_c=20", "--set", "runtime.resend_s=1.0"]
+
+
+def rows(run_dir):
+    return [json.loads(line) for line in open(run_dir / "metrics.jsonl") if line.strip()]
+
+
+def current_pid(run_dir, key: str) -> int:
+    procs = json.loads((run_dir / "processes.json").read_text())
+    name = lambda p: p["role"] if p["role"] != "agent" else f"agent-{p['id']}"
+    return [p for p in procs if name(p) == key and p.get("current", True)][-1]["pid"]
+
+
+def checkpoint_round(run_dir, name: str) -> int:
+    data = msgpack.unpackb((run_dir / "checkpoints" / f"{name}.ckpt").read_bytes(), raw=False, strict_map_key=False)
+    return data["state"]["round"]
+
+
+def finish(proc, run_dir, timeout=400):
+    try:
+        proc.wait(timeout=timeout)
+    except Exception:
+        raise AssertionError(f"dnpg run did not finish; last rows {metrics_rows(run_dir)}")
+    err = proc.stderr.read()
+    assert proc.returncode == 0, err
+    return err
+
+
+def assert_every_round_once(run_dir):
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert [r["round"] for r in rows(run_dir)] == list(range(s["rounds"]))
+    assert s["J_final"] is not None
+    return s
+
+
+def stop_soon(run_dir, proc, after: int):
+    """Let ``after`` more rounds pass, then `dnpg stop` (the run finishes at the next round boundary)."""
+    target = metrics_rows(run_dir) + after
+    wait_for(lambda: metrics_rows(run_dir) >= target, 240, f"round {target}")
+    assert "stopping after round" in dnpg("stop", str(run_dir)).stdout
+    return finish(proc, run_dir)
+
+
+def test_agent_killed_mid_round_rejoins_from_checkpoint(tmp_path):
+    """kill -9 of agent 3 mid-round: every round completes once, the live set shows the gap, and after
+    `dnpg restart` agent 3 rejoins from its checkpoint. Live isolate/heal of agents 2 and 5 on the way."""
+    run_dir, K = tmp_path / "run", 100000
+    proc = start("run", "scenarios/path-3-2-1.toml", "--out", str(run_dir), "--set", f"train.rounds={K}", *FAST, "--quiet")
+    try:
+        wait_for(lambda: metrics_rows(run_dir) >= 4, 240, "four rounds")
+        victim = current_pid(run_dir, "agent-3")
+        os.kill(victim, signal.SIGKILL)  # from outside, as `kill -9` would
+        wait_for(lambda: not alive(victim), 10, "agent 3 to die")
+        wait_for(lambda: any(3 not in r["live"] for r in rows(run_dir)), 120, "a round without agent 3")
+        ckpt = checkpoint_round(run_dir, "agent-3")
+        out = dnpg("restart", str(run_dir), "3").stdout
+        assert "restarted agent 3" in out
+        wait_for(lambda: rows(run_dir)[-1]["live"] == [1, 2, 3, 4, 5, 6], 120, "agent 3 back in the live set")
+        iso = dnpg("isolate", str(run_dir), "2", "5").stdout
+        first = int(iso.split("from round ")[1].split()[0])
+        wait_for(lambda: metrics_rows(run_dir) > first + 2, 120, "isolated rounds")
+        healed = dnpg("heal", str(run_dir), "2", "5").stdout
+        back = int(healed.split("from round ")[1].split()[0])
+        st = json.loads(dnpg("status", str(run_dir), "--json").stdout)
+        assert st["agents"]["3"]["state"] in ("live", "isolated") and st["round"] is not None
+        stop_soon(run_dir, proc, 3)
+    finally:
+        kill_all(run_dir, proc)
+    s = assert_every_round_once(run_dir)
+    rs = rows(run_dir)
+    gap = [r["round"] for r in rs if 3 not in r["live"]]
+    assert gap and gap == list(range(gap[0], gap[-1] + 1))  # one contiguous gap
+    resumed = [r for r in rs if "3" in r["resumed"]]
+    assert len(resumed) == 1 and resumed[0]["resumed"]["3"] == ckpt and resumed[0]["round"] == gap[-1] + 1
+    assert all(r["isolated"] == [2, 5] for r in rs if first <= r["round"] < back)
+    assert all(r["isolated"] == [] for r in rs if r["round"] < first or r["round"] >= back)
+    events = {e["event"] for e in s["faults"]}
+    assert {"dead", "rejoins", "resumed", "isolated", "healed"} <= events
+    assert all(not alive(p) for p in pids(run_dir))
+
+
+def test_services_killed_and_restarted_one_at_a_time(tmp_path):
+    """kill -9 of the envserver, then the coordinator, then the router, each followed by `dnpg restart`:
+    the run pauses, resumes where it was and completes every round exactly once."""
+    run_dir = tmp_path / "run"
+    proc = start("run", "scenarios/path-3-2-1.toml", "--out", str(run_dir), "--set", "train.rounds=100000", *FAST,
+                 "--quiet")
+    try:
+        wait_for(lambda: metrics_rows(run_dir) >= 3, 240, "three rounds")
+        for who in ("envserver", "coordinator", "router"):
+            pid = current_pid(run_dir, who)
+            os.kill(pid, signal.SIGKILL)
+            at = metrics_rows(run_dir)
+            wait_for(lambda: not alive(pid), 10, f"{who} to die")
+            assert f"restarted {who}" in dnpg("restart", str(run_dir), who).stdout
+            wait_for(lambda: metrics_rows(run_dir) >= at + 2, 240, f"two rounds after the {who} restart")
+        err = stop_soon(run_dir, proc, 1)
+        for who in ("envserver", "coordinator", "router"):
+            assert f"{who} (pid" in err and "SIGKILL" in err
+        assert "Traceback" not in err
+    finally:
+        kill_all(run_dir, proc)
+    s = assert_every_round_once(run_dir)
+    assert [e["process"] for e in s["process_events"] if e["event"] == "restart"] == ["envserver", "coordinator", "router"]
+    assert all(not alive(p) for p in pids(run_dir))

@@ -1,0 +1,177 @@
+"""The failure rules in the sans-IO cores: live sets, rejoin, isolation plans, re-requests, checkpoints."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from agent.core import AgentCore
+from coordinator.core import CoordCore
+from coordinator.isolation import IsolationPlan
+from dnpg import protocol as pr
+from dnpg.config import load_scenario
+from dnpg.problem import Problem
+from envserver.core import EnvCore
+
+RUN = "t"
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return Problem(load_scenario("scenarios/path-3-2-1.toml", ["critic.T_c=4", "actor.warmup=0"]))
+
+
+def report(i: int, k: int, **kw) -> pr.Report:
+    return pr.Report(run=RUN, sender=f"agent/{i}", round=k, td_error=0.0, critic_s=0.0, actor_s=0.0,
+                     theta_digest="t", W_digest="w", **kw)
+
+
+def kinds(outs):
+    return [type(o.msg).__name__ for o in outs]
+
+
+def test_coordinator_drops_a_dead_agent_mid_round_and_rejoins_it_at_the_boundary(problem):
+    c = CoordCore(problem, RUN)
+    (start,) = c.start(0.0)
+    assert start.msg.live == [1, 2, 3, 4, 5, 6]
+    for i in (1, 2, 4, 5, 6):
+        assert c.handle(report(i, 0), 0.1) == []  # agent 3 has not reported: round 0 is still open
+    out = c.agent_down(3, 0.2)
+    assert kinds(out) == ["Live", "RoundStart"]
+    assert out[0].msg.live == [1, 2, 4, 5, 6] and out[1].msg.round == 1 and out[1].msg.live == [1, 2, 4, 5, 6]
+    assert c.agent_up(3, 0.3) == []  # rejoins at the next boundary, not in round 1
+    for i in (1, 2, 4, 5, 6):
+        out = c.handle(report(i, 1), 0.4)
+    assert kinds(out) == ["RoundStart"] and out[0].msg.live == [1, 2, 3, 4, 5, 6]
+    assert [e["event"] for e in c.events] == ["dead", "rejoins"]
+
+
+def test_coordinator_report_already_in_keeps_the_agent_in_its_round(problem):
+    c = CoordCore(problem, RUN)
+    c.start(0.0)
+    c.handle(report(3, 0), 0.1)
+    assert c.agent_down(3, 0.2) == []  # it finished round 0 before dying
+    assert c.round_live[0] == [1, 2, 3, 4, 5, 6]
+
+
+def test_coordinator_waits_for_a_live_agent(problem):
+    c = CoordCore(problem, RUN)
+    c.start(0.0)
+    for i in range(1, 7):
+        c.agent_down(i, 0.1)
+    assert c.round == 1 and c.pending_start == 1  # nobody to train: round 1 waits
+    out = c.agent_up(4, 0.5)
+    assert kinds(out) == ["RoundStart"] and out[0].msg.live == [4]
+
+
+def test_coordinator_resends_a_stalled_round_only_after_resend_s(problem):
+    c = CoordCore(problem, RUN)
+    c.start(0.0)
+    assert c.tick(c.resend_s - 0.01) == []
+    out = c.tick(c.resend_s + 0.01)
+    assert kinds(out) == ["RoundStart", "Live", "Resend"] and out[2].msg.round == 0
+    assert c.tick(c.resend_s + 0.02) == []  # not again at once
+
+
+def test_coordinator_isolate_heal_and_bad_requests(problem):
+    c = CoordCore(problem, RUN)
+    c.start(0.0)
+    ctl = lambda action, agents, first=None, last=None: c.handle(
+        pr.Control(run=RUN, sender="cli", round=0, action=action, agents=agents, first=first, last=last, request="r"), 0.1)
+    (ack,) = ctl("isolate", [2, 5])
+    assert ack.msg.ok and ack.msg.first == 1
+    (bad,) = ctl("isolate", [9])
+    assert not bad.msg.ok and "unknown agent id 9" in bad.msg.detail
+    (empty,) = ctl("isolate", [1], 0, 1)
+    assert not empty.msg.ok and "empty" in empty.msg.detail
+    for i in range(1, 7):
+        out = c.handle(report(i, 0), 0.2)
+    assert out[-1].msg.isolated == [2, 5]
+    (ack,) = ctl("heal", [5])
+    for i in range(1, 7):
+        out = c.handle(report(i, 1), 0.3)
+    assert out[-1].msg.round == 2 and out[-1].msg.isolated == [2]
+    (ack,) = ctl("stop", [])
+    assert ack.msg.ok and c.K == 3
+
+
+def test_coordinator_checkpoint_restore_keeps_pending_reports(problem):
+    c = CoordCore(problem, RUN)
+    c.start(0.0)
+    c.handle(report(1, 0), 0.1)
+    state = c.checkpoint(0.2)
+    d = CoordCore(problem, RUN)
+    d.restore(state, 10.0, written=-1)
+    assert d.round == 0 and set(d.reports[0]) == {1}
+    assert kinds(d.tick(10.0)) == ["RoundStart", "Live", "Resend"]  # re-requests at once
+    for i in range(2, 7):
+        out = d.handle(report(i, 0), 10.1)
+    assert kinds(out) == ["RoundStart"] and out[0].msg.round == 1
+
+
+def test_isolation_plan_intervals():
+    plan = IsolationPlan([6])
+    plan.isolate([2, 5], 3, 7)
+    plan.isolate([1], 4)
+    plan.heal([1, 5], 6)
+    assert plan.at(2) == {6} and plan.at(3) == {2, 5, 6} and plan.at(5) == {1, 2, 5, 6}
+    assert plan.at(6) == {2, 6} and plan.at(7) == {6}
+    again = IsolationPlan([6])
+    again.restore(plan.state())
+    assert all(again.at(k) == plan.at(k) for k in range(10))
+
+
+def test_agent_with_a_dead_neighbour_mixes_doubly_stochastic(problem):
+    a = AgentCore(problem, 1, RUN)
+    a.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=[1, 3, 4, 5, 6]))
+    sched, T_c = problem.schedule, problem.scenario.critic.T_c
+    for t in range(sched.period):
+        row = a._row(t)
+        assert 2 not in [j for j, _ in row]
+        assert math.isclose(sum(w for _, w in row), 1.0, rel_tol=0, abs_tol=1e-15)
+        W = sched.weights_at(t, (), {(1, 2), (2, 3), (2, 4), (2, 5), (2, 6)})
+        assert np.allclose(W.sum(0), 1) and np.allclose(W.sum(1), 1) and np.allclose(W, W.T)
+
+
+def test_agent_sits_out_a_round_it_is_not_live_in(problem):
+    a = AgentCore(problem, 2, RUN)
+    assert a.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=[1, 3, 4, 5, 6])) == []
+    assert a.waiting_for() == set()
+
+
+def test_agent_restored_from_checkpoint_continues_from_it(problem):
+    a = AgentCore(problem, 4, RUN)
+    a.theta = a.theta + 0.25
+    a.W = a.W * 1.5
+    a.done_round = 7
+    a.stats["W_mixed"] = 11
+    b = AgentCore(problem, 4, RUN)
+    b.restore(a.checkpoint())
+    assert torch.equal(b.theta, a.theta) and torch.equal(b.W, a.W) and b.round == 7
+    assert b.handle(pr.RoundStart(run=RUN, sender="coord", round=5, live=[1, 2, 3, 4, 5, 6])) == []  # older: ignored
+    (theta,) = b.handle(pr.RoundStart(run=RUN, sender="coord", round=9, live=[1, 2, 3, 4, 5, 6]))
+    assert torch.equal(theta.msg.theta.torch(), a.theta) and b._take_resumed() == 7
+
+
+def test_envserver_uses_the_last_policy_of_an_agent_that_died(problem):
+    env = EnvCore(problem, RUN)
+    init = problem.init
+    start = pr.RoundStart(run=RUN, sender="coord", round=0, live=[1, 2, 3, 4, 5, 6])
+    theta = lambda i, k: pr.Theta(run=RUN, sender=f"agent/{i}", round=k, theta=pr.Tensor.of(init.theta0(i)),
+                                  W=pr.Tensor.of(init.W0))
+    env.handle(start)
+    for i in range(1, 6):
+        assert env.handle(theta(i, 0)) == []  # waits for agent 6
+    out = env.handle(pr.Live(run=RUN, sender="coord", round=0, live=[1, 2, 3, 4, 5]))
+    assert kinds(out)[:2] == ["Eval", "Batch"] and len(out) == 2 + problem.n  # rewards still go to every robot
+    ref = EnvCore(problem, RUN)
+    ref.handle(start)
+    for i in range(1, 7):
+        ref_out = ref.handle(theta(i, 0))
+    assert out[0].msg.J == ref_out[0].msg.J  # agent 6's robot ran its last (here: initial) policy
+    state = env.checkpoint()
+    again = EnvCore(problem, RUN)
+    again.restore(state)
+    assert 0 in again.evaluated and 0 in again.sampled and set(again.last) == {1, 2, 3, 4, 5}
