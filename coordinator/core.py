@@ -155,7 +155,9 @@ class CoordCore(Emitter):
 
     def tick(self, now: float) -> list[Out]:
         """No progress for ``resend_s``: publish the round again and ask everyone to resend theirs."""
-        if self.finished or self.round < 0 or self.pending_start is not None or now - self.t_progress < self.resend_s:
+        # a loaded machine has slow rounds, not lost messages: wait for 4 typical rounds at least
+        patience = max(self.resend_s, 4 * statistics.median(self.durations[-20:])) if self.durations else self.resend_s
+        if self.finished or self.round < 0 or self.pending_start is not None or now - self.t_progress < patience:
             return []
         self.t_progress = now
         k = self.round

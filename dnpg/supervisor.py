@@ -94,12 +94,13 @@ def exit_status(code: int) -> str:
 def chaos_faults(seed: int, n: int, rounds: int, kills: int) -> list[dict]:
     """``kills`` random agent kills, each followed by its restart 1-3 rounds later, spread over the run."""
     rng = random.Random(seed)
-    out, span = [], max(rounds - 4, 1)
+    out, span, back = [], max(rounds - 4, 1), {}
     for e in range(kills):
         r = 1 + (e * span) // max(kills, 1) + rng.randrange(max(span // max(kills, 1), 1))
-        agent = rng.randrange(1, n + 1)
+        agent = rng.choice([i for i in range(1, n + 1) if back.get(i, -1) < r] or [1])  # one that is up
+        back[agent] = r + rng.randint(1, 3)
         out.append({"round": r, "action": "kill", "agents": [agent], "target": "agents"})
-        out.append({"round": r + rng.randint(1, 3), "action": "restart", "agents": [agent], "target": "agents"})
+        out.append({"round": back[agent], "action": "restart", "agents": [agent], "target": "agents"})
     return out
 
 

@@ -98,8 +98,9 @@ class EnvCore(Emitter):
             thetas = torch.stack([got[i].theta.torch() if i in got else old[i][0] for i in range(1, n + 1)])
             Ws = torch.stack([got[i].W.torch() if i in got else old[i][1] for i in range(1, n + 1)])
             table = None
-            if k not in self.evaluated:
-                ev, table = self.evaluate(k, thetas, Ws)
+            if k not in self.evaluated:  # the consensus error is over the agents of round k (not the dead)
+                live_Ws = torch.stack([got[i].W.torch() for i in sorted(got)]) if old and got else Ws
+                ev, table = self.evaluate(k, thetas, live_Ws)
                 out.append(ev)
                 self.evaluated.add(k)
             if not self.starts[k].final and k not in self.sampled:

@@ -54,19 +54,22 @@ def test_sigint_mid_round_leaves_no_process(tmp_path):
         kill_all(run_dir, proc)
 
 
-def test_dead_child_is_reported(tmp_path):
-    """An agent that dies is reported by role, id and exit status, and the run fails clearly."""
+def test_dead_child_is_reported_and_the_run_goes_on(tmp_path):
+    """An agent that dies is reported by role, id and exit status; the others finish the run without it."""
     run_dir = tmp_path / "run"
-    proc = start("run", "scenarios/path-1-1.toml", "--out", str(run_dir), "--set", "train.rounds=100000", "--quiet")
+    proc = start("run", "scenarios/path-1-1.toml", "--out", str(run_dir), "--set", "train.rounds=25",
+                 "--set", "critic.T_c=20", "--quiet")
     try:
         wait_for(lambda: metrics_rows(run_dir) >= 1, 120, "a round")
         victim = next(p for p in json.loads((run_dir / "processes.json").read_text()) if p["role"] == "agent" and p["id"] == 3)
         import os
         os.kill(victim["pid"], signal.SIGKILL)
-        proc.wait(timeout=30)
+        proc.wait(timeout=240)
         err = proc.stderr.read()
-        assert proc.returncode == 2
-        assert "agent 3" in err and "SIGKILL" in err and "Traceback" not in err
+        assert proc.returncode == 0, err
+        assert "agent 3" in err and "SIGKILL" in err and "the run goes on" in err and "Traceback" not in err
+        rows = [json.loads(line) for line in open(run_dir / "metrics.jsonl")]
+        assert [r["round"] for r in rows] == list(range(25)) and 3 not in rows[-1]["live"]
         wait_for(lambda: not any(alive(p) for p in pids(run_dir)), 10, "every child to exit")
     finally:
         kill_all(run_dir, proc)

@@ -116,3 +116,48 @@ def test_services_killed_and_restarted_one_at_a_time(tmp_path):
     s = assert_every_round_once(run_dir)
     assert [e["process"] for e in s["process_events"] if e["event"] == "restart"] == ["envserver", "coordinator", "router"]
     assert all(not alive(p) for p in pids(run_dir))
+
+
+def test_isolated_from_round_0_never_mix_a_neighbours_W(tmp_path):
+    """[[faults]] isolate {2,5} at round 0 (the paper's experiment): the run completes and agents 2 and 5
+    never mix a neighbour's W (message counts in summary.json and in their logs)."""
+    run_dir, K = tmp_path / "run", 6
+    dnpg("run", "scenarios/path-3-2-1.toml", "--out", str(run_dir), "--set", f"train.rounds={K}", *FAST,
+         "--set", 'faults=[{round=0, action="isolate", agents=[2, 5]}]', "--quiet", timeout=400)
+    s = assert_every_round_once(run_dir)
+    assert all(r["isolated"] == [2, 5] for r in rows(run_dir))
+    stats = s["agent_stats"]
+    assert stats["2"]["W_mixed"] == stats["5"]["W_mixed"] == 0
+    assert all(stats[str(i)]["W_mixed"] > 0 for i in (1, 3, 4, 6))
+    for i in (2, 5):
+        assert "W sent 0," in (run_dir / "logs" / f"agent-{i}.log").read_text()  # nobody listens to them either
+
+
+@pytest.fixture()
+def fake_run(tmp_path):
+    d = tmp_path / "run"
+    d.mkdir()
+    (d / "config.toml").write_text(open("scenarios/path-3-2-1.toml").read())
+    (d / "run.json").write_text(json.dumps({"run": "run-x", "router": "tcp/127.0.0.1:9", "launcher_pid": 0}))
+    (d / "processes.json").write_text("[]")
+    return d
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["kill", "{run}", "9"], "unknown agent id 9 (agents are 1..6)"),
+    (["restart", "{run}", "agent-0"], "unknown agent id 0"),
+    (["isolate", "{run}", "7"], "unknown agent id 7"),
+    (["heal", "{run}", "x"], "unknown agent id 'x'"),
+    (["isolate", "{run}", "2", "--rounds", "5:5"], "the round range is empty"),
+    (["isolate", "{run}", "2", "--rounds", "9:3"], "the round range is empty"),
+    (["isolate", "{run}", "2", "--rounds", "3"], "expected A:B"),
+    (["kill", "{run}", "bogus"], "unknown process 'bogus'"),
+    (["restart", "{run}", "2"], "no dnpg run is supervising"),
+    (["status", "{tmp}"], "not a run directory of dnpg run (no run.json)"),
+    (["kill", "{tmp}/nope", "1"], "not a run directory"),
+])
+def test_bad_control_input_is_one_line_exit_2(fake_run, tmp_path, args, needle):
+    p = dnpg(*[a.format(run=fake_run, tmp=tmp_path) for a in args], check=False, timeout=60)
+    assert p.returncode == 2, (p.stdout, p.stderr)
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in p.stderr
