@@ -161,3 +161,25 @@ def test_bad_control_input_is_one_line_exit_2(fake_run, tmp_path, args, needle):
     assert p.returncode == 2, (p.stdout, p.stderr)
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in p.stderr
+
+
+def test_frozen_agent_counts_as_dead_after_its_lease_and_rejoins(tmp_path):
+    """SIGSTOP of agent 4: after its lease (runtime.lease_s) the live set drops it and the rounds go on
+    without it; after SIGCONT it reconnects and rejoins at a round boundary."""
+    run_dir = tmp_path / "run"
+    proc = start("run", "scenarios/path-3-2-1.toml", "--out", str(run_dir), "--set", "train.rounds=100000", *FAST,
+                 "--set", "runtime.lease_s=1.0", "--quiet")
+    try:
+        wait_for(lambda: metrics_rows(run_dir) >= 3, 240, "three rounds")
+        pid = current_pid(run_dir, "agent-4")
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            wait_for(lambda: len([r for r in rows(run_dir) if 4 not in r["live"]]) >= 2, 120, "two rounds without agent 4")
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        wait_for(lambda: 4 in rows(run_dir)[-1]["live"], 120, "agent 4 back in the live set")
+        stop_soon(run_dir, proc, 1)
+    finally:
+        kill_all(run_dir, proc)
+    s = assert_every_round_once(run_dir)
+    assert [e["event"] for e in s["faults"] if e.get("agents") == [4]][:2] == ["dead", "rejoins"]
