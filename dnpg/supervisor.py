@@ -62,20 +62,25 @@ def spawn(role: str, ident: int, args: list[str], rd: Path) -> Child:
 
 
 def stop_children(children: list[Child], grace: float = 3.0) -> None:
-    """SIGTERM every live child (agents first, router last), SIGKILL whatever is left after ``grace``."""
-    order = sorted(children, key=lambda c: ORDER.index(c.role))
-    for c in order:
-        if c.proc.poll() is None:
+    """SIGTERM every live child, the router last (its clients close faster while it is still there),
+    SIGKILL whatever is left after ``grace``."""
+    def term(group: list[Child], until: float) -> None:
+        for c in group:
+            if c.proc.poll() is None:
+                try:
+                    c.proc.send_signal(signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        for c in group:
             try:
-                c.proc.send_signal(signal.SIGTERM)
-            except ProcessLookupError:
+                c.proc.wait(max(0.0, until - time.monotonic()))
+            except subprocess.TimeoutExpired:
                 pass
+
     deadline = time.monotonic() + grace
-    for c in order:
-        try:
-            c.proc.wait(max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            pass
+    order = sorted(children, key=lambda c: ORDER.index(c.role))
+    term([c for c in order if c.role != "router"], deadline - 0.5)
+    term([c for c in order if c.role == "router"], deadline)
     for c in order:
         if c.proc.poll() is None:
             c.proc.kill()
