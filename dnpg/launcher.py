@@ -21,11 +21,13 @@ from typing import List, Optional
 import typer
 
 from dnpg.errors import UserError
+from dnpg.security import TEST_CHANNEL_ENV, provision
 from dnpg.transport import free_port
 
 ConnectOpt = typer.Option(..., "--connect", help="router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
 RunDirOpt = typer.Option(..., "--run-dir", help="run directory holding config.toml and run.json")
 RunOpt = typer.Option(None, "--run", help="run id (default: from RUN_DIR/run.json)")
+SecretOpt = typer.Option(None, "--secret", help="credentials file (RUN_DIR/secrets/<user>.secret, written by dnpg run)")
 
 
 @dataclass
@@ -74,7 +76,7 @@ def stop_children(children: list[Child], grace: float = 3.0) -> None:
 
 
 def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = True,
-           record: str = "off", record_every: int = 10) -> dict:
+           record: str = "off", record_every: int = 10, auth: bool = True) -> dict:
     from dnpg.config import load_scenario
     from dnpg.problem import Problem
     from dnpg.progress import Progress
@@ -96,7 +98,11 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
     try:
         ready = rd.path / "logs" / "router.ready"
         ready.unlink(missing_ok=True)
-        router = _spawn("router", 0, ["--listen", endpoint, "--ready-file", str(ready)], rd.path)
+        # per-process credentials + the router's ACL (dnpg.security); auth=False: an open router (--no-auth)
+        sec = provision(rd.path, problem, run, test_channel=os.environ.get(TEST_CHANNEL_ENV) == "1") if auth else None
+        secret = (lambda user: ["--secret", str(sec.secret(user))]) if sec else (lambda user: [])
+        router = _spawn("router", 0, ["--listen", endpoint, "--ready-file", str(ready)]
+                        + (["--dictionary", str(sec.dictionary), "--acl", str(sec.acl)] if sec else []), rd.path)
         router.port = port
         children.append(router)
         _wait(lambda: ready.exists() or router.proc.poll() is not None, 30, interrupted)
@@ -111,17 +117,17 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
         if record != "off":
             rec_ready = rd.path / "logs" / "recorder.ready"
             rec_ready.unlink(missing_ok=True)
-            recorder = _spawn("recorder", 0, common + ["--record", record, "--every", str(record_every),
+            recorder = _spawn("recorder", 0, common + secret("recorder") + ["--record", record, "--every", str(record_every),
                                                        "--ready-file", str(rec_ready)], rd.path)
             children.append(recorder)
-        children.append(_spawn("envserver", 0, common, rd.path))
+        children.append(_spawn("envserver", 0, common + secret("envserver"), rd.path))
         for i in range(1, problem.n + 1):
-            children.append(_spawn("agent", i, common + ["--id", str(i)], rd.path))
+            children.append(_spawn("agent", i, common + secret(f"agent-{i}") + ["--id", str(i)], rd.path))
         if recorder is not None:
             _wait(lambda: rec_ready.exists() or recorder.proc.poll() is not None, 30, interrupted, "the recorder")
             if recorder.proc.poll() is not None:
                 raise UserError(f"recorder exited with status {recorder.proc.returncode} (see {recorder.log_path})")
-        children.append(_spawn("coordinator", 0, common, rd.path))
+        children.append(_spawn("coordinator", 0, common + secret("coordinator"), rd.path))
         rd.write_json("processes.json", [{"role": c.role, "id": c.ident, "pid": c.proc.pid, "host": socket.gethostname(),
                                           "port": c.port, "log": str(c.log_path.relative_to(rd.path))}
                                          for c in children])
@@ -202,32 +208,38 @@ def register(app: typer.Typer) -> None:
             # message log (dnpg.recorder): a recorder process writes RUN_DIR/messages.mcap
             record: str = typer.Option("off", "--record", help="message log RUN_DIR/messages.mcap: sample | all | off"),
             record_every: int = typer.Option(10, "--record-every",
-                                             help="with --record sample: full vectors every R-th round")):
+                                             help="with --record sample: full vectors every R-th round"),
+            no_auth: bool = typer.Option(False, "--no-auth", help="no credentials and no access control (open router)")):
         """Run Algorithm 1 with one OS process per agent, an envserver, a coordinator and a Zenoh router."""
         from dnpg.recorder import check_record_options
         check_record_options(record, record_every)
-        s = launch(scenario, out, set_ or [], progress=not quiet, record=record, record_every=record_every)
+        s = launch(scenario, out, set_ or [], progress=not quiet, record=record, record_every=record_every,
+                   auth=not no_auth)
         print_summary(out, s)
 
     @app.command()
     def router(listen: str = typer.Option("tcp/127.0.0.1:7447", "--listen", help="endpoint to listen on"),
                ready_file: Optional[str] = typer.Option(None, "--ready-file"),
-               lease_ms: Optional[int] = typer.Option(None, "--lease-ms")):
+               lease_ms: Optional[int] = typer.Option(None, "--lease-ms"),
+               dictionary: Optional[str] = typer.Option(None, "--dictionary", help="user:password file: require authentication"),
+               acl: Optional[str] = typer.Option(None, "--acl", help="access_control JSON (dnpg.security)")):
         """A Zenoh router hosted in Python (every other process is its client)."""
         from dnpg.router import main as router_main
-        raise typer.Exit(router_main(listen, ready_file, lease_ms))
+        raise typer.Exit(router_main(listen, ready_file, lease_ms, dictionary, acl))
 
     @app.command()
-    def coordinator(connect: List[str] = ConnectOpt, run_dir: Path = RunDirOpt, run: Optional[str] = RunOpt):
+    def coordinator(connect: List[str] = ConnectOpt, run_dir: Path = RunDirOpt, run: Optional[str] = RunOpt,
+                    secret: Optional[Path] = SecretOpt):
         """The round clock: starts rounds, collects reports, writes metrics.jsonl and summary.json."""
         from dnpg.roles import coordinator_main
-        raise typer.Exit(coordinator_main(run_dir, connect, run))
+        raise typer.Exit(coordinator_main(run_dir, connect, run, secret))
 
     @app.command()
-    def envserver(connect: List[str] = ConnectOpt, run_dir: Path = RunDirOpt, run: Optional[str] = RunOpt):
+    def envserver(connect: List[str] = ConnectOpt, run_dir: Path = RunDirOpt, run: Optional[str] = RunOpt,
+                  secret: Optional[Path] = SecretOpt):
         """The world: samples transitions, routes private rewards, evaluates J."""
         from dnpg.roles import envserver_main
-        raise typer.Exit(envserver_main(run_dir, connect, run))
+        raise typer.Exit(envserver_main(run_dir, connect, run, secret))
 
     # message log (dnpg.recorder, dnpg.logs): the recorder process and `dnpg logs info/echo/stats`
     @app.command(hidden=True)
@@ -235,17 +247,18 @@ def register(app: typer.Typer) -> None:
                  record: str = typer.Option("sample", "--record", help="sample | all"),
                  every: int = typer.Option(10, "--every", help="with --record sample: full vectors every R-th round"),
                  ready_file: Optional[str] = typer.Option(None, "--ready-file"),
-                 out_file: Optional[Path] = typer.Option(None, "--out", help="log file (default RUN_DIR/messages.mcap)")):
+                 out_file: Optional[Path] = typer.Option(None, "--out", help="log file (default RUN_DIR/messages.mcap)"),
+                 secret: Optional[Path] = SecretOpt):
         """The message recorder: every message of the run to RUN_DIR/messages.mcap."""
         from dnpg.recorder_proc import recorder_main
-        raise typer.Exit(recorder_main(run_dir, connect, run, record, every, ready_file, out_file))
+        raise typer.Exit(recorder_main(run_dir, connect, run, record, every, ready_file, out_file, secret))
 
     from dnpg.logs import register as register_logs
     register_logs(app)
 
     @app.command()
     def agent(id_: int = typer.Option(..., "--id", help="agent id, 1..N"), connect: List[str] = ConnectOpt,
-              run_dir: Path = RunDirOpt, run: Optional[str] = RunOpt):
+              run_dir: Path = RunDirOpt, run: Optional[str] = RunOpt, secret: Optional[Path] = SecretOpt):
         """One agent: its private reward, critic W_i and actor theta_i."""
         from dnpg.roles import agent_main
-        raise typer.Exit(agent_main(run_dir, id_, connect, run))
+        raise typer.Exit(agent_main(run_dir, id_, connect, run, secret))

@@ -19,9 +19,21 @@ from typing import Callable
 import torch
 
 from dnpg import protocol as pr
+from dnpg.errors import UserError
 from dnpg.transport import Shell, client_config
 
 log = logging.getLogger("dnpg.node")
+
+
+def join(cfg, who: str, connect: list[str], user: str | None) -> Shell:
+    """Open the Shell; a router that refuses us (wrong or missing credentials) or is not there is one line."""
+    try:
+        return Shell(cfg)
+    except Exception as e:  # zenoh.ZError after connect/timeout_ms: the router never accepted the session
+        why = str(e).split(" at /")[0].split(". ")[-1]
+        raise UserError(f"{who}: cannot join the router at {', '.join(connect)} as "
+                        f"{user or 'an unauthenticated client'} ({why}): wrong or missing --secret, "
+                        f"or no router there") from None
 
 
 class Node:
@@ -42,7 +54,8 @@ class Node:
         self.lock = threading.Lock()
         self.inline_handler: Callable[[pr.Header], list] | None = None
         self.stop_received = threading.Event()
-        self.shell = Shell(client_config(connect, lease_ms=lease_ms, **(extra_json5 or {})))
+        self.shell = join(client_config(connect, lease_ms=lease_ms, **(extra_json5 or {})), f"{role} {ident}",
+                          connect, (extra_json5 or {}).get("transport/auth/usrpwd/user"))
         exprs = core.subscriptions()
         for expr in exprs + ([] if self.keys.stop in exprs else [self.keys.stop]):  # every process hears Stop once
             self.shell.subscribe(expr, self._on_sample)

@@ -21,16 +21,20 @@ log = logging.getLogger("dnpg.recorder")
 
 # ---- the recorder process -------------------------------------------------------------------
 def recorder_main(run_dir: Path, connect: list[str], run: str | None = None, record: str = "sample",
-                  every: int = 10, ready_file: str | None = None, out: Path | None = None) -> int:
+                  every: int = 10, ready_file: str | None = None, out: Path | None = None,
+                  secret: Path | None = None) -> int:
     """``dnpg recorder``: subscribe to ``dnpg/v1/<run>/**`` and write RUN_DIR/messages.mcap until a
     valid Stop (plus a quiet period) or SIGINT/SIGTERM; always finishes the file."""
     from dnpg.roles import load_run, setup_logging
     from dnpg.router import write_ready_file
-    from dnpg.transport import Shell, client_config
+    from dnpg.transport import client_config
     check_record_options(record, every)
     if record == "off":
         return 0
+    from dnpg.node import join
+    from dnpg.security import client_auth
     problem, run = load_run(run_dir, run)
+    auth = client_auth(secret)
     setup_logging("recorder", 0)
     # Zenoh's thread must get the GIL at once to enqueue a sample: while it waits, the router's queue towards
     # this client fills and (CongestionControl.BLOCK) holds back the run's own messages. Short GIL slices.
@@ -53,7 +57,7 @@ def recorder_main(run_dir: Path, connect: list[str], run: str | None = None, rec
 
     shell, intake, stopped_by = None, None, "error"
     try:
-        shell = Shell(client_config(connect))
+        shell = join(client_config(connect, **auth), "recorder", connect, auth.get("transport/auth/usrpwd/user"))
         intake = _Intake(shell, keys.all)
         shell.token(keys.alive("recorder", 0))
         if ready_file:

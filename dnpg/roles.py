@@ -18,6 +18,7 @@ from dnpg import protocol as pr
 from dnpg.config import load_scenario
 from dnpg.errors import UserError
 from dnpg.problem import Problem
+from dnpg.security import client_auth
 
 log = logging.getLogger("dnpg")
 
@@ -54,16 +55,18 @@ def _profiler():
     return prof
 
 
-def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None = None) -> int:
+def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None = None,
+               secret: Path | None = None) -> int:
     from agent.core import AgentCore
     from dnpg.node import Node
     problem, run = load_run(run_dir, run)
+    auth = client_auth(secret)  # a missing or unreadable secret file: one line, exit 2, before anything else
     if not 1 <= agent_id <= problem.n:
         raise UserError(f"unknown agent id {agent_id} (agents are 1..{problem.n})")
     setup_logging("agent", agent_id)
     core = AgentCore(problem, agent_id, run)
     timeout = problem.scenario.runtime.step_timeout_s
-    node = Node(core, "agent", agent_id, connect, run)
+    node = Node(core, "agent", agent_id, connect, run, extra_json5=auth)
     since = {"step": (core.round, core.t), "at": time.monotonic()}
 
     def tick() -> list:
@@ -94,13 +97,14 @@ def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None
     return 0
 
 
-def envserver_main(run_dir: Path, connect: list[str], run: str | None = None) -> int:
+def envserver_main(run_dir: Path, connect: list[str], run: str | None = None, secret: Path | None = None) -> int:
     from dnpg.node import Node
     from envserver.core import EnvCore
     problem, run = load_run(run_dir, run)
+    auth = client_auth(secret)
     setup_logging("envserver", 0)
     core = EnvCore(problem, run)
-    node = Node(core, "env", 0, connect, run)
+    node = Node(core, "env", 0, connect, run, extra_json5=auth)
     try:
         node.announce()
         node.loop(core.handle)
@@ -110,18 +114,19 @@ def envserver_main(run_dir: Path, connect: list[str], run: str | None = None) ->
     return 0
 
 
-def coordinator_main(run_dir: Path, connect: list[str], run: str | None = None) -> int:
+def coordinator_main(run_dir: Path, connect: list[str], run: str | None = None, secret: Path | None = None) -> int:
     from coordinator.core import CoordCore
     from coordinator.summary import build_summary
     from dnpg.node import Node
     from dnpg.rundir import RunDir
     problem, run = load_run(run_dir, run)
+    auth = client_auth(secret)
     setup_logging("coordinator", 0)
     sc = problem.scenario
     rd = RunDir(run_dir)
     (run_dir / "metrics.jsonl").write_text("")
     core = CoordCore(problem, run)
-    node = Node(core, "coord", 0, connect, run)
+    node = Node(core, "coord", 0, connect, run, extra_json5=auth)
     alive: set[str] = set()
     lost: list[str] = []
     want = {"env/0"} | {f"agent/{i}" for i in range(1, problem.n + 1)}

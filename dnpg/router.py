@@ -38,9 +38,17 @@ def write_ready_file(path: str, info: dict[str, Any]) -> None:
 
 
 def main(listen: str, ready_file: str | None = None, lease_ms: int | None = None,
-         **extra_json5: Any) -> int:
-    """Run the router until SIGINT/SIGTERM. ``extra_json5`` goes to :func:`router_config`
-    (later: ``transport/auth/usrpwd``, ``access_control``)."""
+         dictionary: str | None = None, acl: str | None = None, **extra_json5: Any) -> int:
+    """Run the router until SIGINT/SIGTERM. ``dictionary`` (``user:password`` lines) turns on
+    user/password authentication, ``acl`` (JSON, dnpg.security) access control; ``extra_json5``
+    goes to :func:`router_config`."""
+    from dnpg.errors import UserError
+    from dnpg.security import router_auth
+    try:
+        extra_json5 = {**router_auth(dictionary, acl), **extra_json5}
+    except UserError as e:
+        print(f"dnpg router: {e}", file=sys.stderr)
+        return 2
     stop = threading.Event()
 
     def _on_signal(signum: int, frame: Any) -> None:
@@ -79,7 +87,8 @@ def child_env() -> dict[str, str]:
 
 def spawn_router(listen: str, ready_file: str | Path, *, lease_ms: int | None = None,
                  log: IO[bytes] | int | None = subprocess.DEVNULL,
-                 timeout: float = 15.0) -> subprocess.Popen:
+                 timeout: float = 15.0, dictionary: str | Path | None = None,
+                 acl: str | Path | None = None) -> subprocess.Popen:
     """Start ``python -m dnpg.router`` and return once its ready file exists.
 
     Raises ``RuntimeError`` if it exits first, ``TimeoutError`` after ``timeout`` s; in
@@ -89,6 +98,8 @@ def spawn_router(listen: str, ready_file: str | Path, *, lease_ms: int | None = 
     cmd = [sys.executable, "-m", "dnpg.router", "--listen", listen, "--ready-file", str(ready)]
     if lease_ms is not None:
         cmd += ["--lease-ms", str(lease_ms)]
+    cmd += ["--dictionary", str(dictionary)] if dictionary is not None else []
+    cmd += ["--acl", str(acl)] if acl is not None else []
     proc = subprocess.Popen(cmd, cwd=ROOT, env=child_env(), stdout=log, stderr=subprocess.STDOUT)
     try:
         wait_until(lambda: ready.exists() or proc.poll() is not None, timeout,
@@ -138,5 +149,7 @@ if __name__ == "__main__":
     ap.add_argument("--listen", default="tcp/127.0.0.1:7447", help="Zenoh listen endpoint")
     ap.add_argument("--ready-file", default=None, help="JSON file written once listening")
     ap.add_argument("--lease-ms", type=int, default=None, help="transport/link/tx/lease")
+    ap.add_argument("--dictionary", default=None, help="user:password file (turns on authentication)")
+    ap.add_argument("--acl", default=None, help="access_control JSON (dnpg.security)")
     a = ap.parse_args()
-    sys.exit(main(a.listen, a.ready_file, a.lease_ms))
+    sys.exit(main(a.listen, a.ready_file, a.lease_ms, a.dictionary, a.acl))

@@ -21,8 +21,10 @@ def dnpg(*args: str, timeout: float = 300, check: bool = True) -> subprocess.Com
     return p
 
 
-def start(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([*DNPG, *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def start(*args: str, env: dict | None = None) -> subprocess.Popen:
+    """``dnpg ARGS`` in the background; ``env``: extra environment variables (e.g. DNPG_TEST_CHANNEL=1)."""
+    return subprocess.Popen([*DNPG, *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=None if env is None else {**os.environ, **env})
 
 
 def wait_for(pred, timeout: float, what: str, interval: float = 0.05) -> None:

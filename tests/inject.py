@@ -1,6 +1,8 @@
 """Publish hostile messages on a live run's keys (used by test_distributed). Prints the counts sent.
 
-usage: python tests/inject.py ROUTER_ENDPOINT RUN_ID
+usage: python tests/inject.py ROUTER_ENDPOINT RUN_ID [SECRET_FILE]
+(SECRET_FILE: the test channel's credentials, RUN_DIR/secrets/tester.secret of a run started with
+DNPG_TEST_CHANNEL=1; without one the router must be open, dnpg run --no-auth.)
 Every message goes to a key agent 1 listens on (agent/2/W, env/reward/1) and is malformed in
 exactly one way; none may change the run.
 """
@@ -12,6 +14,7 @@ import numpy as np
 import zenoh
 
 from dnpg import protocol as pr
+from dnpg.security import client_auth
 from dnpg.transport import client_config, open_session
 
 endpoint, run = sys.argv[1], sys.argv[2]
@@ -44,7 +47,7 @@ cases = {
     "run": [variant(run="some-other-run")],
 }
 sent = {k: 0 for k in cases}
-s = open_session(client_config([endpoint]))
+s = open_session(client_config([endpoint], **client_auth(sys.argv[3] if len(sys.argv) > 3 else None)))
 try:
     pub = s.declare_publisher(keys.W(2), congestion_control=zenoh.CongestionControl.BLOCK)
     for reason, payloads in cases.items():

@@ -77,11 +77,12 @@ def test_hostile_messages_rejected_and_result_unchanged(tmp_path):
     run_dir, sim_dir = tmp_path / "run", tmp_path / "sim"
     rounds = 300
     proc = start("run", "scenarios/path-1-1.toml", "--out", str(run_dir), "--set", f"train.rounds={rounds}", "--set", "critic.T_c=20",
-                 "--quiet")
+                 "--quiet", env={"DNPG_TEST_CHANNEL": "1"})  # the router's ACL lets only the test channel inject
     try:
         wait_for(lambda: metrics_rows(run_dir) >= 1, 120, "a round")
         info = json.loads((run_dir / "run.json").read_text())
-        inj = subprocess.run([sys.executable, str(ROOT / "tests" / "inject.py"), info["router"], info["run"]],
+        inj = subprocess.run([sys.executable, str(ROOT / "tests" / "inject.py"), info["router"], info["run"],
+                              str(run_dir / "secrets" / "tester.secret")],
                              capture_output=True, text=True, timeout=60)
         assert inj.returncode == 0, inj.stderr
         injected = json.loads(inj.stdout)
