@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
 import torch
 
 from agent import steps
@@ -19,6 +20,25 @@ from dnpg import protocol as pr
 from dnpg.emit import Emitter, Out, digest
 from dnpg.features import action_features, features
 from dnpg.problem import Problem
+
+
+def agent_neighbours(problem: Problem, i: int) -> list[int]:
+    """Every agent whose W agent i mixes in some graph of the schedule (none if isolated for the whole run)."""
+    cut = set(problem.scenario.topology.isolate)  # isolated for the whole run: no link at all
+    if i in cut:
+        return []
+    return sorted({j for g in problem.schedule.graphs for j in g.neighbours(i)} - cut)
+
+
+def _agent_set(ids: list[int], n: int) -> bool:
+    return len(set(ids)) == len(ids) and all(1 <= j <= n for j in ids)
+
+
+def in_critic_ball(W: pr.Tensor, W0: np.ndarray, radius: float) -> bool:
+    """Every block of W within B/sqrt(N) of W(0), as the projection S_B^W leaves it (1e-9 relative slack)."""
+    diff = np.frombuffer(W.data, "<f8").reshape(W.shape) - W0
+    with np.errstate(over="ignore"):  # inf is out of the ball
+        return bool((np.einsum("jrd,jrd->j", diff, diff) <= (radius * (1 + 1e-9)) ** 2).all())
 
 
 class AgentCore(Emitter):
@@ -42,13 +62,13 @@ class AgentCore(Emitter):
         self.stats = {"W_sent": 0, "W_received": 0, "missed": 0}
         self.rejected: dict[str, int] = {}  # the shell's rejection counters (shared object), for reports
         self._rows: dict[tuple, list[tuple[int, float]]] = {}  # mixing rows by (phase, isolated, missing)
+        self.neighbours = frozenset(agent_neighbours(problem, agent_id))  # whose W_j this agent ever mixes
+        self._W0 = self.init.W0.numpy()
 
     # ---- wiring ----------------------------------------------------------------------------
     def subscriptions(self) -> list[str]:
         k = self.keys
-        cut = set(self.p.scenario.topology.isolate)  # isolated for the whole run: no link at all
-        nbrs = [] if self.i in cut else sorted({j for g in self.p.schedule.graphs for j in g.neighbours(self.i)} - cut)
-        return [k.round, k.stop, k.batch, k.reward(self.i)] + [k.W(j) for j in nbrs]
+        return [k.round, k.stop, k.batch, k.reward(self.i)] + [k.W(j) for j in sorted(self.neighbours)]
 
     # ---- validation of what decoded fine but does not fit this run ---------------------------
     def _reject(self, reason: str) -> list[Out]:
@@ -56,21 +76,52 @@ class AgentCore(Emitter):
         return []
 
     def _fits(self, msg: pr.Header) -> str | None:
-        """None if the message fits this run's shapes and round window, else the rejection reason."""
+        """None if the message fits this run's shapes, ranges and round window, else the rejection reason.
+        Nothing a legitimate peer sends is ever rejected: each window is what the round protocol allows."""
         world, n, T_c = self.p.world, self.p.n, self.T_c
         if isinstance(msg, pr.WMsg):
             if msg.W.shape != list(self.W.shape) or msg.W.dtype != "<f8":
                 return "shape"
+            j = int(msg.sender.split("/")[1])
+            if j not in self.neighbours:
+                return "sender"
             if not (self.round <= msg.round <= self.round + 1 and msg.step < T_c):
                 return "window"
+            if msg.round == self.round and msg.step < max(self.t, 0):
+                return "stale"  # a step already mixed (e.g. without it, after its deadline)
+            if j in self.inbox.get((msg.round, msg.step), ()):
+                return "duplicate"  # the first W_j(t) counts; a second one cannot replace it
+            if not in_critic_ball(msg.W, self._W0, self.init.radius):
+                return "range"  # every W_j(t) a peer sends is projected onto S_B^W
         elif isinstance(msg, pr.Reward):
-            if msg.r.shape != [T_c]:
+            if msg.r.shape != [T_c] or msg.r.dtype != "<f8":
                 return "shape"
+            if msg.agent != self.i:
+                return "sender"
+            if msg.round != self.round:
+                return "window"
+            if self.reward is not None:
+                return "duplicate"
+            c = self.p.scenario.env
+            r = msg.r.numpy()
+            if r.size and (r.max() > 0.0 or r.min() < -(c.r_cost + c.r_collision)):
+                return "range"  # r_i is 0, -r_cost or -r_cost - (p/N) r_collision
+        elif isinstance(msg, pr.RoundStart):
+            if msg.round <= self.round:
+                return "duplicate"
+            if msg.round != self.round + 1 or (self.round >= 0 and self.done_round < self.round):
+                return "window"  # round k+1 starts only after every report of round k (ours included)
+            if not _agent_set(msg.live, n) or not _agent_set(msg.isolated, n):
+                return "range"
         elif isinstance(msg, pr.Batch):
             want = {"s": [T_c, n], "a": [T_c, n], "s2": [T_c, n], "a2": [T_c, n],
                     "bs": [self.p.scenario.actor.batch, n], "ba": [self.p.scenario.actor.batch, n]}
             if any(getattr(msg, f).shape != shp or getattr(msg, f).dtype != "<i8" for f, shp in want.items()):
                 return "shape"
+            if msg.round != self.round:
+                return "window"
+            if self.batch is not None:
+                return "duplicate"
             for sf, af in (("s", "a"), ("s2", "a2"), ("bs", "ba")):
                 st, ac = getattr(msg, sf).numpy(), getattr(msg, af).numpy()
                 if st.min() < 0 or st.max() >= world.n_nodes or ac.min() < 0 or (ac >= world.n_actions[st]).any():
@@ -100,8 +151,6 @@ class AgentCore(Emitter):
             return []
         if isinstance(msg, pr.WMsg):
             j = int(msg.sender.split("/")[1])
-            if msg.round < self.round or (msg.round == self.round and msg.step < max(self.t, 0)):
-                return []  # stale
             self.inbox.setdefault((msg.round, msg.step), {})[j] = msg.W
             self.stats["W_received"] += 1
             return self._advance()

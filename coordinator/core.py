@@ -32,6 +32,8 @@ class CoordCore(Emitter):
         self.finished = False
         self.J_initial: float | None = None
         self.J_final: float | None = None
+        self.eval_seen: set[int] = set()
+        self.rejected: dict[str, int] = {}  # misfit messages (the shell shares its counter here)
 
     def subscriptions(self) -> list[str]:
         return [self.keys.report("*"), self.keys.eval]
@@ -46,8 +48,33 @@ class CoordCore(Emitter):
         return [self._out(self.keys.round, pr.RoundStart, round=k, live=self.live, isolated=self.isolated,
                           final=k >= self.K)]
 
+    def _fits(self, msg: pr.Header) -> str | None:
+        """None if a Report / Eval fits the round protocol (sender, round window, no duplicate), else why not."""
+        if isinstance(msg, pr.Report):
+            i = int(msg.sender.split("/")[1])
+            if i not in self.live:
+                return "sender"
+            if msg.round != self.round:
+                return "window"  # round k+1 starts only once every Report(k) is in
+            if i in self.reports.get(msg.round, {}):
+                return "duplicate"
+        elif isinstance(msg, pr.Eval):
+            if not self.round - 1 <= msg.round <= self.round:
+                return "window"  # Eval(k) follows RoundStart(k); it may trail the reports of round k
+            if msg.round in self.eval_seen:
+                return "duplicate"
+            if len(msg.forward_prob) not in (0, self.p.n):
+                return "shape"
+        return None
+
     def handle(self, msg: pr.Header, now: float) -> list[Out]:
         out: list[Out] = []
+        reason = self._fits(msg)
+        if reason is not None:
+            self.rejected[reason] = self.rejected.get(reason, 0) + 1
+            return []
+        if isinstance(msg, pr.Eval):
+            self.eval_seen.add(msg.round)
         if isinstance(msg, pr.Report):
             i = int(msg.sender.split("/")[1])
             self.reports.setdefault(msg.round, {})[i] = msg

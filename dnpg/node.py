@@ -36,6 +36,21 @@ def join(cfg, who: str, connect: list[str], user: str | None) -> Shell:
                         f"or no router there") from None
 
 
+class RejectCounter(Counter):
+    """Rejections by reason; every increment is logged (the first 20 of a reason, then every 1000th).
+    Cores write their misfits (shape, window, range, duplicate, ...) into the same object."""
+
+    def __setitem__(self, reason: str, count: int) -> None:
+        super().__setitem__(reason, count)
+        if count <= 20 or count % 1000 == 0:
+            log.warning("rejected message: %s%s (%d so far)", reason, self.__dict__.get("detail", ""), count)
+        self.__dict__["detail"] = ""
+
+    def add(self, reason: str, detail: str) -> None:
+        self.__dict__["detail"] = f" ({detail})"
+        self[reason] += 1
+
+
 class Node:
     def __init__(self, core, role: str, ident: int | str, connect: list[str], run: str,
                  lease_ms: int | None = None, extra_json5: dict | None = None):
@@ -46,10 +61,12 @@ class Node:
         self.core, self.role, self.ident = core, role, ident
         self.keys = pr.Keys(run)
         self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
-        self.rejected: Counter[str] = Counter()
+        self.rejected: Counter[str] = RejectCounter()
         if hasattr(core, "rejected"):  # the core counts misfits (shape, window, range) in the same counter
             core.rejected = self.rejected
         self.accepted = 0
+        # payload cap before decoding: the largest message this problem can need, with headroom
+        self.max_bytes = pr.message_cap(core.p) if hasattr(core, "p") else pr.MAX_MESSAGE_BYTES
         self.stopped_by: str | None = None
         self.lock = threading.Lock()
         self.inline_handler: Callable[[pr.Header], list] | None = None
@@ -102,12 +119,10 @@ class Node:
 
     def _validate(self, key: str, payload: bytes) -> pr.Header | None:
         try:
-            msg = pr.decode(payload)
+            msg = pr.decode(payload, self.max_bytes)
             pr.check(self.keys, key, msg)
         except pr.ProtocolError as e:
-            self.rejected[e.reason] += 1
-            if self.rejected[e.reason] <= 20 or self.rejected[e.reason] % 1000 == 0:
-                log.warning("rejected message on %s: %s (%d so far)", key, e, self.rejected[e.reason])
+            self.rejected.add(e.reason, f"on {key}: {e}")
             return None
         self.accepted += 1
         return msg

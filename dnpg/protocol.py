@@ -13,11 +13,12 @@ from typing import Annotated, Literal, Union
 import msgpack
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBytes, TypeAdapter, ValidationError, model_validator
 
 VERSION = 1
 PREFIX = f"dnpg/v{VERSION}"
-MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # without a problem to size them (see message_cap)
+DIGEST = r"^[0-9a-f]{64}$"
 
 
 class ProtocolError(ValueError):
@@ -30,10 +31,10 @@ class ProtocolError(ValueError):
 
 # ---- tensors ----------------------------------------------------------------------------------
 class Tensor(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
     dtype: Literal["<f8", "<i8"]
     shape: list[Annotated[int, Field(ge=0)]]
-    data: bytes
+    data: StrictBytes
 
     @model_validator(mode="after")
     def _check(self) -> "Tensor":
@@ -61,7 +62,8 @@ class Tensor(BaseModel):
 
 # ---- messages ---------------------------------------------------------------------------------
 class Header(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: no coercion ("3" or 3.0 is not a round, "x" is not bytes); floats must be finite
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
     v: Literal[1] = VERSION
     run: str = Field(max_length=128)
     sender: str = Field(max_length=64)  # "agent/<i>", "env", "coord", "cli"
@@ -73,14 +75,14 @@ class Header(BaseModel):
 class RoundStart(Header):
     """coordinator -> all: round k starts (final: no batch, only evaluate theta(K))."""
     kind: Literal["round"] = "round"
-    live: list[int]
-    isolated: list[int] = []
+    live: list[int] = Field(max_length=4096)
+    isolated: list[int] = Field([], max_length=4096)
     final: bool = False
 
 
 class Stop(Header):
     kind: Literal["stop"] = "stop"
-    reason: str = ""
+    reason: str = Field("", max_length=200)
 
 
 class Theta(Header):
@@ -121,19 +123,20 @@ class Report(Header):
     critic_s: float = Field(ge=0)
     actor_s: float = Field(ge=0)
     missed: int = Field(0, ge=0)
-    rejected: dict[str, int] = {}  # messages this agent's shell rejected so far, by reason
-    theta_digest: str = Field(max_length=64)
-    W_digest: str = Field(max_length=64)
+    rejected: dict[Annotated[str, Field(max_length=32)], Annotated[int, Field(ge=0)]] = Field({}, max_length=64)
+    # messages this agent's shell rejected so far, by reason
+    theta_digest: str = Field(pattern=DIGEST)
+    W_digest: str = Field(pattern=DIGEST)
 
 
 class Eval(Header):
     """envserver -> coordinator: J of theta(k) (round = k), its gradient norm, consensus error."""
     kind: Literal["eval"] = "eval"
     J: float | None = None  # None: not an evaluation round (train.eval_every)
-    J_half_width: float = 0.0  # 95% half-width of a Monte Carlo J (0: exact)
-    grad_norm: float | None = None
-    consensus_error: float
-    forward_prob: list[float] = []  # per agent, 1 - pi_i(stay | s_0)
+    J_half_width: float = Field(0.0, ge=0)  # 95% half-width of a Monte Carlo J (0: exact)
+    grad_norm: float | None = Field(None, ge=0)
+    consensus_error: float = Field(ge=0)
+    forward_prob: list[float] = Field([], max_length=4096)  # per agent, 1 - pi_i(stay | s_0)
 
 
 Message = Annotated[Union[RoundStart, Stop, Theta, Batch, Reward, WMsg, Report, Eval], Field(discriminator="kind")]
@@ -174,8 +177,17 @@ def _fast_W(data: dict) -> WMsg | None:
                                 W=Tensor.model_construct(dtype="<f8", shape=t["shape"], data=t["data"]))
 
 
-def decode(payload: bytes) -> Header:
-    if len(payload) > MAX_MESSAGE_BYTES:
+def message_cap(problem) -> int:
+    """The largest payload any message of this problem can need, with generous headroom: anything
+    bigger is rejected (reason "size") before msgpack sees it."""
+    sc, n = problem.scenario, problem.n
+    W = problem.init.W0.numel()
+    floats = max(W + W // n, 4 * sc.critic.T_c * n + 2 * sc.actor.batch * n, sc.critic.T_c, 3 * n)
+    return 2 * 8 * floats + 64 * 1024
+
+
+def decode(payload: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> Header:
+    if len(payload) > max_bytes:
         raise ProtocolError("size", f"{len(payload)} bytes")
     try:
         data = msgpack.unpackb(payload, raw=False, strict_map_key=True)
@@ -183,8 +195,9 @@ def decode(payload: bytes) -> Header:
         raise ProtocolError("msgpack", type(e).__name__) from None
     if not isinstance(data, dict):
         raise ProtocolError("schema", "not a map")
-    if data.get("v") != VERSION:
-        raise ProtocolError("version", repr(data.get("v"))[:20])
+    v = data.get("v")
+    if type(v) is not int or v != VERSION:  # True == 1 in Python: not a version
+        raise ProtocolError("version", repr(v)[:20])
     if data.get("kind") == "W":
         fast = _fast_W(data)
         if fast is not None:
@@ -193,7 +206,8 @@ def decode(payload: bytes) -> Header:
         return _ADAPTER.validate_python(data)
     except ValidationError as e:
         err = e.errors()[0]
-        reason = "nonfinite" if "non-finite" in err["msg"] else "shape" if "tensor" in err["msg"] else "schema"
+        reason = "nonfinite" if "non-finite" in err["msg"] or err["type"] == "finite_number" \
+            else "shape" if "tensor" in err["msg"] else "schema"
         raise ProtocolError(reason, f"{'.'.join(map(str, err['loc']))}: {err['msg']}"[:200]) from None
 
 
@@ -232,16 +246,33 @@ class Keys:
         return f"{self.root}/control/{what}"
 
 
+_KIND = {("clock", "round"): "round", ("clock", "stop"): "stop", ("env", "batch"): "batch", ("env", "eval"): "eval",
+         ("env", "reward"): "reward", ("agent", "theta"): "theta", ("agent", "W"): "W", ("agent", "report"): "report"}
+
+
+def _agent_id(chunk: str) -> bool:
+    """A canonical agent id: 1, 2, ... (not 01, +1, 1.0: another spelling of a key is another key)."""
+    return chunk.isascii() and chunk.isdigit() and chunk[0] != "0"
+
+
 def expected_sender(keys: Keys, key: str) -> str | None:
     """The only sender allowed to publish on ``key`` (None: unknown key)."""
-    rel = key.removeprefix(keys.root + "/").split("/")
-    if rel[:1] == ["clock"]:
+    if not key.startswith(keys.root + "/"):
+        return None
+    rel = key[len(keys.root) + 1:].split("/")
+    if rel in (["clock", "round"], ["clock", "stop"]):
         return "coord"
-    if rel[:1] == ["env"]:
+    if rel in (["env", "batch"], ["env", "eval"]) or (rel[:2] == ["env", "reward"] and len(rel) == 3 and _agent_id(rel[2])):
         return "env"
-    if rel[:1] == ["agent"] and len(rel) == 3:
+    if rel[:1] == ["agent"] and len(rel) == 3 and _agent_id(rel[1]) and rel[2] in ("theta", "W", "report"):
         return f"agent/{rel[1]}"
     return None
+
+
+def expected_kind(keys: Keys, key: str) -> str | None:
+    """The only message kind that travels on ``key``."""
+    rel = key[len(keys.root) + 1:].split("/")
+    return _KIND.get((rel[0], rel[-1] if rel[0] == "agent" else rel[1])) if len(rel) >= 2 else None
 
 
 def check(keys: Keys, key: str, msg: Header) -> None:
@@ -251,5 +282,7 @@ def check(keys: Keys, key: str, msg: Header) -> None:
     want = expected_sender(keys, key)
     if want is None or msg.sender != want:
         raise ProtocolError("sender", f"{msg.sender!r} on {key}")
+    if msg.kind != expected_kind(keys, key):
+        raise ProtocolError("kind", f"{msg.kind!r} on {key}")
     if isinstance(msg, Reward) and key != keys.reward(msg.agent):
         raise ProtocolError("sender", f"reward for {msg.agent} on {key}")

@@ -110,19 +110,12 @@ def client_auth(secret: str | Path | None) -> dict:
 
 
 # ---- the access-control list ------------------------------------------------------------------
-def agent_neighbours(problem, i: int) -> list[int]:
-    """Every agent whose W agent i ever mixes (what AgentCore.subscriptions listens to)."""
-    cut = set(problem.scenario.topology.isolate)
-    if i in cut:
-        return []
-    return sorted({j for g in problem.schedule.graphs for j in g.neighbours(i)} - cut)
-
-
 def permissions(problem, run: str, test_channel: bool = False) -> dict[str, dict[str, list[str]]]:
     """user -> {"publish", "subscribe", "token", "watch"}: the key expressions each may use."""
     k = pr.Keys(run)
     root = k.root
     public = [k.round, k.stop, k.batch]
+    from agent.core import agent_neighbours  # the same neighbour set the agent subscribes to
     perms: dict[str, dict[str, list[str]]] = {}
     for i in range(1, problem.n + 1):
         perms[user_name("agent", i)] = {

@@ -7,8 +7,10 @@
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 
+from agent.core import in_critic_ball
 from dnpg import protocol as pr
 from dnpg.emit import Emitter, Out
 from dnpg.problem import Problem
@@ -29,27 +31,53 @@ class EnvCore(Emitter):
         self.evaluated: set[int] = set()
         self.sampled: set[int] = set()
         self.rejected: dict[str, int] = {}  # misfit messages (the shell shares its counter here)
+        self._W0 = problem.init.W0.numpy()
+        self._theta0 = [problem.init.theta0(i).numpy() for i in range(1, problem.n + 1)]
 
     def subscriptions(self) -> list[str]:
         return [self.keys.round, self.keys.stop, self.keys.theta("*")]
 
 
-    def handle(self, msg: pr.Header) -> list[Out]:
+    def _fits(self, msg: pr.Header) -> str | None:
+        """None if a Theta / RoundStart fits this run (shapes, agent ids, rounds, parameter balls), else why not."""
+        init, n = self.p.init, self.p.n
+        last = max(self.starts, default=-1)
         if isinstance(msg, pr.Theta):
-            init = self.p.init
-            if msg.theta.shape != list(init.W0.shape[1:]) or msg.W.shape != list(init.W0.shape):
-                self.rejected["shape"] = self.rejected.get("shape", 0) + 1
-                return []
-            if msg.round > max(self.starts, default=0) + 1:
-                self.rejected["window"] = self.rejected.get("window", 0) + 1
-                return []
+            if msg.theta.shape != list(init.W0.shape[1:]) or msg.W.shape != list(init.W0.shape) \
+                    or msg.theta.dtype != "<f8" or msg.W.dtype != "<f8":
+                return "shape"
             i = int(msg.sender.split("/")[1])
-            if msg.round not in self.evaluated:
-                self.thetas.setdefault(msg.round, {})[i] = msg
+            if not 1 <= i <= n:
+                return "sender"
+            if msg.round > last + 1:
+                return "window"  # theta_i(k) follows RoundStart(k), which may still be on its way here
+            if msg.round in self.evaluated or i in self.thetas.get(msg.round, {}):
+                return "duplicate"
+            theta = np.frombuffer(msg.theta.data, "<f8") - self._theta0[i - 1].ravel()
+            with np.errstate(over="ignore"):  # 1e300**2 = inf: out of the ball, as it should be
+                far = not float(np.dot(theta, theta)) <= (init.radius * (1 + 1e-9)) ** 2
+            if far or not in_critic_ball(msg.W, self._W0, init.radius):
+                return "range"  # theta_i and W_i are projected onto their balls
         elif isinstance(msg, pr.RoundStart):
-            self.starts[msg.round] = msg
-        else:
+            if msg.round in self.starts:
+                return "duplicate"
+            if msg.round != last + 1:
+                return "window"
+            if len(set(msg.live)) != len(msg.live) or not all(1 <= j <= n for j in msg.live + msg.isolated):
+                return "range"
+        return None
+
+    def handle(self, msg: pr.Header) -> list[Out]:
+        if not isinstance(msg, (pr.Theta, pr.RoundStart)):
             return []
+        reason = self._fits(msg)
+        if reason is not None:
+            self.rejected[reason] = self.rejected.get(reason, 0) + 1
+            return []
+        if isinstance(msg, pr.Theta):
+            self.thetas.setdefault(msg.round, {})[int(msg.sender.split("/")[1])] = msg
+        else:
+            self.starts[msg.round] = msg
         return self._progress()
 
     def _progress(self) -> list[Out]:
