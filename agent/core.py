@@ -87,8 +87,6 @@ class AgentCore(Emitter):
                 return "sender"
             if not (self.round <= msg.round <= self.round + 1 and msg.step < T_c):
                 return "window"
-            if msg.round == self.round and msg.step < max(self.t, 0):
-                return "stale"  # a step already mixed (e.g. without it, after its deadline)
             if j in self.inbox.get((msg.round, msg.step), ()):
                 return "duplicate"  # the first W_j(t) counts; a second one cannot replace it
             if not in_critic_ball(msg.W, self._W0, self.init.radius):
@@ -151,6 +149,8 @@ class AgentCore(Emitter):
             return []
         if isinstance(msg, pr.WMsg):
             j = int(msg.sender.split("/")[1])
+            if msg.round == self.round and msg.step < max(self.t, 0):
+                return []  # stale, not an error: every subscriber of W_j gets it, needed at step t or not
             self.inbox.setdefault((msg.round, msg.step), {})[j] = msg.W
             self.stats["W_received"] += 1
             return self._advance()
