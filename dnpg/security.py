@@ -31,8 +31,7 @@ import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
-from dnpg import protocol as pr
-from dnpg.errors import UserError
+from dnpg.errors import UserError  # light imports only: the router process loads this module (no torch)
 
 SECRETS_DIR = "secrets"
 DICTIONARY = "router.dictionary"
@@ -112,10 +111,11 @@ def client_auth(secret: str | Path | None) -> dict:
 # ---- the access-control list ------------------------------------------------------------------
 def permissions(problem, run: str, test_channel: bool = False) -> dict[str, dict[str, list[str]]]:
     """user -> {"publish", "subscribe", "token", "watch"}: the key expressions each may use."""
+    from agent.core import agent_neighbours  # the same neighbour set the agent subscribes to
+    from dnpg import protocol as pr
     k = pr.Keys(run)
     root = k.root
     public = [k.round, k.stop, k.batch]
-    from agent.core import agent_neighbours  # the same neighbour set the agent subscribes to
     perms: dict[str, dict[str, list[str]]] = {}
     for i in range(1, problem.n + 1):
         perms[user_name("agent", i)] = {

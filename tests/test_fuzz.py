@@ -1,0 +1,209 @@
+"""Fuzz: hostile payloads never crash a core, never stall a run and never change its result.
+
+In-process (fast): a serial run over the wire codec, where every legitimate message is preceded by
+mutants of itself (tests/mutate.py) and followed by an exact replay, each fed through decode + check +
+the receiving cores, >= 10,000 per message type. Every mutant must be rejected with a reason (or be
+a valid message from its legitimate sender, which no receiver can tell apart without signatures:
+those are counted and not delivered), no exception may escape, and the final digests must equal a
+clean serial run's.
+
+Live: the same mutator, restricted to defects every receiver detects whatever its state
+(mutate.DEFINITE), publishes into a real ``dnpg run`` of path-1-1 over the test channel
+(DNPG_TEST_CHANNEL=1); the run must finish with the serial run's digests.
+"""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from agent.core import AgentCore
+from coordinator.core import CoordCore
+from dnpg import protocol as pr
+from dnpg.bus import key_matches
+from dnpg.config import load_scenario
+from dnpg.problem import Problem
+from dnpg.serial import run_serial
+from envserver.core import EnvCore
+from tests import mutate
+from tests.e2e import ROOT, dnpg, kill_all, metrics_rows, start, wait_for
+
+RUN = "fuzz-run"
+OVERRIDES = ["critic.T_c=3", "actor.batch=3", "train.rounds=2"]
+KINDS = ("round", "stop", "theta", "batch", "reward", "W", "report", "eval")
+
+
+def fuzzed_serial(problem: Problem, per_type: int | None, seed: int = 0):
+    """A serial run over the codec; with ``per_type``, every delivery is surrounded by hostile payloads.
+    Returns (coordinator core, {kind: Counter(outcome)}, legit message counts by kind)."""
+    keys = pr.Keys(RUN)
+    cap = pr.message_cap(problem)
+    coord, env = CoordCore(problem, RUN), EnvCore(problem, RUN)
+    agents = [AgentCore(problem, i, RUN) for i in range(1, problem.n + 1)]
+    for c in [coord, env, *agents]:
+        c.rejected = Counter()
+    subs = [(e, c) for c in [coord, env, *agents] for e in c.subscriptions()]
+    rng = np.random.default_rng(seed)
+    outcomes: dict[str, Counter] = {k: Counter() for k in KINDS}
+    legit: Counter = Counter()
+    budget = dict(per_type=per_type, counts=None)
+    queue: list[tuple[str, bytes]] = []
+    t0 = time.perf_counter()
+
+    def handle(core, msg):
+        return core.handle(msg, time.perf_counter() - t0) if core is coord else core.handle(msg)
+
+    def deliver(key: str, payload: bytes) -> None:
+        msg = pr.decode(payload, cap)
+        pr.check(keys, key, msg)
+        legit[msg.kind] += 1
+        for e, c in subs:
+            if key_matches(e, key):
+                for o in handle(c, msg):
+                    queue.append((o.key, pr.encode(o.msg)))
+
+    def hostile(key: str, payload: bytes, kind: str, receivers: list) -> None:
+        """One hostile payload: it must be rejected by the codec / check or by every core it reaches."""
+        try:
+            msg = pr.decode(payload, cap)
+            pr.check(keys, key, msg)
+        except pr.ProtocolError as e:
+            outcomes[kind][e.reason] += 1
+            return
+        fitting = [c for c in receivers if _fits(c, msg) is None]
+        if fitting:  # valid from its legitimate sender for at least one receiver: indistinguishable, not delivered
+            outcomes[kind]["valid (not delivered)"] += 1
+            return
+        for c in receivers:
+            before = sum(c.rejected.values())
+            assert handle(c, msg) == [], (kind, msg)
+            assert sum(c.rejected.values()) == before + 1, (kind, msg)
+        outcomes[kind][_fits(receivers[0], msg)] += 1
+
+    def flood(key: str, payload: bytes, replay: bool) -> None:
+        receivers = [c for e, c in subs if key_matches(e, key)]
+        kind = pr.decode(payload).kind
+        n = math.ceil(budget["per_type"] / budget["counts"][kind])
+        if replay:
+            if kind != "stop":
+                hostile(key, payload, kind, receivers)  # an exact replay: a duplicate or out of its window
+            return
+        for m in mutate.mutants(payload, rng, n, cap):
+            hostile(key, m, kind, receivers)
+
+    for o in coord.start(0.0):
+        queue.append((o.key, pr.encode(o.msg)))
+    if per_type is not None:
+        _, _, budget["counts"] = fuzzed_serial(problem, None)
+    while queue:  # to the end: the final Stop too
+        key, payload = queue.pop(0)
+        if per_type is not None:
+            flood(key, payload, replay=False)
+        deliver(key, payload)
+        if per_type is not None:
+            flood(key, payload, replay=True)
+        coord.drain_rows()
+    assert coord.finished, "the run stalled"
+    return coord, outcomes, legit
+
+
+def _fits(core, msg) -> str | None:
+    if isinstance(msg, pr.Stop):
+        return None  # Stop from the coordinator on clock/stop: always valid
+    return core._fits(msg)
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return Problem(load_scenario(ROOT / "scenarios" / "path-1-1.toml", OVERRIDES))
+
+
+def test_cores_survive_10000_mutants_per_message_type(problem, tmp_path):
+    """>= 10,000 mutated payloads per message type through decode + check + the cores: every one is
+    rejected with a reason (or is indistinguishable from its sender's real message), nothing escapes,
+    and the run's digests equal the clean serial run's."""
+    t0 = time.perf_counter()
+    coord, outcomes, legit = fuzzed_serial(problem, per_type=10_000, seed=1)
+    took = time.perf_counter() - t0
+    ref = run_serial(problem, tmp_path / "ref", run=RUN, progress=False)
+    assert {str(k): v for k, v in coord.last_digests.items()} == {str(k): v for k, v in ref["digests"].items()}
+    assert coord.J_final == ref["J_final"]
+    for kind in KINDS:
+        total = sum(outcomes[kind].values())
+        assert total >= 10_000, (kind, total)
+        # most mutants must be caught, not waved through as "valid"
+        assert outcomes[kind]["valid (not delivered)"] < 0.2 * total, (kind, outcomes[kind])
+    print(json.dumps({"seconds": round(took, 1), "legit": dict(legit),
+                      "outcomes": {k: dict(v) for k, v in outcomes.items()}}))
+    for reason in ("msgpack", "schema", "version", "run", "sender", "kind", "shape", "nonfinite", "size", "window",
+                   "duplicate", "range"):
+        assert sum(o[reason] for o in outcomes.values()) > 0, reason
+
+
+def test_every_reason_reaches_the_metrics_counter(problem):
+    """A rejection inside a core is counted in the shared counter the shell reports (rejected in metrics)."""
+    core = AgentCore(problem, 1, RUN)
+    core.rejected = Counter()
+    keys = pr.Keys(RUN)
+    W = pr.WMsg(run=RUN, sender="agent/2", round=0, step=0, W=pr.Tensor.of(np.full(tuple(core.W.shape), 1e6)))
+    pr.check(keys, keys.W(2), W)
+    assert core.handle(W) == [] and core.rejected == {"range": 1}
+
+
+# ---- live ----------------------------------------------------------------------------------
+def live_fuzz(tmp_path, per_type: int, rounds: int) -> dict:
+    run_dir, sim_dir = tmp_path / "run", tmp_path / "sim"
+    sets = ["--set", f"train.rounds={rounds}", "--set", "critic.T_c=5"]
+    proc = start("run", "scenarios/path-1-1.toml", "--out", str(run_dir), *sets, "--quiet",
+                 env={"DNPG_TEST_CHANNEL": "1"})
+    inj = None
+    try:
+        wait_for(lambda: (run_dir / "run.json").exists() and (run_dir / "secrets" / "tester.secret").exists(), 120,
+                 "the run's test channel")
+        info = json.loads((run_dir / "run.json").read_text())
+        inj = subprocess.Popen([sys.executable, str(ROOT / "tests" / "fuzz_inject.py"), info["router"], info["run"],
+                                str(run_dir / "secrets" / "tester.secret"), str(per_type)],
+                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        out, err = inj.communicate(timeout=900)
+        assert inj.returncode == 0, err
+        sent = json.loads(out.strip().splitlines()[-1])
+        proc.wait(timeout=600)
+        assert proc.returncode == 0, proc.stderr.read()
+    finally:
+        kill_all(run_dir, proc, *([inj] if inj else []))
+    dnpg("sim", "scenarios/path-1-1.toml", "--out", str(sim_dir), *sets, "--quiet")
+    run_s, sim_s = (json.loads((d / "summary.json").read_text()) for d in (run_dir, sim_dir))
+    assert run_s["digests"] == sim_s["digests"]
+    assert metrics_rows(run_dir) == rounds
+    rejected = Counter()
+    for p in (run_dir / "logs").glob("*.log"):
+        assert "Traceback" not in p.read_text(), p
+    for row in (json.loads(line) for line in open(run_dir / "metrics.jsonl")):
+        rejected = Counter(row["rejected"])  # cumulative per agent, summed over agents: the last row has it all
+    return {"sent": sent, "agents_rejected": dict(rejected), "coordinator_rejected": run_s.get("rejected", {})}
+
+
+@pytest.mark.e2e
+def test_live_run_survives_fuzz(tmp_path):
+    """A live dnpg run (9 processes) under a flood of definite-defect mutants on every key: it finishes
+    with the serial run's digests, no process crashes, the agents count what they rejected."""
+    t0 = time.monotonic()
+    res = live_fuzz(tmp_path, per_type=300, rounds=3)
+    assert all(n >= 300 for n in res["sent"]["by_kind"].values()), res["sent"]
+    assert sum(res["agents_rejected"].values()) > 0
+    print(json.dumps({**res, "seconds": round(time.monotonic() - t0, 1)}))
+
+
+@pytest.mark.e2e
+@pytest.mark.slow
+def test_live_run_survives_10000_mutants_per_type(tmp_path):
+    t0 = time.monotonic()
+    res = live_fuzz(tmp_path, per_type=10_000, rounds=20)
+    assert all(n >= 10_000 for n in res["sent"]["by_kind"].values()), res["sent"]
+    print(json.dumps({**res, "seconds": round(time.monotonic() - t0, 1)}))
