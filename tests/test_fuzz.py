@@ -157,7 +157,30 @@ def test_every_reason_reaches_the_metrics_counter(problem):
 
 
 # ---- live ----------------------------------------------------------------------------------
+def templates(run_dir, run: str) -> dict:
+    """One well-formed message of each type for this run, encoded (the injector mutates them)."""
+    problem = Problem(load_scenario(run_dir / "config.toml"))
+    sc, n, init = problem.scenario, problem.n, problem.init
+    keys, T = pr.Keys(run), pr.Tensor.of
+    zi = lambda *shape: np.zeros(shape, dtype=np.int64)  # noqa: E731
+    c, b = sc.critic.T_c, sc.actor.batch
+    msgs = {
+        keys.round: pr.RoundStart(run=run, sender="coord", round=1, live=list(range(1, n + 1))),
+        keys.stop: pr.Stop(run=run, sender="coord", round=0, reason="done"),
+        keys.theta(1): pr.Theta(run=run, sender="agent/1", round=1, theta=T(init.theta0(1)), W=T(init.W0)),
+        keys.batch: pr.Batch(run=run, sender="env", round=1, s=T(zi(c, n)), a=T(zi(c, n)), s2=T(zi(c, n)),
+                             a2=T(zi(c, n)), bs=T(zi(b, n)), ba=T(zi(b, n))),
+        keys.reward(1): pr.Reward(run=run, sender="env", round=1, agent=1, r=T(np.full(c, -0.5))),
+        keys.W(2): pr.WMsg(run=run, sender="agent/2", round=1, step=0, W=T(init.W0)),
+        keys.report(1): pr.Report(run=run, sender="agent/1", round=1, td_error=0.1, critic_s=0.1, actor_s=0.1,
+                                  theta_digest="0" * 64, W_digest="0" * 64),
+        keys.eval: pr.Eval(run=run, sender="env", round=1, J=-0.1, consensus_error=0.0, forward_prob=[0.5] * n),
+    }
+    return {"cap": pr.message_cap(problem), "templates": {k: pr.encode(m) for k, m in msgs.items()}}
+
+
 def live_fuzz(tmp_path, per_type: int, rounds: int) -> dict:
+    import msgpack
     run_dir, sim_dir = tmp_path / "run", tmp_path / "sim"
     sets = ["--set", f"train.rounds={rounds}", "--set", "critic.T_c=5"]
     proc = start("run", "scenarios/path-1-1.toml", "--out", str(run_dir), *sets, "--quiet",
@@ -167,13 +190,17 @@ def live_fuzz(tmp_path, per_type: int, rounds: int) -> dict:
         wait_for(lambda: (run_dir / "run.json").exists() and (run_dir / "secrets" / "tester.secret").exists(), 120,
                  "the run's test channel")
         info = json.loads((run_dir / "run.json").read_text())
-        inj = subprocess.Popen([sys.executable, str(ROOT / "tests" / "fuzz_inject.py"), info["router"], info["run"],
-                                str(run_dir / "secrets" / "tester.secret"), str(per_type)],
+        tpl = tmp_path / "templates.msgpack"
+        tpl.write_bytes(msgpack.packb(templates(run_dir, info["run"]), use_bin_type=True))
+        inj = subprocess.Popen([sys.executable, str(ROOT / "tests" / "fuzz_inject.py"), info["router"],
+                                str(run_dir / "secrets" / "tester.secret"), str(tpl), str(per_type), str(run_dir)],
                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        out, err = inj.communicate(timeout=900)
+        wait_for(lambda: metrics_rows(run_dir) >= 1 or proc.poll() is not None, 300, "a first round")
+        listening = _agents_listening(run_dir)
+        out, err = inj.communicate(timeout=1800)
         assert inj.returncode == 0, err
         sent = json.loads(out.strip().splitlines()[-1])
-        proc.wait(timeout=600)
+        proc.wait(timeout=900)
         assert proc.returncode == 0, proc.stderr.read()
     finally:
         kill_all(run_dir, proc, *([inj] if inj else []))
@@ -186,7 +213,25 @@ def live_fuzz(tmp_path, per_type: int, rounds: int) -> dict:
         assert "Traceback" not in p.read_text(), p
     for row in (json.loads(line) for line in open(run_dir / "metrics.jsonl")):
         rejected = Counter(row["rejected"])  # cumulative per agent, summed over agents: the last row has it all
+    assert listening["checked"] >= 1 and listening["listening"] == [], listening  # agents never listen on a port
+    assert sent["rows_after"] < rounds, sent  # the whole flood reached a running run
     return {"sent": sent, "agents_rejected": dict(rejected), "coordinator_rejected": run_s.get("rejected", {})}
+
+
+def _agents_listening(run_dir) -> dict:
+    """Agent processes of a live run with a listening socket (there must be none: clients of the router only)."""
+    import psutil
+    checked, listening = 0, []
+    for p in json.loads((run_dir / "processes.json").read_text()):
+        if p["role"] != "agent":
+            continue
+        try:
+            conns = psutil.Process(p["pid"]).net_connections(kind="inet")
+        except psutil.NoSuchProcess:
+            continue
+        checked += 1
+        listening += [(p["id"], c.laddr) for c in conns if c.status == psutil.CONN_LISTEN]
+    return {"checked": checked, "listening": listening}
 
 
 @pytest.mark.e2e
@@ -194,7 +239,7 @@ def test_live_run_survives_fuzz(tmp_path):
     """A live dnpg run (9 processes) under a flood of definite-defect mutants on every key: it finishes
     with the serial run's digests, no process crashes, the agents count what they rejected."""
     t0 = time.monotonic()
-    res = live_fuzz(tmp_path, per_type=300, rounds=3)
+    res = live_fuzz(tmp_path, per_type=300, rounds=8)
     assert all(n >= 300 for n in res["sent"]["by_kind"].values()), res["sent"]
     assert sum(res["agents_rejected"].values()) > 0
     print(json.dumps({**res, "seconds": round(time.monotonic() - t0, 1)}))
@@ -204,6 +249,6 @@ def test_live_run_survives_fuzz(tmp_path):
 @pytest.mark.slow
 def test_live_run_survives_10000_mutants_per_type(tmp_path):
     t0 = time.monotonic()
-    res = live_fuzz(tmp_path, per_type=10_000, rounds=20)
+    res = live_fuzz(tmp_path, per_type=10_000, rounds=60)
     assert all(n >= 10_000 for n in res["sent"]["by_kind"].values()), res["sent"]
     print(json.dumps({**res, "seconds": round(time.monotonic() - t0, 1)}))
