@@ -85,7 +85,9 @@ class AgentCore(Emitter):
             j = int(msg.sender.split("/")[1])
             if j not in self.neighbours:
                 return "sender"
-            if not (self.round <= msg.round <= self.round + 1 and msg.step < T_c):
+            if msg.round < self.round:
+                return None  # stale (dropped by _handle): a W_j(k) nobody needed may trail RoundStart(k+1)
+            if not (msg.round <= self.round + 1 and msg.step < T_c):
                 return "window"
             if j in self.inbox.get((msg.round, msg.step), ()):
                 return "duplicate"  # the first W_j(t) counts; a second one cannot replace it
@@ -149,7 +151,7 @@ class AgentCore(Emitter):
             return []
         if isinstance(msg, pr.WMsg):
             j = int(msg.sender.split("/")[1])
-            if msg.round == self.round and msg.step < max(self.t, 0):
+            if msg.round < self.round or (msg.round == self.round and msg.step < max(self.t, 0)):
                 return []  # stale, not an error: every subscriber of W_j gets it, needed at step t or not
             self.inbox.setdefault((msg.round, msg.step), {})[j] = msg.W
             self.stats["W_received"] += 1

@@ -51,6 +51,8 @@ try:
             left[key] -= k
             sent[kind] = sent.get(kind, 0) + k
     took, r1 = time.monotonic() - t0, rows()
+    for pub in pubs.values():
+        pub.undeclare()  # before close: a publisher left to the interpreter's teardown can hang the exit
 finally:
     s.close()
 print(json.dumps({"by_kind": sent, "seconds": round(took, 2), "rows_before": r0, "rows_after": r1}))

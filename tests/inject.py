@@ -58,6 +58,7 @@ try:
     rew = pr.Reward(run=run, sender="agent/2", round=0, agent=1, r=pr.Tensor.of(np.zeros(50)))
     s.put(keys.reward(1), pr.encode(rew), congestion_control=zenoh.CongestionControl.BLOCK)
     sent["sender"] += 1
+    pub.undeclare()  # before close: a publisher left to the interpreter's teardown can hang the exit
 finally:
     s.close()
 print(json.dumps(sent))
