@@ -49,13 +49,14 @@ def last_written_round(path: Path) -> int:
 
 
 class CoordinatorShell:
-    def __init__(self, problem: Problem, run: str, run_dir: Path, connect: list[str], lease_ms: int):
+    def __init__(self, problem: Problem, run: str, run_dir: Path, connect: list[str], lease_ms: int,
+                 auth: dict | None = None):
         self.p, self.run, self.run_dir = problem, run, Path(run_dir)
         self.sc = problem.scenario
         self.rd = RunDir(run_dir)
         self.core = CoordCore(problem, run)
         self.ckpt = Checkpoints(run_dir, run, "coordinator")
-        self.node = Node(self.core, "coord", 0, connect, run, lease_ms=lease_ms)
+        self.node = Node(self.core, "coord", 0, connect, run, lease_ms=lease_ms, extra_json5=auth)
         self.lock = threading.Lock()
         self.tokens: dict[str, float | None] = {}  # name -> None (present) or the time it went away
         self.connected_since: float | None = None

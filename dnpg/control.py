@@ -131,8 +131,11 @@ def send_control(h: RunHandle, action: str, agents: list[int], first: int | None
             got.update(ok=msg.ok, detail=msg.detail, first=msg.first)
             done.set()
 
+    from dnpg.security import client_auth
+    secret = h.path / "secrets" / "cli.secret"
+    auth = client_auth(secret) if secret.exists() else {}  # the run's cli credentials (dnpg run --no-auth: none)
     try:
-        shell = Shell(client_config([h.info["router"]], open_timeout_ms=3000), handle_signals=False)
+        shell = Shell(client_config([h.info["router"]], open_timeout_ms=3000, **auth), handle_signals=False)
     except Exception:
         raise UserError(f"cannot reach the run's router at {h.info['router']} (is the run still going?)") from None
     try:

@@ -19,15 +19,18 @@ import typer
 
 from dnpg.errors import UserError
 from dnpg.supervisor import Supervisor, chaos_faults, spawn, stop_children
+from dnpg.security import TEST_CHANNEL_ENV, provision
 from dnpg.transport import free_port
 
 ConnectOpt = typer.Option(..., "--connect", help="router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
 RunDirOpt = typer.Option(..., "--run-dir", help="run directory holding config.toml and run.json")
 RunOpt = typer.Option(None, "--run", help="run id (default: from RUN_DIR/run.json)")
+SecretOpt = typer.Option(None, "--secret", help="credentials file (RUN_DIR/secrets/<user>.secret, written by dnpg run)")
 
 
 def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = True,
-           record: str = "off", record_every: int = 10, chaos: int | None = None, chaos_kills: int = 5) -> dict:
+           record: str = "off", record_every: int = 10, chaos: int | None = None, chaos_kills: int = 5,
+           auth: bool = True) -> dict:
     from dnpg.config import load_scenario
     from dnpg.problem import Problem
     from dnpg.progress import Progress
@@ -55,7 +58,11 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
     try:
         ready = rd.path / "logs" / "router.ready"
         ready.unlink(missing_ok=True)
-        router = spawn("router", 0, ["--listen", endpoint, "--ready-file", str(ready), *lease], rd.path)
+        # per-process credentials + the router's ACL (dnpg.security); auth=False: an open router (--no-auth)
+        sec = provision(rd.path, problem, run, test_channel=os.environ.get(TEST_CHANNEL_ENV) == "1") if auth else None
+        secret = (lambda user: ["--secret", str(sec.secret(user))]) if sec else (lambda user: [])
+        router = spawn("router", 0, ["--listen", endpoint, "--ready-file", str(ready), *lease]
+                       + (["--dictionary", str(sec.dictionary), "--acl", str(sec.acl)] if sec else []), rd.path)
         router.port = port
         sup.add(router)
         _wait(lambda: ready.exists() or router.proc.poll() is not None, 30, interrupted)
@@ -69,16 +76,16 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
         if record != "off":
             rec_ready = rd.path / "logs" / "recorder.ready"
             rec_ready.unlink(missing_ok=True)
-            recorder = sup.add(spawn("recorder", 0, common + ["--record", record, "--every", str(record_every),
-                                                              "--ready-file", str(rec_ready)], rd.path))
-        sup.add(spawn("envserver", 0, common, rd.path))
+            recorder = sup.add(spawn("recorder", 0, common + secret("recorder") + ["--record", record, "--every",
+                                                              str(record_every), "--ready-file", str(rec_ready)], rd.path))
+        sup.add(spawn("envserver", 0, common + secret("envserver"), rd.path))
         for i in range(1, problem.n + 1):
-            sup.add(spawn("agent", i, common + ["--id", str(i)], rd.path))
+            sup.add(spawn("agent", i, common + secret(f"agent-{i}") + ["--id", str(i)], rd.path))
         if recorder is not None:
             _wait(lambda: rec_ready.exists() or recorder.proc.poll() is not None, 30, interrupted, "the recorder")
             if recorder.proc.poll() is not None:
                 raise UserError(f"recorder exited with status {recorder.proc.returncode} (see {recorder.log_path})")
-        sup.add(spawn("coordinator", 0, common, rd.path))
+        sup.add(spawn("coordinator", 0, common + secret("coordinator"), rd.path))
         bar = Progress(sc.train.rounds, f"run {sc.name}", enabled=progress)
         seen, t0 = 0, time.monotonic()
         while True:
@@ -146,33 +153,38 @@ def register(app: typer.Typer) -> None:
             record_every: int = typer.Option(10, "--record-every",
                                              help="with --record sample: full vectors every R-th round"),
             chaos: Optional[int] = typer.Option(None, "--chaos", help="random agent kills and restarts from this seed"),
-            chaos_kills: int = typer.Option(5, "--chaos-kills", min=1, help="with --chaos: how many kills")):
+            chaos_kills: int = typer.Option(5, "--chaos-kills", min=1, help="with --chaos: how many kills"),
+            no_auth: bool = typer.Option(False, "--no-auth", help="no credentials and no access control (open router)")):
         """Run Algorithm 1 with one OS process per agent, an envserver, a coordinator and a Zenoh router."""
         from dnpg.recorder import check_record_options
         check_record_options(record, record_every)
         s = launch(scenario, out, set_ or [], progress=not quiet, record=record, record_every=record_every,
-                   chaos=chaos, chaos_kills=chaos_kills)
+                   chaos=chaos, chaos_kills=chaos_kills, auth=not no_auth)
         print_summary(out, s)
 
     @app.command()
     def router(listen: str = typer.Option("tcp/127.0.0.1:7447", "--listen", help="endpoint to listen on"),
                ready_file: Optional[str] = typer.Option(None, "--ready-file"),
-               lease_ms: Optional[int] = typer.Option(None, "--lease-ms")):
+               lease_ms: Optional[int] = typer.Option(None, "--lease-ms"),
+               dictionary: Optional[str] = typer.Option(None, "--dictionary", help="user:password file: require authentication"),
+               acl: Optional[str] = typer.Option(None, "--acl", help="access_control JSON (dnpg.security)")):
         """A Zenoh router hosted in Python (every other process is its client)."""
         from dnpg.router import main as router_main
-        raise typer.Exit(router_main(listen, ready_file, lease_ms))
+        raise typer.Exit(router_main(listen, ready_file, lease_ms, dictionary, acl))
 
     @app.command()
-    def coordinator(connect: List[str] = ConnectOpt, run_dir: Path = RunDirOpt, run: Optional[str] = RunOpt):
+    def coordinator(connect: List[str] = ConnectOpt, run_dir: Path = RunDirOpt, run: Optional[str] = RunOpt,
+                    secret: Optional[Path] = SecretOpt):
         """The round clock: starts rounds, collects reports, writes metrics.jsonl and summary.json."""
         from dnpg.roles import coordinator_main
-        raise typer.Exit(coordinator_main(run_dir, connect, run))
+        raise typer.Exit(coordinator_main(run_dir, connect, run, secret))
 
     @app.command()
-    def envserver(connect: List[str] = ConnectOpt, run_dir: Path = RunDirOpt, run: Optional[str] = RunOpt):
+    def envserver(connect: List[str] = ConnectOpt, run_dir: Path = RunDirOpt, run: Optional[str] = RunOpt,
+                  secret: Optional[Path] = SecretOpt):
         """The world: samples transitions, routes private rewards, evaluates J."""
         from dnpg.roles import envserver_main
-        raise typer.Exit(envserver_main(run_dir, connect, run))
+        raise typer.Exit(envserver_main(run_dir, connect, run, secret))
 
     # message log (dnpg.recorder, dnpg.logs): the recorder process and `dnpg logs info/echo/stats`
     @app.command(hidden=True)
@@ -180,17 +192,18 @@ def register(app: typer.Typer) -> None:
                  record: str = typer.Option("sample", "--record", help="sample | all"),
                  every: int = typer.Option(10, "--every", help="with --record sample: full vectors every R-th round"),
                  ready_file: Optional[str] = typer.Option(None, "--ready-file"),
-                 out_file: Optional[Path] = typer.Option(None, "--out", help="log file (default RUN_DIR/messages.mcap)")):
+                 out_file: Optional[Path] = typer.Option(None, "--out", help="log file (default RUN_DIR/messages.mcap)"),
+                 secret: Optional[Path] = SecretOpt):
         """The message recorder: every message of the run to RUN_DIR/messages.mcap."""
         from dnpg.recorder_proc import recorder_main
-        raise typer.Exit(recorder_main(run_dir, connect, run, record, every, ready_file, out_file))
+        raise typer.Exit(recorder_main(run_dir, connect, run, record, every, ready_file, out_file, secret))
 
     from dnpg.logs import register as register_logs
     register_logs(app)
 
     @app.command()
     def agent(id_: int = typer.Option(..., "--id", help="agent id, 1..N"), connect: List[str] = ConnectOpt,
-              run_dir: Path = RunDirOpt, run: Optional[str] = RunOpt):
+              run_dir: Path = RunDirOpt, run: Optional[str] = RunOpt, secret: Optional[Path] = SecretOpt):
         """One agent: its private reward, critic W_i and actor theta_i."""
         from dnpg.roles import agent_main
-        raise typer.Exit(agent_main(run_dir, id_, connect, run))
+        raise typer.Exit(agent_main(run_dir, id_, connect, run, secret))

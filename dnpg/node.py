@@ -23,9 +23,36 @@ from typing import Callable
 import torch
 
 from dnpg import protocol as pr
+from dnpg.errors import UserError
 from dnpg.transport import Shell, client_config
 
 log = logging.getLogger("dnpg.node")
+
+
+def join(cfg, who: str, connect: list[str], user: str | None) -> Shell:
+    """Open the Shell; a router that refuses us (wrong or missing credentials) or is not there is one line."""
+    try:
+        return Shell(cfg)
+    except Exception as e:  # zenoh.ZError after connect/timeout_ms: the router never accepted the session
+        why = str(e).split(" at /")[0].split(". ")[-1]
+        raise UserError(f"{who}: cannot join the router at {', '.join(connect)} as "
+                        f"{user or 'an unauthenticated client'} ({why}): wrong or missing --secret, "
+                        f"or no router there") from None
+
+
+class RejectCounter(Counter):
+    """Rejections by reason; every increment is logged (the first 20 of a reason, then every 1000th).
+    Cores write their misfits (shape, window, range, duplicate, ...) into the same object."""
+
+    def __setitem__(self, reason: str, count: int) -> None:
+        super().__setitem__(reason, count)
+        if count <= 20 or count % 1000 == 0:
+            log.warning("rejected message: %s%s (%d so far)", reason, self.__dict__.get("detail", ""), count)
+        self.__dict__["detail"] = ""
+
+    def add(self, reason: str, detail: str) -> None:
+        self.__dict__["detail"] = f" ({detail})"
+        self[reason] += 1
 
 
 class Node:
@@ -38,17 +65,20 @@ class Node:
         self.core, self.role, self.ident = core, role, ident
         self.keys = pr.Keys(run)
         self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
-        self.rejected: Counter[str] = Counter()
+        self.rejected: Counter[str] = RejectCounter()
         if hasattr(core, "rejected"):  # the core counts misfits (shape, window, range) in the same counter
             core.rejected = self.rejected
         self.accepted = 0
+        # payload cap before decoding: the largest message this problem can need, with headroom
+        self.max_bytes = pr.message_cap(core.p) if hasattr(core, "p") else pr.MAX_MESSAGE_BYTES
         self.stopped_by: str | None = None
         self.lock = threading.Lock()
         self.inline_handler: Callable[[pr.Header], list] | None = None
         self.stop_received = threading.Event()
         self.replay: list[tuple[int, str, bytes]] | None = [] if replay else None
         self.resent = 0
-        self.shell = Shell(client_config(connect, lease_ms=lease_ms, **(extra_json5 or {})))
+        self.shell = join(client_config(connect, lease_ms=lease_ms, **(extra_json5 or {})), f"{role} {ident}",
+                          connect, (extra_json5 or {}).get("transport/auth/usrpwd/user"))
         exprs = core.subscriptions()
         extra = [k for k in (self.keys.stop, self.keys.resend if replay else None) if k and k not in exprs]
         for expr in exprs + extra:  # every process hears Stop once
@@ -111,12 +141,10 @@ class Node:
 
     def _validate(self, key: str, payload: bytes) -> pr.Header | None:
         try:
-            msg = pr.decode(payload)
+            msg = pr.decode(payload, self.max_bytes)
             pr.check(self.keys, key, msg)
         except pr.ProtocolError as e:
-            self.rejected[e.reason] += 1
-            if self.rejected[e.reason] <= 20 or self.rejected[e.reason] % 1000 == 0:
-                log.warning("rejected message on %s: %s (%d so far)", key, e, self.rejected[e.reason])
+            self.rejected.add(e.reason, f"on {key}: {e}")
             return None
         self.accepted += 1
         if isinstance(msg, pr.Resend):  # handled here, never by the core

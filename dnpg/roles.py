@@ -18,6 +18,7 @@ from dnpg import protocol as pr
 from dnpg.config import load_scenario
 from dnpg.errors import UserError
 from dnpg.problem import Problem
+from dnpg.security import client_auth
 
 log = logging.getLogger("dnpg")
 
@@ -58,11 +59,13 @@ def _lease_ms(problem: Problem) -> int:
     return int(problem.scenario.runtime.lease_s * 1000)
 
 
-def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None = None) -> int:
+def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None = None,
+               secret: Path | None = None) -> int:
     from agent.core import AgentCore
     from dnpg.checkpoint import Checkpoints
     from dnpg.node import Node
     problem, run = load_run(run_dir, run)
+    auth = client_auth(secret)  # a missing or unreadable secret file: one line, exit 2, before anything else
     if not 1 <= agent_id <= problem.n:
         raise UserError(f"unknown agent id {agent_id} (agents are 1..{problem.n})")
     setup_logging("agent", agent_id)
@@ -73,7 +76,7 @@ def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None
         core.restore(state)
         log.info("resumed from checkpoint of round %d; rejoining at the next round boundary", core.round)
     timeout = problem.scenario.runtime.step_timeout_s
-    node = Node(core, "agent", agent_id, connect, run, lease_ms=_lease_ms(problem), replay=True)
+    node = Node(core, "agent", agent_id, connect, run, lease_ms=_lease_ms(problem), extra_json5=auth, replay=True)
     since = {"step": (core.round, core.t), "at": time.monotonic()}
 
     def handle_outs(outs: list) -> list:
@@ -113,15 +116,16 @@ def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None
     return 0
 
 
-def envserver_main(run_dir: Path, connect: list[str], run: str | None = None) -> int:
+def envserver_main(run_dir: Path, connect: list[str], run: str | None = None, secret: Path | None = None) -> int:
     from dnpg.checkpoint import Checkpoints
     from dnpg.node import Node
     from envserver.core import EnvCore
     problem, run = load_run(run_dir, run)
+    auth = client_auth(secret)
     setup_logging("envserver", 0)
     core = EnvCore(problem, run)
     ckpt = Checkpoints(run_dir, run, "envserver")
-    node = Node(core, "env", 0, connect, run, lease_ms=_lease_ms(problem), replay=True)
+    node = Node(core, "env", 0, connect, run, lease_ms=_lease_ms(problem), extra_json5=auth, replay=True)
     state = ckpt.load()
     if state is not None:
         core.restore(state["core"])
@@ -145,8 +149,9 @@ def envserver_main(run_dir: Path, connect: list[str], run: str | None = None) ->
     return 0
 
 
-def coordinator_main(run_dir: Path, connect: list[str], run: str | None = None) -> int:
+def coordinator_main(run_dir: Path, connect: list[str], run: str | None = None, secret: Path | None = None) -> int:
     from coordinator.liveness import CoordinatorShell
     problem, run = load_run(run_dir, run)
+    auth = client_auth(secret)
     setup_logging("coordinator", 0)
-    return CoordinatorShell(problem, run, run_dir, connect, _lease_ms(problem)).main()
+    return CoordinatorShell(problem, run, run_dir, connect, _lease_ms(problem), auth).main()
