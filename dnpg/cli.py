@@ -79,8 +79,15 @@ def _register_runtime() -> None:
     launcher.register(app)
 
 
+def _register_extras() -> None:  # dnpg plot, dnpg experiment (matplotlib is imported only when drawing)
+    from dnpg import experiment, plot
+    plot.register(app)
+    experiment.register(app)
+
+
 def main() -> None:
     _register_runtime()
+    _register_extras()
     try:
         app(standalone_mode=False)
     except UserError as e:

@@ -43,6 +43,8 @@ def run_baseline(problem: Problem, out: str | Path, progress: bool = True) -> di
 
     J, g = J_grad(logits)
     J_initial = J
+    with torch.no_grad():  # iteration 0's forward probabilities (rows start after the first step)
+        fwd_initial = _forward_probs(solver, solver.segment_softmax(logits), start_pairs, problem.n)
     for k in range(rounds):
         logits = logits + eta * g  # exact gradient ascent step
         J, g = J_grad(logits)
@@ -56,7 +58,7 @@ def run_baseline(problem: Problem, out: str | Path, progress: bool = True) -> di
     bar.close()
     summary = build_summary(problem, mode="baseline", run=rd.path.name, rounds=rounds, J_initial=J_initial,
                             J_final=J, wall_s=time.perf_counter() - t0,
-                            digests={"central": {"theta": digest(logits)}}, extra={"eta": eta})
+                            digests={"central": {"theta": digest(logits)}}, extra={"eta": eta, "forward_prob_initial": fwd_initial})
     rd.write_json("summary.json", summary)
     return summary
 
