@@ -34,7 +34,6 @@ from typing import Optional
 import typer
 
 from dnpg.errors import UserError
-from dnpg.rundir import atomic_write
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
@@ -134,6 +133,11 @@ def _fmt(seconds: float | None) -> str:
         return "?"
     s = int(round(seconds))
     return f"{s // 3600:d}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def atomic_write(path: Path, text: str) -> None:
+    from dnpg.rundir import atomic_write as write  # imported late: `dnpg` startup stays light for every role
+    write(path, text)
 
 
 def _rows_done(run_dir: Path) -> int:
