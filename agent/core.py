@@ -42,6 +42,10 @@ class AgentCore(Emitter):
         self.stats = {"W_sent": 0, "W_received": 0, "missed": 0}
         self.rejected: dict[str, int] = {}  # the shell's rejection counters (shared object), for reports
         self._rows: dict[tuple, list[tuple[int, float]]] = {}  # mixing rows by (phase, isolated, missing)
+        self._nbrs: dict[int, tuple[int, ...]] = {}  # id(row) -> the row's neighbours (without i)
+        self.ws = steps.CriticWorkspace(self.init)  # the critic step's buffers (hot path)
+        self._W_shape = list(self.W.shape)
+        self._W_sender = {f"agent/{j}": j for j in range(1, problem.n + 1)}
 
     # ---- wiring ----------------------------------------------------------------------------
     def subscriptions(self) -> list[str]:
@@ -59,7 +63,7 @@ class AgentCore(Emitter):
         """None if the message fits this run's shapes and round window, else the rejection reason."""
         world, n, T_c = self.p.world, self.p.n, self.T_c
         if isinstance(msg, pr.WMsg):
-            if msg.W.shape != list(self.W.shape) or msg.W.dtype != "<f8":
+            if msg.W.shape != self._W_shape or msg.W.dtype != "<f8":
                 return "shape"
             if not (self.round <= msg.round <= self.round + 1 and msg.step < T_c):
                 return "window"
@@ -99,7 +103,7 @@ class AgentCore(Emitter):
                 return self._maybe_start()
             return []
         if isinstance(msg, pr.WMsg):
-            j = int(msg.sender.split("/")[1])
+            j = self._W_sender.get(msg.sender) or int(msg.sender.split("/")[1])
             if msg.round < self.round or (msg.round == self.round and msg.step < max(self.t, 0)):
                 return []  # stale
             self.inbox.setdefault((msg.round, msg.step), {})[j] = msg.W
@@ -137,6 +141,8 @@ class AgentCore(Emitter):
         X = features(self.p.feature_name, world, b.s.numpy(), b.a.numpy())
         X2 = features(self.p.feature_name, world, b.s2.numpy(), b.a2.numpy())
         self.XX = torch.stack([X, X2], dim=-1).contiguous()  # (T_c, N, d, 2): features of z and z'
+        self.X0 = self.XX[:, :, None, :, 0]  # x of z as critic_step's TD term reads it: XX[t][:, None, :, 0]
+        self.etas = [steps.step_size(t, sc.critic.eta_c, sc.critic.schedule, self.gamma) for t in range(self.T_c)]
         self.r = self.reward.r.numpy().tolist()
         if not sc.critic.warm_start:
             self.W = self.init.W0.clone()
@@ -150,18 +156,22 @@ class AgentCore(Emitter):
     def _row(self, t: int) -> list[tuple[int, float]]:
         sched = self.p.schedule
         phase = (self.round * self.T_c + t) % sched.period
-        missing = frozenset((min(self.i, j), max(self.i, j)) for j in self.missing.get(t, ()))
+        gone = self.missing.get(t)
+        missing = frozenset((min(self.i, j), max(self.i, j)) for j in gone) if gone else frozenset()
         key = (phase, self.isolated, missing)
         row = self._rows.get(key)
         if row is None:
             row = self._rows[key] = sched.mixing_row(self.i, phase, self.isolated, missing)
+            self._nbrs[id(row)] = tuple(j for j, _ in row if j != self.i)
         return row
 
     def _publish_W(self, row: list[tuple[int, float]]) -> list[Out]:
         if len(row) == 1:
             return []  # nobody listens at this step
         self.stats["W_sent"] += 1
-        return [self._out(self.keys.W(self.i), pr.WMsg, round=self.round, step=self.t, W=pr.Tensor.of(self.W))]
+        self.seq += 1  # as Emitter._out, minus its per-call overhead (hot path)
+        return [Out(self.keys.W(self.i), pr.w_message(self.keys.run, self.sender, self.round, self.t, self.seq,
+                                                      self.W.numpy().tobytes(), self._W_shape))]
 
     def waiting_for(self) -> set[int]:
         """Neighbours whose W_j(t) the current step still needs."""
@@ -171,21 +181,23 @@ class AgentCore(Emitter):
 
     def _missing_from(self, row: list[tuple[int, float]]) -> set[int]:
         have = self.inbox.get((self.round, self.t), {})
-        return {j for j, _ in row if j != self.i and j not in have}
+        return {j for j in self._nbrs[id(row)] if j not in have}
 
     def _advance(self) -> list[Out]:
         out: list[Out] = []
-        sc = self.p.scenario
         while 0 <= self.t < self.T_c:
             t, row = self.t, self._row(self.t)
-            if self._missing_from(row):
+            got = self.inbox.get((self.round, t), {})
+            if any(j not in got for j in self._nbrs[id(row)]):
                 break
-            got = self.inbox.pop((self.round, t), {})
-            Ws = {j: (self.W if j == self.i else got[j].torch()) for j, _ in row}
-            eta = steps.step_size(t, sc.critic.eta_c, sc.critic.schedule, self.gamma)
+            self.inbox.pop((self.round, t), None)
+            # steps.critic_step(row, {j: W_j}, i, XX[t], ...) on preallocated buffers (bitwise the same);
+            # neighbours' W_j(t) are read-only views of the message bytes
+            Ws = [self.W if j == self.i else got[j].view() for j, _ in row]
+            eta = self.etas[t]
             self.acc.add_(self.W, alpha=eta)  # W_i,out accumulates W_i(t), t = 0..T_c-1
             self.eta_sum += eta
-            self.W, delta = steps.critic_step(row, Ws, self.i, self.XX[t], self.r[t], eta, self.gamma, self.init)
+            self.W, delta = self.ws.step(row, Ws, self.W, self.XX[t], self.X0[t], self.r[t], eta, self.gamma)
             self.td_abs += abs(delta)
             self.t = t + 1
             if self.t < self.T_c:

@@ -4,6 +4,8 @@ Pure functions of torch float64 tensors: the agent core (both modes) calls exact
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
 from dnpg import networks as nw
@@ -38,6 +40,47 @@ def critic_step(row: list[tuple[int, float]], Ws: dict[int, torch.Tensor], own: 
     coef, delta = td_semigradient(Ws[own], xx, r, gamma, init)
     mixed = consensus_mix(row, Ws).addcmul_(coef.unsqueeze(-1), xx[:, None, :, 0], value=-eta)
     return nw.project_blocks(mixed, init), delta
+
+
+class CriticWorkspace:
+    """``critic_step`` with preallocated buffers: the same torch operations on the same layouts in the same order
+    (so bitwise the same W_i(t+1) and delta_i), minus the allocations and Python overhead of the hot loop.
+
+    ``step`` returns W_i(t+1) in one of two alternating mix buffers (never the one holding ``own``), or a new
+    tensor when a block had to be projected; the caller keeps it until the next step.
+    """
+
+    def __init__(self, init: nw.Init):
+        n, m, d = init.W0.shape
+        e = lambda *shape, dtype=torch.float64: torch.empty(shape, dtype=dtype)  # noqa: E731
+        self.init, self.sb3, self.radius = init, init.sb.unsqueeze(-1), init.radius
+        self.pre, self.relu, self.q = e(n, m, 2), e(n, m, 2), e(2)
+        self.mask, self.coef = e(n, m, dtype=torch.bool), e(n, m)
+        self.mix = (e(n, m, d), e(n, m, d))
+        self.diff, self.sq, self.norm2 = e(n, m, d), e(n, m, d), e(n)
+
+    def step(self, row: list[tuple[int, float]], Ws: list[torch.Tensor], own: torch.Tensor, xx: torch.Tensor,
+             x0: torch.Tensor, r: float, eta: float, gamma: float) -> tuple[torch.Tensor, float]:
+        """critic_step(row, {j: W_j}, i, xx, ...) with ``Ws`` the W_j in ``row`` order (``own`` = W_i among them)
+        and ``x0`` = ``xx[:, None, :, 0]``."""
+        # td_semigradient
+        pre = torch.bmm(own, xx, out=self.pre)
+        relu = torch.clamp_min(pre, 0.0, out=self.relu).mul_(self.sb3)
+        q, q2 = torch.sum(relu, (0, 1), out=self.q).tolist()
+        delta = q - (1.0 - gamma) * r - gamma * q2
+        coef = torch.mul(self.init.sb, torch.gt(pre[:, :, 0], 0, out=self.mask), out=self.coef).mul_(delta)
+        # consensus_mix, in row order, then the TD step
+        out = self.mix[1] if own is self.mix[0] else self.mix[0]
+        torch.mul(Ws[0], row[0][1], out=out)
+        for k in range(1, len(row)):
+            out.add_(Ws[k], alpha=row[k][1])
+        out.addcmul_(coef.unsqueeze(-1), x0, value=-eta)
+        # project_blocks: max over blocks of the squared distance decides (sqrt is monotone and correctly rounded)
+        diff = torch.sub(out, self.init.W0, out=self.diff)
+        norm2 = torch.sum(torch.square(diff, out=self.sq), (1, 2), out=self.norm2)
+        if math.sqrt(norm2.max().item()) <= self.radius:
+            return out, delta
+        return nw.project_blocks(out, self.init), delta
 
 
 def step_size(t: int, eta: float, schedule: str, gamma: float) -> float:

@@ -8,6 +8,7 @@ receiving shell counts and logs; it never reaches a core.
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Annotated, Literal, Union
 
 import msgpack
@@ -57,6 +58,26 @@ class Tensor(BaseModel):
 
     def torch(self) -> torch.Tensor:
         return torch.from_numpy(self.numpy())
+
+    def view(self) -> torch.Tensor:
+        """A zero-copy, read-only torch view of ``data`` (a float64 tensor's hot path: the receiver only reads it)."""
+        return torch.from_numpy(np.frombuffer(self.data, self.dtype).reshape(self.shape))
+
+
+with warnings.catch_warnings():  # torch warns once per process about read-only views; Tensor.view never writes
+    warnings.simplefilter("ignore", UserWarning)
+    torch.from_numpy(np.frombuffer(bytes(8), "<f8"))
+
+
+def _trusted(cls: type[BaseModel], fields: dict, given: frozenset[str]) -> BaseModel:
+    """``cls.model_construct(**{f: fields[f] for f in given})`` for a complete field dict in the model's field
+    order (defaults filled in by the caller), without its per-call overhead (hot path)."""
+    m = object.__new__(cls)
+    object.__setattr__(m, "__dict__", fields)
+    object.__setattr__(m, "__pydantic_fields_set__", set(given))
+    object.__setattr__(m, "__pydantic_extra__", None)
+    object.__setattr__(m, "__pydantic_private__", None)
+    return m
 
 
 # ---- messages ---------------------------------------------------------------------------------
@@ -170,8 +191,17 @@ def _fast_W(data: dict) -> WMsg | None:
             and len(t["data"]) == math.prod(t["shape"]) * 8
             and np.isfinite(np.frombuffer(t["data"], "<f8")).all()):
         return None
-    return WMsg.model_construct(run=run, sender=sender, round=data["round"], step=data["step"], seq=data["seq"],
-                                W=Tensor.model_construct(dtype="<f8", shape=t["shape"], data=t["data"]))
+    return w_message(run, sender, data["round"], data["step"], data["seq"], t["data"], t["shape"])
+
+
+def w_message(run: str, sender: str, rnd: int, step: int, seq: int, data: bytes, shape: list[int]) -> WMsg:
+    """A trusted W message (fields in the model's order, as ``model_construct`` would build it)."""
+    return _trusted(WMsg, {"v": VERSION, "run": run, "sender": sender, "round": rnd, "step": step, "seq": seq,
+                           "kind": "W", "W": _trusted(Tensor, {"dtype": "<f8", "shape": shape, "data": data}, _T_FIELDS)},
+                    _W_GIVEN)
+
+
+_W_GIVEN = frozenset(("run", "sender", "round", "step", "seq", "W"))
 
 
 def decode(payload: bytes) -> Header:
@@ -244,11 +274,19 @@ def expected_sender(keys: Keys, key: str) -> str | None:
     return None
 
 
+_SENDERS: dict[tuple[str, str], str | None] = {}  # (root, key) -> expected sender (a few keys per run)
+
+
 def check(keys: Keys, key: str, msg: Header) -> None:
     """Reject a decoded message that does not belong to this run or to the key it came on."""
     if msg.run != keys.run:
         raise ProtocolError("run", msg.run[:40])
-    want = expected_sender(keys, key)
+    ck = (keys.root, key)
+    want = _SENDERS.get(ck, "")
+    if want == "":
+        want = expected_sender(keys, key)
+        if len(_SENDERS) < 4096:
+            _SENDERS[ck] = want
     if want is None or msg.sender != want:
         raise ProtocolError("sender", f"{msg.sender!r} on {key}")
     if isinstance(msg, Reward) and key != keys.reward(msg.agent):
