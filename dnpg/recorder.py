@@ -4,7 +4,8 @@ Two writers share :class:`McapLog`: the recorder process of ``dnpg run`` (a trus
 of the router, ``dnpg recorder --connect EP --run-dir DIR``) and the in-memory bus tap of
 ``dnpg sim`` (:class:`BusTap`), so that logs of the two modes can be compared message by message.
 
-File layout (MCAP, chunked, LZ4, with a summary section; opens in Foxglove):
+File layout (MCAP, chunked — LZ4 in serial mode, uncompressed from the recorder process — with a summary
+section; opens in Foxglove):
 
 * **One JSON channel per key**: topic = the full key (``dnpg/v1/<run>/agent/3/W``), message
   encoding ``json``, schema ``dnpg.<kind>`` (encoding ``jsonschema``: the pydantic model's
@@ -225,6 +226,8 @@ class McapLog:
     def add(self, key: str, msg: pr.Header, size: int, log_ns: int, pub_ns: int | None = None) -> None:
         """One valid message (already decoded and checked against its key)."""
         pub_ns = log_ns if pub_ns is None else pub_ns
+        if type(msg) is pr.WMsg:
+            return self._add_W(key, msg, size, log_ns, pub_ns)
         vec = VECTOR_FIELDS.get(msg.kind, ())
         keep = bool(vec) and self.full(msg.round)
         doc: dict[str, Any] = {}
@@ -250,6 +253,27 @@ class McapLog:
                 t = getattr(msg, name)
                 self._w.add_message(self._raw_channel(key, name, t), log_ns, t.data, pub_ns, seq)
                 tot["stored"] += 1
+        self.count += 1
+
+    def _add_W(self, key: str, msg: pr.WMsg, size: int, log_ns: int, pub_ns: int) -> None:
+        """``add`` for a W message (most of the traffic): the same JSON document, built directly."""
+        t = msg.W
+        keep = self.full(msg.round)
+        arr = np.frombuffer(t.data, "<f8")
+        doc = {"v": msg.v, "run": msg.run, "sender": msg.sender, "round": msg.round, "step": msg.step, "seq": msg.seq,
+               "kind": "W", "W": {"dtype": t.dtype, "shape": list(t.shape), "norm": math.sqrt(float(arr.dot(arr))),
+                                  "sha256": hashlib.sha256(t.data).hexdigest(), "stored": keep},
+               "wire_bytes": size}
+        seq = msg.seq & 0xFFFFFFFF
+        self._w.add_message(self._json_channel(key, "W"), log_ns, json.dumps(doc, separators=(",", ":")).encode(),
+                            pub_ns, seq)
+        tot = self.totals[key]
+        tot["count"] += 1
+        tot["bytes"] += size
+        tot["kind"] = "W"
+        if keep:
+            self._w.add_message(self._raw_channel(key, "W", t), log_ns, t.data, pub_ns, seq)
+            tot["stored"] += 1
         self.count += 1
 
     def add_rejected(self, key: str, payload: bytes, err: pr.ProtocolError, log_ns: int,

@@ -17,6 +17,10 @@ from dnpg.recorder import DRAIN_S, LOG_NAME, STOP_MAX_S, STOP_QUIET_S, SWITCH_IN
     check_record_options
 
 log = logging.getLogger("dnpg.recorder")
+# Uncompressed chunks: LZ4 of float64 parameter vectors saves little space and costs the recorder's CPU on every
+# vector (measured in bench/recording.py: with --record all about a third of the recorder's time), which it
+# takes from the agents on a small machine.
+COMPRESSION = "none"
 
 
 # ---- the recorder process -------------------------------------------------------------------
@@ -38,7 +42,7 @@ def recorder_main(run_dir: Path, connect: list[str], run: str | None = None, rec
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     keys = pr.Keys(run)
     mlog = McapLog(out or Path(run_dir) / LOG_NAME, run=run, mode="distributed", record=record, every=every,
-                   rounds=problem.scenario.train.rounds,
+                   rounds=problem.scenario.train.rounds, compression=COMPRESSION,
                    publish_time="zenoh sample timestamp (router HLC at ingress unless the publisher stamps "
                                 "its own); log_time if absent")
     untimed = 0
