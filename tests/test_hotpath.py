@@ -1,0 +1,49 @@
+"""The critic step's hot path gives exactly the bits of the paper-named reference functions."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from agent import steps
+from dnpg import protocol as pr
+from dnpg.config import load_scenario
+from dnpg.problem import Problem
+
+
+def test_critic_workspace_is_bitwise_critic_step():
+    """CriticWorkspace.step == steps.critic_step bit for bit (W_i(t+1) and delta), inside and outside the
+    projection radius, ring and matching rows, over chained steps that reuse its buffers."""
+    init = Problem(load_scenario("scenarios/path-3-2-1.toml")).init
+    ws = steps.CriticWorkspace(init)
+    g = torch.Generator().manual_seed(0)
+    randn = lambda *shape: torch.randn(shape, generator=g, dtype=torch.float64)  # noqa: E731
+    projected = kept = 0
+    W = init.W0.clone()
+    with torch.inference_mode():
+        for it in range(600):
+            scale = (0.0, 0.01, 1.0, 30.0)[it % 4]
+            Ws = {1: W, 2: W + scale * randn(*W.shape), 6: W + scale * randn(*W.shape)}
+            row = [(1, 1 / 3), (2, 1 / 3), (6, 1 / 3)] if it % 2 else [(1, 0.5), (2, 0.5)]
+            xx = randn(6, init.W0.shape[2], 2).contiguous()
+            r, eta = float(randn(1)), (1.0, 0.01, 50.0)[it % 3]
+            want, d_want = steps.critic_step(row, Ws, 1, xx, r, eta, 0.9, init)
+            got, d_got = ws.step(row, [Ws[j] for j, _ in row], W, xx, xx[:, None, :, 0], r, eta, 0.9)
+            assert d_got == d_want
+            assert got.numpy().tobytes() == want.numpy().tobytes()
+            if got is ws.mix[0] or got is ws.mix[1]:
+                kept += 1
+            else:
+                projected += 1
+            W = got if it % 2 else init.W0 + 0.001 * randn(*W.shape)
+    assert projected > 50 and kept > 50  # both branches of the projection were exercised
+
+
+def test_trusted_W_message_equals_model_construct():
+    """pr.w_message builds what WMsg.model_construct builds (fields, fields set, bytes on the wire)."""
+    data = np.arange(6.0).tobytes()
+    a = pr.w_message("run-x", "agent/3", 4, 5, 6, data, [2, 3])
+    b = pr.WMsg.model_construct(run="run-x", sender="agent/3", round=4, step=5, seq=6,
+                                W=pr.Tensor.model_construct(dtype="<f8", shape=[2, 3], data=data))
+    assert a == b and pr.encode(a) == pr.encode(b) and a.model_fields_set == b.model_fields_set
+    assert pr.decode(pr.encode(a)) == a
+    assert torch.equal(a.W.view(), b.W.torch())
