@@ -25,7 +25,7 @@ def problem():
 
 def report(i: int, k: int, **kw) -> pr.Report:
     return pr.Report(run=RUN, sender=f"agent/{i}", round=k, td_error=0.0, critic_s=0.0, actor_s=0.0,
-                     theta_digest="t", W_digest="w", **kw)
+                     theta_digest="0" * 64, W_digest="1" * 64, **kw)
 
 
 def kinds(outs):
