@@ -91,7 +91,7 @@ def main() -> None:
     _register_runtime()
     _register_extras()
     try:
-        app(standalone_mode=False)
+        rc = app(standalone_mode=False)  # without standalone mode, click returns a command's typer.Exit code
     except UserError as e:
         typer.echo(f"error: {e}", err=True)
         sys.exit(e.exit_code)
@@ -108,6 +108,7 @@ def main() -> None:
             typer.echo(f"error: {e.format_message()}{where}", err=True)
             sys.exit(2)
         raise
+    sys.exit(rc if isinstance(rc, int) else 0)
 
 
 if __name__ == "__main__":
