@@ -32,6 +32,7 @@ class CoordCore(Emitter):
         self.finished = False
         self.J_initial: float | None = None
         self.J_final: float | None = None
+        self.J_half_width = {"initial": 0.0, "final": 0.0}  # 95% Monte Carlo half-widths (0: exact J)
 
     def subscriptions(self) -> list[str]:
         return [self.keys.report("*"), self.keys.eval]
@@ -58,16 +59,19 @@ class CoordCore(Emitter):
             self.evals[msg.round] = msg
             if msg.round == 0:
                 self.J_initial = msg.J
+                self.J_half_width["initial"] = msg.J_half_width
         else:
             return []
         self._rows(now)
         if self.written == self.K - 1 and self.K in self.evals and not self.finished:
             self.finished = True
             self.J_final = self.evals[self.K].J
+            self.J_half_width["final"] = self.evals[self.K].J_half_width
             out.append(self._out(self.keys.stop, pr.Stop, round=self.K, reason="done"))
         if self.K == 0 and 0 in self.evals and not self.finished:
             self.finished = True
             self.J_final = self.J_initial
+            self.J_half_width["final"] = self.J_half_width["initial"]
             out.append(self._out(self.keys.stop, pr.Stop, round=0, reason="done"))
         return out
 

@@ -28,6 +28,7 @@ def _done(out: Path, summary: dict) -> None:
     g = summary.get("gap")
     typer.echo(f"{summary['mode']} {summary['scenario']}: {summary['rounds']} rounds in {summary['wall_s']:.1f} s, "
                f"J {summary['J_initial']:.6f} -> {summary['J_final']:.6f}"
+               + (f" +- {summary['J_final_half_width']:.6f} (Monte Carlo, 95%)" if summary.get("J_final_half_width") else "")
                + (f" (J* {summary['J_star']:.6f}, gap {100 * g:.2f}%)" if g is not None else ""))
     typer.echo(f"results: {out}/summary.json, {out}/metrics.jsonl")
 

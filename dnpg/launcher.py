@@ -188,6 +188,7 @@ def print_summary(out: Path, s: dict) -> None:
     typer.echo(f"  run        {s['run']} ({s['mode']}, {s.get('processes', '?')} processes, {s['agents']} agents)")
     typer.echo(f"  scenario   {s['scenario']}  seed {s['seed']}  rounds {s['rounds']}  wall {s['wall_s']:.1f} s")
     typer.echo(f"  J          {s['J_initial']:.6f} -> {s['J_final']:.6f}" +
+               (f" +- {s['J_final_half_width']:.6f} (Monte Carlo, 95%)" if s.get("J_final_half_width") else "") +
                (f"   J* {s['J_star']:.6f}   gap {100 * s['gap']:.2f}%" if s.get("gap") is not None else ""))
     for k, d in s["digests"].items():
         typer.echo(f"  agent {k:>3}  theta {d['theta'][:16]}  W {d['W'][:16]}")

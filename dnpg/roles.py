@@ -174,7 +174,8 @@ def coordinator_main(run_dir: Path, connect: list[str], run: str | None = None) 
             return 130
         summary = build_summary(problem, mode="distributed", run=run, rounds=sc.train.rounds,
                                 J_initial=core.J_initial, J_final=core.J_final, wall_s=time.monotonic() - t0,
-                                digests=core.last_digests, extra={"rejected": dict(node.rejected)})
+                                digests=core.last_digests, extra={"rejected": dict(node.rejected)},
+                                J_half_width=core.J_half_width)
         rd.write_json("summary.json", summary)
         node.publish(final)
         log.info("finished %d rounds in %.1f s", sc.train.rounds, summary["wall_s"])

@@ -78,7 +78,8 @@ def run_serial(problem: Problem, out: str | Path, run: str | None = None, progre
     wall = time.perf_counter() - t0
     summary = build_summary(problem, mode="serial", run=run, rounds=problem.scenario.train.rounds,
                             J_initial=coord.J_initial, J_final=coord.J_final, wall_s=wall,
-                            digests=coord.last_digests or _digests(agents), extra={"messages": bus.count})
+                            digests=coord.last_digests or _digests(agents), extra={"messages": bus.count},
+                            J_half_width=coord.J_half_width)
     rd.write_json("summary.json", summary)
     return summary
 
