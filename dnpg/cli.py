@@ -82,6 +82,8 @@ def _register_runtime() -> None:
 
 def main() -> None:
     _register_runtime()
+    from dnpg.scenario_gen import register as register_scenario  # dnpg scenario layered
+    register_scenario(app)
     try:
         app(standalone_mode=False)
     except UserError as e:

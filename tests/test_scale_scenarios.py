@@ -46,3 +46,62 @@ def test_exact_scenario_reports_zero_half_width(tmp_path):
          "--quiet")
     s = json.loads((out / "summary.json").read_text())
     assert s["J_final_half_width"] == 0.0 and s["J_star"] is not None
+
+
+# ---- dnpg scenario layered ---------------------------------------------------------------------------------
+def _structure(env) -> tuple:
+    """Edges and starts with node names replaced by their index (names differ, structure must not)."""
+    idx = {n: k for k, n in enumerate(env.nodes)}
+    return [(idx[a], idx[b]) for a, b in env.edges], [idx[s] for s in env.starts], idx[env.destination]
+
+
+@pytest.mark.parametrize("layers,agents,shipped", [("3-2-1", 6, "path-3-2-1"), ("4-3-1", 12, "path-4-3-1")])
+def test_layered_reproduces_the_papers_networks(tmp_path, layers, agents, shipped):
+    out = tmp_path / "g.toml"
+    p = dnpg("scenario", "layered", "--layers", layers, "--agents", str(agents), "--out", str(out))
+    assert f"{agents} agents" in p.stdout
+    gen, ref = load_scenario(out), load_scenario(ROOT / "scenarios" / f"{shipped}.toml")
+    assert _structure(gen.env) == _structure(ref.env)
+    for section in ("model", "critic", "actor", "topology"):
+        assert getattr(gen, section) == getattr(ref, section), section
+
+
+def test_layered_48_agents(tmp_path):
+    from dnpg.scenario_gen import check_file
+    out = tmp_path / "g.toml"
+    dnpg("scenario", "layered", "--layers", "6-5-4-3-2-1", "--agents", "48", "--out", str(out), "--seed", "7")
+    p = check_file(out)
+    env = p.scenario.env
+    assert p.n == 48 and len(env.nodes) == 21 and p.scenario.train.seed == 7
+    assert env.starts == [f"n0_{r % 6}" for r in range(48)]
+    succ = {n: [b for a, b in env.edges if a == n] for n in env.nodes}
+    pred = {n: [a for a, b in env.edges if b == n] for n in env.nodes}
+    assert succ["d"] == [] and all(1 <= len(succ[n]) <= 2 for n in env.nodes if n != "d")
+    assert all(pred[n] for n in env.nodes if not n.startswith("n0_"))
+    assert all(int(b.split("_")[0][1:]) == int(a.split("_")[0][1:]) + 1 for a, b in env.edges if b != "d")
+    assert not p.world.enumerable and p.scenario.train.eval_every == 10
+
+
+def test_layered_is_deterministic_and_stdout_equals_file(tmp_path):
+    out = tmp_path / "g.toml"
+    a = dnpg("scenario", "layered", "--layers", "5-3-2-1", "--agents", "7").stdout
+    dnpg("scenario", "layered", "--layers", "5-3-2-1", "--agents", "7", "--out", str(out))
+    assert a == out.read_text() == dnpg("scenario", "layered", "--layers", "5-3-2-1", "--agents", "7").stdout
+
+
+def test_layered_successor_rule():
+    from dnpg.scenario_gen import successors
+    assert [successors(j, 3, 2) for j in range(3)] == [[0], [0, 1], [1]]
+    assert [successors(j, 4, 3) for j in range(4)] == [[0], [0, 1], [1, 2], [2]]
+    assert [successors(j, 2, 2) for j in range(2)] == [[0], [1]]
+    assert [successors(j, 5, 1) for j in range(5)] == [[0]] * 5
+
+
+@pytest.mark.parametrize("args", [["--layers", "3-2"], ["--layers", "3-4-1"], ["--layers", "x-1"], ["--layers", "1"],
+                                  ["--layers", "0-1"], ["--layers", "3-2-1", "--agents", "0"]])
+def test_layered_bad_input_one_line_exit_2(args):
+    if "--agents" not in args:
+        args = args + ["--agents", "4"]
+    p = dnpg("scenario", "layered", *args, check=False, timeout=60)
+    assert p.returncode == 2 and p.stdout == ""
+    assert len(p.stderr.strip().splitlines()) == 1 and p.stderr.startswith("error: ")
