@@ -81,6 +81,8 @@ def _register_runtime() -> None:
 
 
 def main() -> None:
+    from dnpg.threads import limit_env
+    limit_env()  # one OpenMP/BLAS thread, before numpy/torch load; children inherit it
     _register_runtime()
     from dnpg.scenario_gen import register as register_scenario  # dnpg scenario layered
     register_scenario(app)

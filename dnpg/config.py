@@ -156,6 +156,7 @@ class TrainConfig(_Section):
     seed: int = Field(0, ge=0, description="seed of every RNG stream (init, samplers)")
     eval_every: int = Field(1, ge=1, description="evaluate J exactly every this many rounds (always the last)")
     grad_every: int = Field(10, ge=1, description="also compute ||grad J|| exactly every this many rounds (and the last)")
+    mc_episodes: int = Field(2000, ge=2, description="Monte Carlo episodes per J estimate (worlds too large to enumerate)")
 
 
 class BaselineConfig(_Section):

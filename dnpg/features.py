@@ -44,7 +44,9 @@ def onehot(world: World, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
     x = np.zeros((b, n, n * v + a_max))
     pos = states + v * np.arange(n)  # (B, N) column of robot k's node
     rows = np.arange(b)[:, None]
-    x[rows, :, pos] = 1.0  # state part shared by every robot's x_j  (B, N_k) -> all j
+    shared = np.zeros((b, n * v))
+    shared[rows, pos] = 1.0  # state part shared by every robot's x_j: built once, broadcast to all j
+    x[:, :, :n * v] = shared[:, None, :]
     x[rows, np.arange(n)[None, :], n * v + actions] = 1.0
     return x / np.sqrt(n + 1.0)
 

@@ -21,6 +21,7 @@ from typing import List, Optional
 import typer
 
 from dnpg.errors import UserError
+from dnpg.threads import limit_env
 from dnpg.transport import free_port
 
 ConnectOpt = typer.Option(..., "--connect", help="router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
@@ -47,7 +48,7 @@ def _spawn(role: str, ident: int, args: list[str], rd: Path) -> Child:
     cmd = [sys.executable, "-m", "dnpg.cli", role, *args]
     # own process group: a Ctrl-C on the terminal reaches `dnpg run` only, which stops the children in order
     proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                            start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            start_new_session=True, env=limit_env({**os.environ, "PYTHONUNBUFFERED": "1"}))
     logf.close()
     return Child(role, ident, proc, log_path)
 
@@ -127,7 +128,7 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
                                          for c in children])
         bar = Progress(sc.train.rounds, f"run {sc.name}", enabled=progress)
         coord = next(c for c in children if c.role == "coordinator")  # message log: no longer children[1]
-        seen = 0
+        seen, last_size = 0, -1
         while True:
             if interrupted["flag"]:
                 raise KeyboardInterrupt
@@ -137,8 +138,11 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
                 c = dead[0]
                 raise UserError(f"{c.name} (pid {c.proc.pid}) exited unexpectedly with status "
                                 f"{_status(c.proc.returncode)}; run stopped (log: {c.log_path})")
-            rows = rd.metrics() if (rd.path / "metrics.jsonl").exists() else []
-            if len(rows) != seen:
+            mpath = rd.path / "metrics.jsonl"
+            size = mpath.stat().st_size if mpath.exists() else 0
+            rows = rd.metrics() if size != last_size else []  # re-read only when a row was appended
+            last_size = size
+            if rows and len(rows) != seen:
                 seen = len(rows)
                 r = rows[-1]
                 live = sum(1 for c in children if c.role == "agent" and c.proc.poll() is None)

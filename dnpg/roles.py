@@ -31,6 +31,8 @@ def setup_logging(role: str, ident) -> None:
 
 
 def load_run(run_dir: Path, run: str | None) -> tuple[Problem, str]:
+    from dnpg.threads import single_thread_torch
+    single_thread_torch()  # before any torch work (the Problem's init, the cores)
     cfg = run_dir / "config.toml"
     if not cfg.is_file():
         raise UserError(f"{run_dir}: not a run directory (no config.toml)")
@@ -82,7 +84,7 @@ def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None
     try:
         node.announce()
         prof = _profiler()
-        node.loop_inline(core.handle, tick, interval=0.02)
+        node.loop_inline(core.handle, tick, interval=0.1)  # tick only checks the step deadline (seconds)
         if prof is not None:
             prof.disable()
             prof.dump_stats(f"{os.environ['DNPG_PROFILE']}.agent-{agent_id}")

@@ -24,6 +24,7 @@ Facts that shape this module (eclipse-zenoh 1.10.2, see ../shared/DESIGN.md):
 from __future__ import annotations
 
 import json
+import os
 import signal
 import socket
 import threading
@@ -57,6 +58,10 @@ def _common(cfg: zenoh.Config, mode: str, lease_ms: int | None, extra: dict[str,
     # would let nodes learn each other's (possibly non-loopback) locators.
     _insert(cfg, "scouting/multicast/enabled", False)
     _insert(cfg, "scouting/gossip/enabled", False)
+    # Zenoh 1.x copies every message above 3 KB into a 16 MB /dev/shm pool per process, and the router
+    # maps every client's pool (16 MB x processes of RSS, shared). Raw ring A/B on this machine: SHM on is
+    # 0.9-1.9x the throughput of off, so it stays on; DNPG_ZENOH_SHM=0 turns it off (memory-bound hosts).
+    _insert(cfg, "transport/shared_memory/enabled", os.environ.get("DNPG_ZENOH_SHM", "1") != "0")
     if lease_ms is not None:
         # Frozen (SIGSTOP) peers are noticed only after this lease; a killed one at once.
         _insert(cfg, "transport/link/tx/lease", int(lease_ms))

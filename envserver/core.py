@@ -18,10 +18,10 @@ from envserver.sampler import PolicySampler, actor_batch, restart_chain
 
 
 class EnvCore(Emitter):
-    def __init__(self, problem: Problem, run: str, mc_episodes: int = 2000):
+    def __init__(self, problem: Problem, run: str, mc_episodes: int | None = None):
         super().__init__(run, "env")
         self.p = problem
-        self.mc_episodes = mc_episodes
+        self.mc_episodes = mc_episodes or problem.scenario.train.mc_episodes
         self.evaluator = ExactEvaluator(problem.world, problem.feature_name, problem.init) \
             if problem.world.enumerable else None
         self.thetas: dict[int, dict[int, pr.Theta]] = {}
