@@ -75,7 +75,7 @@ def stop_children(children: list[Child], grace: float = 3.0) -> None:
 
 
 def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = True,
-           record: str = "off", record_every: int = 10) -> dict:
+           record: str = "off", record_every: int = 10, listen: str | None = None) -> dict:
     from dnpg.config import load_scenario
     from dnpg.problem import Problem
     from dnpg.progress import Progress
@@ -86,8 +86,13 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
     run = f"run-{uuid.uuid4().hex[:8]}"
     rd = RunDir(out).create(sc)
     (rd.path / "summary.json").unlink(missing_ok=True)
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    from dnpg.deploy import local_connect, parse_endpoint
+    if listen is not None:  # several hosts: the router listens there; local children connect through it
+        port = parse_endpoint(listen)[2]
+        endpoint, connect = listen, local_connect(listen)
+    else:
+        port = free_port()
+        endpoint = connect = f"tcp/127.0.0.1:{port}"
     rd.write_json("run.json", {"run": run, "router": endpoint, "scenario": str(scenario)})
     children: list[Child] = []
     interrupted = {"flag": False}
@@ -103,7 +108,7 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
         _wait(lambda: ready.exists() or router.proc.poll() is not None, 30, interrupted)
         if router.proc.poll() is not None:
             raise UserError(f"router exited with status {router.proc.returncode} (see {router.log_path})")
-        common = ["--connect", endpoint, "--run-dir", str(rd.path), "--run", run]
+        common = ["--connect", connect, "--run-dir", str(rd.path), "--run", run]
         # message log (dnpg.recorder): the recorder starts first and the coordinator (which starts round 0) only
         # once the recorder's subscriber is declared (logs/recorder.ready), so the log holds round 0;
         # envserver and agents start meanwhile
@@ -207,15 +212,22 @@ def register(app: typer.Typer) -> None:
             # message log (dnpg.recorder): a recorder process writes RUN_DIR/messages.mcap
             record: str = typer.Option("off", "--record", help="message log RUN_DIR/messages.mcap: sample | all | off"),
             record_every: int = typer.Option(10, "--record-every",
-                                             help="with --record sample: full vectors every R-th round")):
+                                             help="with --record sample: full vectors every R-th round"),
+            listen: Optional[str] = typer.Option(None, "--listen", help="router endpoint, e.g. tcp/0.0.0.0:7447 "
+                                                 "(default: tcp/127.0.0.1:<free port>)")):
         """Run Algorithm 1 with one OS process per agent, an envserver, a coordinator and a Zenoh router."""
         from dnpg.recorder import check_record_options
         check_record_options(record, record_every)
-        s = launch(scenario, out, set_ or [], progress=not quiet, record=record, record_every=record_every)
+        if listen is not None:
+            from dnpg.deploy import parse_endpoint
+            parse_endpoint(listen)
+        s = launch(scenario, out, set_ or [], progress=not quiet, record=record, record_every=record_every,
+                   listen=listen)
         print_summary(out, s)
 
     @app.command()
-    def router(listen: str = typer.Option("tcp/127.0.0.1:7447", "--listen", help="endpoint to listen on"),
+    def router(listen: List[str] = typer.Option(["tcp/127.0.0.1:7447"], "--listen",
+                                                help="endpoint to listen on (repeatable; other hosts: tcp/0.0.0.0:PORT)"),
                ready_file: Optional[str] = typer.Option(None, "--ready-file"),
                lease_ms: Optional[int] = typer.Option(None, "--lease-ms")):
         """A Zenoh router hosted in Python (every other process is its client)."""
@@ -247,6 +259,8 @@ def register(app: typer.Typer) -> None:
 
     from dnpg.logs import register as register_logs
     register_logs(app)
+    from dnpg.deploy import register as register_deploy  # dnpg prepare (several hosts, containers)
+    register_deploy(app)
 
     @app.command()
     def agent(id_: int = typer.Option(..., "--id", help="agent id, 1..N"), connect: List[str] = ConnectOpt,

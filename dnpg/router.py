@@ -37,10 +37,12 @@ def write_ready_file(path: str, info: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def main(listen: str, ready_file: str | None = None, lease_ms: int | None = None,
+def main(listen: str | list[str], ready_file: str | None = None, lease_ms: int | None = None,
          **extra_json5: Any) -> int:
-    """Run the router until SIGINT/SIGTERM. ``extra_json5`` goes to :func:`router_config`
+    """Run the router until SIGINT/SIGTERM, listening on one or more endpoints (other hosts:
+    e.g. ``tcp/0.0.0.0:7447`` or an interface address). ``extra_json5`` goes to :func:`router_config`
     (later: ``transport/auth/usrpwd``, ``access_control``)."""
+    listen = [listen] if isinstance(listen, str) else list(listen)
     stop = threading.Event()
 
     def _on_signal(signum: int, frame: Any) -> None:
@@ -49,13 +51,13 @@ def main(listen: str, ready_file: str | None = None, lease_ms: int | None = None
     old = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         try:
-            session = open_session(router_config([listen], lease_ms=lease_ms, **extra_json5))
+            session = open_session(router_config(listen, lease_ms=lease_ms, **extra_json5))
         except Exception as exc:  # zenoh.ZError: port taken, bad endpoint, bad config
-            print(f"dnpg router: cannot listen on {listen}: {exc}", file=sys.stderr)
+            print(f"dnpg router: cannot listen on {', '.join(listen)}: {exc}", file=sys.stderr)
             return 1
         try:
             if ready_file:
-                write_ready_file(ready_file, {"pid": os.getpid(), "listen": listen,
+                write_ready_file(ready_file, {"pid": os.getpid(), "listen": listen[0], "endpoints": listen,
                                               "zid": str(session.zid())})
             # A signal handler runs in the main thread between bytecodes; waiting with a
             # timeout keeps it prompt on every platform.
@@ -135,8 +137,8 @@ def stop_processes(procs: list[subprocess.Popen], grace: float = 5.0) -> None:
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(prog="python -m dnpg.router", description=__doc__.splitlines()[0])
-    ap.add_argument("--listen", default="tcp/127.0.0.1:7447", help="Zenoh listen endpoint")
+    ap.add_argument("--listen", action="append", default=None, help="Zenoh listen endpoint (repeatable)")
     ap.add_argument("--ready-file", default=None, help="JSON file written once listening")
     ap.add_argument("--lease-ms", type=int, default=None, help="transport/link/tx/lease")
     a = ap.parse_args()
-    sys.exit(main(a.listen, a.ready_file, a.lease_ms))
+    sys.exit(main(a.listen or ["tcp/127.0.0.1:7447"], a.ready_file, a.lease_ms))
