@@ -60,7 +60,7 @@ def _common(cfg: zenoh.Config, mode: str, lease_ms: int | None, extra: dict[str,
     _insert(cfg, "scouting/gossip/enabled", False)
     # Zenoh 1.x copies every message above 3 KB into a 16 MB /dev/shm pool per process, and the router
     # maps every client's pool (16 MB x processes of RSS, shared). Raw ring A/B on this machine: SHM on is
-    # 0.9-1.9x the throughput of off, so it stays on; DNPG_ZENOH_SHM=0 turns it off (memory-bound hosts).
+    # 0.9-2.1x the throughput of off, so it stays on; DNPG_ZENOH_SHM=0 turns it off (memory-bound hosts).
     _insert(cfg, "transport/shared_memory/enabled", os.environ.get("DNPG_ZENOH_SHM", "1") != "0")
     if lease_ms is not None:
         # Frozen (SIGSTOP) peers are noticed only after this lease; a killed one at once.
