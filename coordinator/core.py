@@ -55,6 +55,7 @@ class CoordCore(Emitter):
         self.last_J: float | None = None
         self.eval_seen: set[int] = set()
         self.rejected: dict[str, int] = {}  # misfit messages (the shell shares its counter here)
+        self.J_half_width = {"initial": 0.0, "final": 0.0}  # 95% Monte Carlo half-widths (0: exact J)
 
     def subscriptions(self) -> list[str]:
         return [self.keys.report("*"), self.keys.eval, self.keys.control("request")]
@@ -139,6 +140,7 @@ class CoordCore(Emitter):
             self.evals[msg.round] = msg
             if msg.round == 0:
                 self.J_initial = msg.J
+                self.J_half_width["initial"] = msg.J_half_width
             if msg.J is not None:
                 self.last_J = msg.J
             self.t_progress = now
@@ -150,10 +152,12 @@ class CoordCore(Emitter):
         if self.written == self.K - 1 and self.K in self.evals and not self.finished:
             self.finished = True
             self.J_final = self.evals[self.K].J
+            self.J_half_width["final"] = self.evals[self.K].J_half_width
             out.append(self._out(self.keys.stop, pr.Stop, round=self.K, reason="done"))
         if self.K == 0 and 0 in self.evals and not self.finished:
             self.finished = True
             self.J_final = self.J_initial
+            self.J_half_width["final"] = self.J_half_width["initial"]
             out.append(self._out(self.keys.stop, pr.Stop, round=0, reason="done"))
         return out
 

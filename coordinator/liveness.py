@@ -160,7 +160,8 @@ class CoordinatorShell:
                                 wall_s=time.monotonic() - self.t0 - (core.t_start or 0.0),
                                 digests=core.last_digests,
                                 extra={"rejected": dict(node.rejected), "faults": core.events,
-                                       "agent_stats": {str(i): d for i, d in sorted(core.agent_stats.items())}})
+                                       "agent_stats": {str(i): d for i, d in sorted(core.agent_stats.items())}},
+                                J_half_width=core.J_half_width)
         self.rd.write_json("summary.json", summary)
         self._status()
         node.publish(final)

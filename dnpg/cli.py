@@ -28,6 +28,7 @@ def _done(out: Path, summary: dict) -> None:
     g = summary.get("gap")
     typer.echo(f"{summary['mode']} {summary['scenario']}: {summary['rounds']} rounds in {summary['wall_s']:.1f} s, "
                f"J {summary['J_initial']:.6f} -> {summary['J_final']:.6f}"
+               + (f" +- {summary['J_final_half_width']:.6f} (Monte Carlo, 95%)" if summary.get("J_final_half_width") else "")
                + (f" (J* {summary['J_star']:.6f}, gap {100 * g:.2f}%)" if g is not None else ""))
     typer.echo(f"results: {out}/summary.json, {out}/metrics.jsonl")
 
@@ -88,8 +89,12 @@ def _register_extras() -> None:  # dnpg plot, dnpg experiment (matplotlib is imp
 
 
 def main() -> None:
+    from dnpg.threads import limit_env
+    limit_env()  # one OpenMP/BLAS thread, before numpy/torch load; children inherit it
     _register_runtime()
     _register_extras()
+    from dnpg.scenario_gen import register as register_scenario  # dnpg scenario layered
+    register_scenario(app)
     try:
         rc = app(standalone_mode=False)  # without standalone mode, click returns a command's typer.Exit code
     except UserError as e:

@@ -30,7 +30,7 @@ SecretOpt = typer.Option(None, "--secret", help="credentials file (RUN_DIR/secre
 
 def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = True,
            record: str = "off", record_every: int = 10, chaos: int | None = None, chaos_kills: int = 5,
-           auth: bool = True) -> dict:
+           auth: bool = True, listen: str | None = None) -> dict:
     from dnpg.config import load_scenario
     from dnpg.problem import Problem
     from dnpg.progress import Progress
@@ -44,9 +44,15 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
         (rd.path / stale).unlink(missing_ok=True)
     shutil.rmtree(rd.path / "checkpoints", ignore_errors=True)  # a new run never resumes an old one's state
     shutil.rmtree(rd.path / "control", ignore_errors=True)
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    rd.write_json("run.json", {"run": run, "router": endpoint, "scenario": str(scenario), "launcher_pid": os.getpid()})
+    from dnpg.deploy import local_connect, parse_endpoint
+    if listen is not None:  # several hosts: the router listens there; local children connect through it
+        port = parse_endpoint(listen)[2]
+        endpoint, connect = listen, local_connect(listen)
+    else:
+        port = free_port()
+        endpoint = connect = f"tcp/127.0.0.1:{port}"
+    rd.write_json("run.json", {"run": run, "router": endpoint, "connect": connect, "scenario": str(scenario),
+                               "launcher_pid": os.getpid()})
     faults = [f.model_dump() for f in sc.faults if f.action in ("kill", "restart")]
     if chaos is not None:
         faults += chaos_faults(chaos, problem.n, sc.train.rounds, chaos_kills)
@@ -68,7 +74,7 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
         _wait(lambda: ready.exists() or router.proc.poll() is not None, 30, interrupted)
         if router.proc.poll() is not None:
             raise UserError(f"router exited with status {router.proc.returncode} (see {router.log_path})")
-        common = ["--connect", endpoint, "--run-dir", str(rd.path), "--run", run]
+        common = ["--connect", connect, "--run-dir", str(rd.path), "--run", run]
         # message log (dnpg.recorder): the recorder starts first and the coordinator (which starts round 0) only
         # once the recorder's subscriber is declared (logs/recorder.ready), so the log holds round 0;
         # envserver and agents start meanwhile
@@ -87,7 +93,7 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
                 raise UserError(f"recorder exited with status {recorder.proc.returncode} (see {recorder.log_path})")
         sup.add(spawn("coordinator", 0, common + secret("coordinator"), rd.path))
         bar = Progress(sc.train.rounds, f"run {sc.name}", enabled=progress)
-        seen, t0 = 0, time.monotonic()
+        seen, t0, last_size = 0, time.monotonic(), -1
         while True:
             if interrupted["flag"]:
                 raise KeyboardInterrupt
@@ -96,8 +102,11 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
             sup.poll(finished)
             if finished and coord.proc.poll() == 0:
                 break
-            rows = rd.metrics() if (rd.path / "metrics.jsonl").exists() else []
-            if len(rows) != seen:
+            mpath = rd.path / "metrics.jsonl"
+            size = mpath.stat().st_size if mpath.exists() else 0
+            rows = rd.metrics() if size != last_size else []  # re-read only when a row was appended
+            last_size = size
+            if rows and len(rows) != seen:
                 seen = len(rows)
                 r = rows[-1]
                 steps = seen * sc.critic.T_c / max(time.monotonic() - t0, 1e-9)
@@ -137,6 +146,7 @@ def print_summary(out: Path, s: dict) -> None:
     typer.echo(f"  run        {s['run']} ({s['mode']}, {s.get('processes', '?')} processes, {s['agents']} agents)")
     typer.echo(f"  scenario   {s['scenario']}  seed {s['seed']}  rounds {s['rounds']}  wall {s['wall_s']:.1f} s")
     typer.echo(f"  J          {s['J_initial']:.6f} -> {s['J_final']:.6f}" +
+               (f" +- {s['J_final_half_width']:.6f} (Monte Carlo, 95%)" if s.get("J_final_half_width") else "") +
                (f"   J* {s['J_star']:.6f}   gap {100 * s['gap']:.2f}%" if s.get("gap") is not None else ""))
     for k, d in s["digests"].items():
         typer.echo(f"  agent {k:>3}  theta {d['theta'][:16]}  W {d['W'][:16]}")
@@ -154,16 +164,22 @@ def register(app: typer.Typer) -> None:
                                              help="with --record sample: full vectors every R-th round"),
             chaos: Optional[int] = typer.Option(None, "--chaos", help="random agent kills and restarts from this seed"),
             chaos_kills: int = typer.Option(5, "--chaos-kills", min=1, help="with --chaos: how many kills"),
-            no_auth: bool = typer.Option(False, "--no-auth", help="no credentials and no access control (open router)")):
+            no_auth: bool = typer.Option(False, "--no-auth", help="no credentials and no access control (open router)"),
+            listen: Optional[str] = typer.Option(None, "--listen", help="router endpoint, e.g. tcp/0.0.0.0:7447 "
+                                                 "(default: tcp/127.0.0.1:<free port>)")):
         """Run Algorithm 1 with one OS process per agent, an envserver, a coordinator and a Zenoh router."""
         from dnpg.recorder import check_record_options
         check_record_options(record, record_every)
+        if listen is not None:
+            from dnpg.deploy import parse_endpoint
+            parse_endpoint(listen)
         s = launch(scenario, out, set_ or [], progress=not quiet, record=record, record_every=record_every,
-                   chaos=chaos, chaos_kills=chaos_kills, auth=not no_auth)
+                   chaos=chaos, chaos_kills=chaos_kills, auth=not no_auth, listen=listen)
         print_summary(out, s)
 
     @app.command()
-    def router(listen: str = typer.Option("tcp/127.0.0.1:7447", "--listen", help="endpoint to listen on"),
+    def router(listen: List[str] = typer.Option(["tcp/127.0.0.1:7447"], "--listen",
+                                                help="endpoint to listen on (repeatable; other hosts: tcp/0.0.0.0:PORT)"),
                ready_file: Optional[str] = typer.Option(None, "--ready-file"),
                lease_ms: Optional[int] = typer.Option(None, "--lease-ms"),
                dictionary: Optional[str] = typer.Option(None, "--dictionary", help="user:password file: require authentication"),
@@ -200,6 +216,8 @@ def register(app: typer.Typer) -> None:
 
     from dnpg.logs import register as register_logs
     register_logs(app)
+    from dnpg.deploy import register as register_deploy  # dnpg prepare (several hosts, containers)
+    register_deploy(app)
 
     @app.command()
     def agent(id_: int = typer.Option(..., "--id", help="agent id, 1..N"), connect: List[str] = ConnectOpt,

@@ -37,18 +37,7 @@ def write_ready_file(path: str, info: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def main(listen: str, ready_file: str | None = None, lease_ms: int | None = None,
-         dictionary: str | None = None, acl: str | None = None, **extra_json5: Any) -> int:
-    """Run the router until SIGINT/SIGTERM. ``dictionary`` (``user:password`` lines) turns on
-    user/password authentication, ``acl`` (JSON, dnpg.security) access control; ``extra_json5``
-    goes to :func:`router_config`."""
-    from dnpg.errors import UserError
-    from dnpg.security import router_auth
-    try:
-        extra_json5 = {**router_auth(dictionary, acl), **extra_json5}
-    except UserError as e:
-        print(f"dnpg router: {e}", file=sys.stderr)
-        return 2
+    sys.exit(main(a.listen or ["tcp/127.0.0.1:7447"], a.ready_file, a.lease_ms, a.dictionary, a.acl))
     stop = threading.Event()
 
     def _on_signal(signum: int, frame: Any) -> None:
@@ -57,13 +46,13 @@ def main(listen: str, ready_file: str | None = None, lease_ms: int | None = None
     old = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         try:
-            session = open_session(router_config([listen], lease_ms=lease_ms, **extra_json5))
+            session = open_session(router_config(listen, lease_ms=lease_ms, **extra_json5))
         except Exception as exc:  # zenoh.ZError: port taken, bad endpoint, bad config
-            print(f"dnpg router: cannot listen on {listen}: {exc}", file=sys.stderr)
+            print(f"dnpg router: cannot listen on {', '.join(listen)}: {exc}", file=sys.stderr)
             return 1
         try:
             if ready_file:
-                write_ready_file(ready_file, {"pid": os.getpid(), "listen": listen,
+                write_ready_file(ready_file, {"pid": os.getpid(), "listen": listen[0], "endpoints": listen,
                                               "zid": str(session.zid())})
             # A signal handler runs in the main thread between bytecodes; waiting with a
             # timeout keeps it prompt on every platform.
@@ -146,10 +135,14 @@ def stop_processes(procs: list[subprocess.Popen], grace: float = 5.0) -> None:
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(prog="python -m dnpg.router", description=__doc__.splitlines()[0])
-    ap.add_argument("--listen", default="tcp/127.0.0.1:7447", help="Zenoh listen endpoint")
+    ap.add_argument("--listen", action="append", default=None, help="Zenoh listen endpoint (repeatable)")
     ap.add_argument("--ready-file", default=None, help="JSON file written once listening")
     ap.add_argument("--lease-ms", type=int, default=None, help="transport/link/tx/lease")
     ap.add_argument("--dictionary", default=None, help="user:password file (turns on authentication)")
     ap.add_argument("--acl", default=None, help="access_control JSON (dnpg.security)")
     a = ap.parse_args()
+<<<<<<< HEAD
     sys.exit(main(a.listen, a.ready_file, a.lease_ms, a.dictionary, a.acl))
+=======
+    sys.exit(main(a.listen or ["tcp/127.0.0.1:7447"], a.ready_file, a.lease_ms))
+>>>>>>> scale

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dnpg.errors import UserError
+from dnpg.threads import limit_env
 from dnpg.rundir import RunDir, atomic_write
 
 ORDER = ["agent", "envserver", "coordinator", "recorder", "router"]
@@ -54,7 +55,7 @@ def spawn(role: str, ident: int, args: list[str], rd: Path) -> Child:
     logf = open(log_path, "ab")
     cmd = [sys.executable, "-m", "dnpg.cli", role, *args]
     # own process group: a Ctrl-C on the terminal reaches `dnpg run` only, which stops the children in order
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env = limit_env({**os.environ, "PYTHONUNBUFFERED": "1"})  # one OpenMP/BLAS thread per child
     proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                             start_new_session=True, env=env)
     logf.close()
