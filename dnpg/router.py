@@ -37,7 +37,20 @@ def write_ready_file(path: str, info: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-    sys.exit(main(a.listen or ["tcp/127.0.0.1:7447"], a.ready_file, a.lease_ms, a.dictionary, a.acl))
+def main(listen: str | list[str], ready_file: str | None = None, lease_ms: int | None = None,
+         dictionary: str | None = None, acl: str | None = None, **extra_json5: Any) -> int:
+    """Run the router until SIGINT/SIGTERM, listening on one or more endpoints (other hosts:
+    e.g. ``tcp/0.0.0.0:7447`` or an interface address). ``dictionary`` (``user:password`` lines) turns on
+    user/password authentication, ``acl`` (JSON, dnpg.security) access control; ``extra_json5``
+    goes to :func:`router_config`."""
+    from dnpg.errors import UserError
+    from dnpg.security import router_auth
+    listen = [listen] if isinstance(listen, str) else list(listen)
+    try:
+        extra_json5 = {**router_auth(dictionary, acl), **extra_json5}
+    except UserError as e:
+        print(f"dnpg router: {e}", file=sys.stderr)
+        return 2
     stop = threading.Event()
 
     def _on_signal(signum: int, frame: Any) -> None:
@@ -141,8 +154,4 @@ if __name__ == "__main__":
     ap.add_argument("--dictionary", default=None, help="user:password file (turns on authentication)")
     ap.add_argument("--acl", default=None, help="access_control JSON (dnpg.security)")
     a = ap.parse_args()
-<<<<<<< HEAD
-    sys.exit(main(a.listen, a.ready_file, a.lease_ms, a.dictionary, a.acl))
-=======
-    sys.exit(main(a.listen or ["tcp/127.0.0.1:7447"], a.ready_file, a.lease_ms))
->>>>>>> scale
+    sys.exit(main(a.listen or ["tcp/127.0.0.1:7447"], a.ready_file, a.lease_ms, a.dictionary, a.acl))
