@@ -129,7 +129,9 @@ class AgentCore(Emitter):
             if msg.round <= self.round:
                 return "duplicate"
             # a later round than the next one is legitimate: a restarted agent resumes from its checkpoint, and an
-            # agent counted out of round k (frozen past its lease) finds the coordinator has moved on
+            # agent counted out of round k (frozen past its lease) finds the coordinator has moved on; K is the last
+            if msg.round > self.p.scenario.train.rounds:
+                return "window"
             if not _agent_set(msg.live, n) or not _agent_set(msg.isolated, n):
                 return "range"
         elif isinstance(msg, pr.Live):

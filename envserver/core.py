@@ -80,7 +80,7 @@ class EnvCore(Emitter):
         elif isinstance(msg, pr.RoundStart):
             if msg.round in self.starts:
                 return "duplicate"
-            if msg.round < last:
+            if msg.round < last or msg.round > self.p.scenario.train.rounds:
                 return "window"  # a later round than the next is fine: a restarted envserver joins the current one
             if len(set(msg.live)) != len(msg.live) or not all(1 <= j <= n for j in msg.live + msg.isolated):
                 return "range"

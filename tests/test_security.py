@@ -214,7 +214,7 @@ def test_secret_files_are_private_and_fresh(problem, tmp_path):
     for f in [*s1.files.values(), s1.dictionary, s1.acl]:
         assert stat.S_IMODE(os.stat(f).st_mode) == 0o600, f
     users = {sec.read_secret(f).user for f in s1.files.values()}
-    assert users == {"coordinator", "envserver", "recorder"} | {f"agent-{i}" for i in range(1, problem.n + 1)}
+    assert users == {"coordinator", "envserver", "recorder", "cli"} | {f"agent-{i}" for i in range(1, problem.n + 1)}
     lines = s1.dictionary.read_text().splitlines()
     assert sorted(line.split(":")[0] for line in lines) == sorted(users)
     assert len({line.split(":", 1)[1] for line in lines}) == len(lines)  # every password differs
@@ -224,14 +224,19 @@ def test_secret_files_are_private_and_fresh(problem, tmp_path):
 
 
 def test_acl_matches_what_the_cores_subscribe(problem):
-    """Each role's ACL grants exactly the keys its core subscribes to (a drift would stall a run)."""
+    """Each role's ACL grants exactly the keys its core subscribes to, plus the Resend its node answers
+    (a drift would stall a run)."""
     perms = sec.permissions(problem, RUN)
+    resend = pr.Keys(RUN).resend
     for i in range(1, problem.n + 1):
-        assert set(perms[f"agent-{i}"]["subscribe"]) == set(AgentCore(problem, i, RUN).subscriptions())
-    assert set(perms["envserver"]["subscribe"]) == set(EnvCore(problem, RUN).subscriptions())
+        assert set(perms[f"agent-{i}"]["subscribe"]) == set(AgentCore(problem, i, RUN).subscriptions()) | {resend}
+    assert set(perms["envserver"]["subscribe"]) == set(EnvCore(problem, RUN).subscriptions()) | {resend}
     root_all = f"{pr.Keys(RUN).root}/**"
     assert perms["coordinator"]["subscribe"] == [root_all]  # CoordCore: reports and eval, plus the watcher
-    assert set(CoordCore(problem, RUN).subscriptions()) <= {pr.Keys(RUN).report("*"), pr.Keys(RUN).eval}
+    assert set(CoordCore(problem, RUN).subscriptions()) <= {pr.Keys(RUN).report("*"), pr.Keys(RUN).eval,
+                                                             pr.Keys(RUN).control("request")}
+    assert perms["cli"] == {"publish": [pr.Keys(RUN).control("request")], "subscribe": [pr.Keys(RUN).ack],
+                            "token": [], "watch": []}
     assert perms["recorder"]["publish"] == []
     acl = sec.access_control(perms)
     assert acl["default_permission"] == "deny" and acl["enabled"] is True
