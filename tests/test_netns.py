@@ -157,11 +157,11 @@ def test_run_across_namespaces_equals_sim(tmp_path, netns):
     assert run_s["J_final"] == sim_s["J_final"] and metrics_rows(run_dir) == 5
 
 
-@pytest.mark.xfail(reason="needs live fault tolerance (issue 4)", strict=False)
 def test_partition_and_heal_completes(tmp_path, netns):
-    """Cut agent 3's link mid-run (a real partition), restore it: the run goes on and completes."""
+    """Cut agent 3's link mid-run (a real partition), restore it: the others go on without agent 3 (its
+    token goes after its lease, as a live `dnpg isolate`/dead agent would), it rejoins, the run completes."""
     run_dir = tmp_path / "run"
-    rounds = 40
+    rounds = 80
     procs: dict[str, subprocess.Popen] = {}
     try:
         procs = _start_run(netns, run_dir, [f"train.rounds={rounds}", "critic.T_c=20",
@@ -176,7 +176,11 @@ def test_partition_and_heal_completes(tmp_path, netns):
             assert procs["coordinator"].poll() is None, "the run stopped when agent 3's link went down"
         finally:
             _ip("-n", netns.agents[3], "link", "set", link, "up")
+        rows = lambda: [json.loads(line) for line in open(run_dir / "metrics.jsonl") if line.strip()]
+        wait_for(lambda: any(3 not in r["live"] for r in rows()) and 3 in rows()[-1]["live"]
+                 or procs["coordinator"].poll() is not None, 300, "agent 3 back after the partition")
         _finish(procs, run_dir, 600)
-        assert metrics_rows(run_dir) == rounds
+        assert [r["round"] for r in rows()] == list(range(rounds))
+        assert any(3 not in r["live"] for r in rows()) and 3 in rows()[-1]["live"]
     finally:
         _stop(procs)
