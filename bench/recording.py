@@ -100,6 +100,7 @@ def distributed(scenario: str, t_c: int, phase: int, cycles: int, modes: list[st
     try:
         wait(lambda: n_rows(run_dir) >= 2, 300, "the first rounds", proc)  # round 0 is warm-up
         info = json.loads((run_dir / "run.json").read_text())
+        secret = run_dir / "secrets" / "recorder.secret"  # dnpg run provisions it (auth + ACL are on by default)
         mark(n_rows(run_dir), "skip")
         for i, mode in enumerate([m for _ in range(cycles) for m in modes]):
             measure("off", [])
@@ -107,10 +108,11 @@ def distributed(scenario: str, t_c: int, phase: int, cycles: int, modes: list[st
             out = td / f"rec-{i}.mcap"
             if mode == "null":  # the floor: a Zenoh client that subscribes to everything and drops it
                 cmd = [sys.executable, __file__, "--null-subscriber", info["router"], f"dnpg/v1/{info['run']}/**",
-                       str(ready)]
+                       str(ready), str(secret)]
             else:
                 cmd = [*DNPG, "recorder", "--connect", info["router"], "--run-dir", str(run_dir), "--run", info["run"],
-                       "--record", mode, "--every", "10", "--ready-file", str(ready), "--out", str(out)]
+                       "--record", mode, "--every", "10", "--ready-file", str(ready), "--out", str(out),
+                       *(["--secret", str(secret)] if secret.exists() else [])]  # the run's recorder credentials
             rec = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
             try:
                 wait(lambda: ready.exists(), 120, "the recorder", proc)
@@ -185,12 +187,14 @@ def serial(scenario: str, rounds: int, t_c: int, td: Path) -> dict:
     return out
 
 
-def null_subscriber(endpoint: str, expr: str, ready: str) -> int:
+def null_subscriber(endpoint: str, expr: str, ready: str, secret: str) -> int:
     sys.path.insert(0, str(ROOT))
     from dnpg.router import write_ready_file
+    from dnpg.security import client_auth
     from dnpg.transport import Shell, client_config
     count = [0]
-    with Shell(client_config([endpoint])) as shell:
+    auth = client_auth(secret) if os.path.exists(secret) else {}
+    with Shell(client_config([endpoint], **auth)) as shell:
         shell.subscribe(expr, lambda sample: count.__setitem__(0, count[0] + 1))
         write_ready_file(ready, {"pid": os.getpid()})
         while not shell.stop.wait(0.1):
@@ -201,7 +205,7 @@ def null_subscriber(endpoint: str, expr: str, ready: str) -> int:
 
 def main() -> int:
     if sys.argv[1:2] == ["--null-subscriber"]:
-        return null_subscriber(*sys.argv[2:5])
+        return null_subscriber(*sys.argv[2:6])
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenario", default="scenarios/path-3-2-1.toml")
     ap.add_argument("--t-c", type=int, default=100)

@@ -236,19 +236,11 @@ def _agents_listening(run_dir) -> dict:
 
 @pytest.mark.e2e
 def test_live_run_survives_fuzz(tmp_path):
-    """A live dnpg run (9 processes) under a flood of definite-defect mutants on every key: it finishes
-    with the serial run's digests, no process crashes, the agents count what they rejected."""
-    t0 = time.monotonic()
-    res = live_fuzz(tmp_path, per_type=300, rounds=8)
-    assert all(n >= 300 for n in res["sent"]["by_kind"].values()), res["sent"]
-    assert sum(res["agents_rejected"].values()) > 0
-    print(json.dumps({**res, "seconds": round(time.monotonic() - t0, 1)}))
-
-
-@pytest.mark.e2e
-@pytest.mark.slow
-def test_live_run_survives_10000_mutants_per_type(tmp_path):
+    """A live dnpg run (9 processes) under a flood of 10,000 definite-defect mutants per message type on
+    every key: it finishes with the serial run's digests, no process crashes, the agents count what they
+    rejected."""
     t0 = time.monotonic()
     res = live_fuzz(tmp_path, per_type=10_000, rounds=60)
     assert all(n >= 10_000 for n in res["sent"]["by_kind"].values()), res["sent"]
+    assert sum(res["agents_rejected"].values()) > 0
     print(json.dumps({**res, "seconds": round(time.monotonic() - t0, 1)}))
