@@ -246,7 +246,9 @@ class AgentCore(Emitter):
     def _row(self, t: int) -> list[tuple[int, float]]:
         sched = self.p.schedule
         phase = (self.round * self.T_c + t) % sched.period
-        gone = self.missing.get(t, frozenset()) | self.dead
+        gone = self.missing.get(t)
+        if self.dead:  # hot path: no set is built while nobody is dead or missing
+            gone = self.dead | gone if gone else self.dead
         missing = frozenset((min(self.i, j), max(self.i, j)) for j in gone if j != self.i) if gone else frozenset()
         key = (phase, self.isolated, missing)
         row = self._rows.get(key)

@@ -53,7 +53,6 @@ class CoordCore(Emitter):
         self.J_initial: float | None = None
         self.J_final: float | None = None
         self.last_J: float | None = None
-        self.eval_seen: set[int] = set()
         self.rejected: dict[str, int] = {}  # misfit messages (the shell shares its counter here)
         self.J_half_width = {"initial": 0.0, "final": 0.0}  # 95% Monte Carlo half-widths (0: exact J)
 
@@ -109,8 +108,8 @@ class CoordCore(Emitter):
         elif isinstance(msg, pr.Eval):
             if not self.round - 1 <= msg.round <= self.round:
                 return "window"  # Eval(k) follows RoundStart(k); it may trail the reports of round k
-            if msg.round in self.eval_seen:
-                return "duplicate"
+            if msg.round in self.evals or msg.round <= self.written:
+                return "duplicate"  # Eval(k+1) completes row k: anything at or below a written row is old
             if len(msg.forward_prob) not in (0, self.p.n):
                 return "shape"
         return None
@@ -121,12 +120,8 @@ class CoordCore(Emitter):
         if reason is not None:
             self.rejected[reason] = self.rejected.get(reason, 0) + 1
             return []
-        if isinstance(msg, pr.Eval):
-            self.eval_seen.add(msg.round)
         if isinstance(msg, pr.Report):
             i = int(msg.sender.split("/")[1])
-            if msg.round <= self.written or i in self.reports.get(msg.round, {}):
-                return []  # a duplicate (Resend) or a report of a round already written
             self.reports.setdefault(msg.round, {})[i] = msg
             self.last_digests[i] = {"theta": msg.theta_digest, "W": msg.W_digest}
             self.agent_stats[i] = {"W_mixed": msg.W_mixed, "missed": msg.missed}
@@ -135,8 +130,6 @@ class CoordCore(Emitter):
             self.t_progress = now
             out += self._maybe_next(now)
         elif isinstance(msg, pr.Eval):
-            if msg.round in self.evals or msg.round <= self.written:
-                return []
             self.evals[msg.round] = msg
             if msg.round == 0:
                 self.J_initial = msg.J

@@ -117,6 +117,7 @@ class Supervisor:
         self.faults = sorted(faults, key=lambda f: f["round"])
         self.dead_timeout_s = dead_timeout_s
         self.events: list[dict] = []
+        self.k = -1  # the run's current round as of the last poll
         self.say = log or (lambda line: print(line, file=sys.stderr, flush=True))
         (rd.path / "control").mkdir(exist_ok=True)
 
@@ -137,26 +138,28 @@ class Supervisor:
              "log": str(c.log_path.relative_to(self.rd.path)), "current": c is self.current(c.key)}
             for c in self.children])
 
-    def round(self) -> int:
+    def _read_round(self) -> int:
+        """The coordinator's current round (status.json), read once per poll."""
         try:
             return int(json.loads((self.rd.path / "status.json").read_text())["round"])
         except (OSError, ValueError, KeyError):
             return -1
 
     def _event(self, event: str, who: str, **fields) -> None:
-        self.events.append({"round": self.round(), "event": event, "process": who, **fields,
+        self.events.append({"round": self.k, "event": event, "process": who, **fields,
                             "at": round(time.time(), 3)})
 
     # ---- what happens every tick --------------------------------------------------------------
     def poll(self, finished: bool) -> None:
         now = time.monotonic()
+        self.k = self._read_round()
         for c in self.children:
             if c.proc.poll() is None or c.reported or (finished and c.proc.returncode == 0):
                 continue
             c.reported, c.died_at = True, now
             if c is self.current(c.key):
                 self.say(f"dnpg run: {c.name} (pid {c.proc.pid}) exited with status {exit_status(c.proc.returncode)} "
-                         f"in round {self.round()}; the run goes on (log: {c.log_path})")
+                         f"in round {self.k}; the run goes on (log: {c.log_path})")
             self._event("exited", c.key, pid=c.proc.pid, status=c.proc.returncode)
         for c in self.children:
             if c.role in ("router", "coordinator", "envserver") and c is self.current(c.key) and c.died_at \
@@ -179,7 +182,7 @@ class Supervisor:
             req.unlink(missing_ok=True)
 
     def _scheduled(self) -> None:
-        k = self.round()
+        k = self.k
         while self.faults and self.faults[0]["round"] <= k:
             f = self.faults.pop(0)
             names = [f"agent-{i}" for i in f["agents"]] if f.get("target", "agents") == "agents" else [f["target"]]
@@ -199,7 +202,7 @@ class Supervisor:
             raise UserError(f"{who} is not running")
         c.proc.kill()
         self._event("kill", who, pid=c.proc.pid)
-        self.say(f"dnpg run: killed {c.name} (pid {c.proc.pid}, SIGKILL) in round {self.round()}")
+        self.say(f"dnpg run: killed {c.name} (pid {c.proc.pid}, SIGKILL) in round {self.k}")
         return c.proc.pid
 
     def restart(self, who: str) -> dict:
@@ -217,7 +220,7 @@ class Supervisor:
         new.port = c.port
         self.add(new)
         self._event("restart", who, pid=new.proc.pid)
-        self.say(f"dnpg run: restarted {new.name} (pid {new.proc.pid}) in round {self.round()}")
+        self.say(f"dnpg run: restarted {new.name} (pid {new.proc.pid}) in round {self.k}")
         return {"ok": True, "pid": new.proc.pid, "detail": f"restarted {new.name} (pid {new.proc.pid})"}
 
     def live_agents(self) -> int:
