@@ -45,6 +45,7 @@ class CoordCore(Emitter):
         self.written = -1
         self.t_start: float | None = None
         self.t_progress = 0.0
+        self.resends_in_round = 0  # re-requests since the last progress (each doubles the patience)
         self.last_digests: dict[int, dict[str, str]] = {}
         self.agent_stats: dict[int, dict[str, int]] = {}
         self.events: list[dict] = []  # every fault event with its round (summary.json)
@@ -66,7 +67,7 @@ class CoordCore(Emitter):
 
     def _start_round(self, k: int, now: float) -> list[Out]:
         self.round = k
-        self.t_progress = now
+        self.t_progress, self.resends_in_round = now, 0
         live = sorted(self.alive)
         if not live and k < self.K:  # nobody to train: wait for an agent to come back (agent_up)
             self.pending_start = k
@@ -127,7 +128,7 @@ class CoordCore(Emitter):
             self.agent_stats[i] = {"W_mixed": msg.W_mixed, "missed": msg.missed}
             if msg.resumed_from >= 0:
                 self._event(msg.round, now, "resumed", agents=[i], checkpoint_round=msg.resumed_from)
-            self.t_progress = now
+            self.t_progress, self.resends_in_round = now, 0
             out += self._maybe_next(now)
         elif isinstance(msg, pr.Eval):
             self.evals[msg.round] = msg
@@ -136,7 +137,7 @@ class CoordCore(Emitter):
                 self.J_half_width["initial"] = msg.J_half_width
             if msg.J is not None:
                 self.last_J = msg.J
-            self.t_progress = now
+            self.t_progress, self.resends_in_round = now, 0
         elif isinstance(msg, pr.Control):
             return self._control(msg, now)
         else:
@@ -180,10 +181,13 @@ class CoordCore(Emitter):
     def tick(self, now: float) -> list[Out]:
         """No progress for ``resend_s``: publish the round again and ask everyone to resend theirs."""
         # a loaded machine has slow rounds, not lost messages: wait for 4 typical rounds at least
+        # (the first round has no typical time: each re-request of a round doubles the wait for the next one)
         patience = max(self.resend_s, 4 * statistics.median(self.durations[-20:])) if self.durations else self.resend_s
+        patience *= 2 ** min(self.resends_in_round, 6)
         if self.finished or self.round < 0 or self.pending_start is not None or now - self.t_progress < patience:
             return []
         self.t_progress = now
+        self.resends_in_round += 1
         k = self.round
         self._event(k, now, "resend")
         return [self._round_msg(k), self._out(self.keys.live, pr.Live, round=k, live=self.round_live[k]),

@@ -8,7 +8,10 @@ own end close the session (a process with callback subscribers must close it to 
 
 With ``replay=True`` the node remembers what it published for the last two rounds and publishes
 it again when the coordinator asks (``Resend``: a process restarted, or the router came back and
-puts made while it was down were lost); receivers drop duplicates.
+puts made while it was down were lost); receivers drop duplicates. Of the W_i(t) stream it keeps
+only the last ``w_keep`` messages: a neighbour stuck at step t waits for a W_i(t) that is among
+them (i cannot run more than one schedule period past a step it shares with a waiting neighbour),
+so a Resend costs a handful of messages, not a round's T_c vectors.
 """
 from __future__ import annotations
 
@@ -17,7 +20,7 @@ import queue
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from typing import Callable
 
 import torch
@@ -57,7 +60,8 @@ class RejectCounter(Counter):
 
 class Node:
     def __init__(self, core, role: str, ident: int | str, connect: list[str], run: str,
-                 lease_ms: int | None = None, extra_json5: dict | None = None, replay: bool = False):
+                 lease_ms: int | None = None, extra_json5: dict | None = None, replay: bool = False,
+                 w_keep: int = 2):
         torch.set_num_threads(1)
         # Zenoh delivers on its own threads, which need the GIL to hand a sample over: a short switch
         # interval (default 5 ms) keeps that hand-over from waiting behind the main thread's compute.
@@ -75,7 +79,8 @@ class Node:
         self.lock = threading.Lock()
         self.inline_handler: Callable[[pr.Header], list] | None = None
         self.stop_received = threading.Event()
-        self.replay: list[tuple[int, str, bytes]] | None = [] if replay else None
+        self.replay: list[tuple[int, str, bytes]] | None = [] if replay else None  # (round, key, payload), no W
+        self.replay_W: deque[tuple[int, str, bytes]] = deque(maxlen=max(1, w_keep))  # the last W_i(t) messages
         self.resent = 0
         self.shell = join(client_config(connect, lease_ms=lease_ms, **(extra_json5 or {})), f"{role} {ident}",
                           connect, (extra_json5 or {}).get("transport/auth/usrpwd/user"))
@@ -112,15 +117,18 @@ class Node:
             payload = pr.encode(o.msg)
             self.shell.put(o.key, payload)
             if self.replay is not None:
-                self._remember(o.msg.round, o.key, payload)
+                self._remember(o.msg.round, o.key, payload, o.msg.kind == "W")
 
-    def _remember(self, k: int, key: str, payload: bytes) -> None:
+    def _remember(self, k: int, key: str, payload: bytes, is_W: bool) -> None:
+        if is_W:
+            self.replay_W.append((k, key, payload))
+            return
         if self.replay and k > self.replay[-1][0]:
             self.replay = [e for e in self.replay if e[0] >= k - 1]
         self.replay.append((k, key, payload))
 
     def _resend(self, msg: pr.Resend) -> None:
-        entries = [e for e in (self.replay or []) if e[0] >= msg.round - 1]
+        entries = [e for e in [*(self.replay or []), *self.replay_W] if e[0] >= msg.round - 1]
         for _, key, payload in entries:
             self.shell.put(key, payload)
         self.resent += len(entries)

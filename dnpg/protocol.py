@@ -115,7 +115,8 @@ class Live(Header):
 
 class Resend(Header):
     """coordinator -> all: round k stalled (a process restarted, the router came back): publish again
-    everything you published for rounds >= k - 1. Receivers drop what they already have."""
+    everything you published for rounds >= k - 1 (of the W_i(t) stream, the last few steps: dnpg.node).
+    Receivers drop what they already have."""
     kind: Literal["resend"] = "resend"
 
 

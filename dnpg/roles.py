@@ -78,7 +78,10 @@ def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None
         core.restore(state)
         log.info("resumed from checkpoint of round %d; rejoining at the next round boundary", core.round)
     timeout = problem.scenario.runtime.step_timeout_s
-    node = Node(core, "agent", agent_id, connect, run, lease_ms=_lease_ms(problem), extra_json5=auth, replay=True)
+    # a Resend republishes the last period + 1 W_i(t): the one a stuck neighbour waits for is among them
+    w_keep = min(problem.schedule.period, problem.scenario.critic.T_c) + 1
+    node = Node(core, "agent", agent_id, connect, run, lease_ms=_lease_ms(problem), extra_json5=auth, replay=True,
+                w_keep=w_keep)
     since = {"step": (core.round, core.t), "at": time.monotonic()}
 
     def handle_outs(outs: list) -> list:

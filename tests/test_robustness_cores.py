@@ -73,6 +73,13 @@ def test_coordinator_resends_a_stalled_round_only_after_resend_s(problem):
     out = c.tick(c.resend_s + 0.01)
     assert kinds(out) == ["RoundStart", "Live", "Resend"] and out[2].msg.round == 0
     assert c.tick(c.resend_s + 0.02) == []  # not again at once
+    # a long first round is not a lost one: each re-request doubles the wait for the next
+    t1 = c.resend_s + 0.01
+    assert c.tick(t1 + 2 * c.resend_s - 0.01) == []
+    t2 = t1 + 2 * c.resend_s + 0.01
+    assert kinds(c.tick(t2)) == ["RoundStart", "Live", "Resend"]
+    assert c.tick(t2 + 4 * c.resend_s - 0.01) == []
+    assert kinds(c.tick(t2 + 4 * c.resend_s + 0.01)) == ["RoundStart", "Live", "Resend"]
 
 
 def test_coordinator_isolate_heal_and_bad_requests(problem):
@@ -175,3 +182,36 @@ def test_envserver_uses_the_last_policy_of_an_agent_that_died(problem):
     again = EnvCore(problem, RUN)
     again.restore(state)
     assert 0 in again.evaluated and 0 in again.sampled and set(again.last) == {1, 2, 3, 4, 5}
+
+
+def test_node_resend_republishes_the_rounds_messages_and_only_the_last_W(problem):
+    """A Resend costs a handful of messages: every non-W message of the last two rounds, and of the
+    W_i(t) stream only the last ``w_keep`` (what a stuck neighbour can be waiting for)."""
+    from collections import deque
+
+    from dnpg.emit import Out
+    from dnpg.node import Node
+
+    class FakeShell:
+        def __init__(self):
+            self.puts = []
+
+        def put(self, key, payload):
+            self.puts.append((key, pr.decode(payload)))
+
+    node = Node.__new__(Node)  # no session: only the replay logic is under test
+    node.shell, node.replay, node.replay_W, node.resent = FakeShell(), [], deque(maxlen=3), 0
+    keys = pr.Keys(RUN)
+    W = problem.init.W0.numpy().tobytes()
+    for k in range(3):
+        node.publish([Out(keys.theta(1), pr.Theta.model_construct(
+            v=pr.VERSION, run=RUN, sender="agent/1", round=k, step=0, seq=k, kind="theta",
+            theta=pr.Tensor.of(problem.init.theta0(1)), W=pr.Tensor.of(problem.init.W0)))])
+        node.publish([Out(keys.W(1), pr.w_message(RUN, "agent/1", k, t, 100 * k + t, W, list(problem.init.W0.shape)))
+                      for t in range(50)])
+    node.shell.puts.clear()
+    node._resend(pr.Resend.model_construct(v=pr.VERSION, run=RUN, sender="coord/0", round=2, step=0, seq=1,
+                                           kind="resend"))
+    got = [(m.kind, m.round, m.step) for _, m in node.shell.puts]
+    assert got == [("theta", 1, 0), ("theta", 2, 0), ("W", 2, 47), ("W", 2, 48), ("W", 2, 49)]
+    assert node.resent == 5
