@@ -34,11 +34,13 @@ def _agent_set(ids: list[int], n: int) -> bool:
     return len(set(ids)) == len(ids) and all(1 <= j <= n for j in ids)
 
 
-def in_critic_ball(W: pr.Tensor, W0: np.ndarray, radius: float) -> bool:
-    """Every block of W within B/sqrt(N) of W(0), as the projection S_B^W leaves it (1e-9 relative slack)."""
-    diff = np.frombuffer(W.data, "<f8").reshape(W.shape) - W0
-    with np.errstate(over="ignore"):  # inf is out of the ball
-        return bool((np.einsum("jrd,jrd->j", diff, diff) <= (radius * (1 + 1e-9)) ** 2).all())
+def in_critic_ball(W: pr.Tensor, W0: np.ndarray, radius: float, buf: np.ndarray | None = None) -> bool:
+    """Every block of W within B/sqrt(N) of W(0), as the projection S_B^W leaves it (1e-9 relative slack).
+    ``W0`` may be given flat, (N, m*d); ``buf`` (its shape) saves the allocation of W - W(0)."""
+    diff = np.subtract(np.frombuffer(W.data, "<f8").reshape(W0.shape), W0, out=buf)
+    with np.errstate(over="ignore"):  # inf is out of the ball (NaN too: max is NaN, the comparison False)
+        return bool(np.einsum("ji,ji->j", diff.reshape(W0.shape[0], -1), diff.reshape(W0.shape[0], -1)).max()
+                    <= (radius * (1 + 1e-9)) ** 2)
 
 
 class AgentCore(Emitter):
@@ -65,11 +67,16 @@ class AgentCore(Emitter):
         self.rejected: dict[str, int] = {}  # the shell's rejection counters (shared object), for reports
         self._rows: dict[tuple, list[tuple[int, float]]] = {}  # mixing rows by (phase, isolated, missing)
         self.neighbours = frozenset(agent_neighbours(problem, agent_id))  # whose W_j this agent ever mixes
-        self._W0 = self.init.W0.numpy()
+        self._W0 = self.init.W0.numpy().reshape(problem.n, -1)  # flat blocks: the range check of W_j(t)
+        self._ball_buf = np.empty_like(self._W0)
+        sched = problem.schedule
+        self._period = sched.period
+        self._phase_nbrs = [frozenset(g.neighbours(agent_id)) & self.neighbours for g in sched.graphs]
         self._nbrs: dict[int, tuple[int, ...]] = {}  # id(row) -> the row's neighbours (without i)
         self.ws = steps.CriticWorkspace(self.init)  # the critic step's buffers (hot path)
         self._W_shape = list(self.W.shape)
         self._W_sender = {f"agent/{j}": j for j in range(1, problem.n + 1)}
+        self._W_key = self.keys.W(agent_id)
 
     # ---- wiring ----------------------------------------------------------------------------
     def subscriptions(self) -> list[str]:
@@ -99,19 +106,8 @@ class AgentCore(Emitter):
         Nothing a legitimate peer sends is ever rejected: each window is what the round protocol allows."""
         world, n, T_c = self.p.world, self.p.n, self.T_c
         if isinstance(msg, pr.WMsg):
-            if msg.W.shape != self._W_shape or msg.W.dtype != "<f8":
-                return "shape"
-            j = int(msg.sender.split("/")[1])
-            if j not in self.neighbours:
-                return "sender"
-            if msg.round < self.round:
-                return None  # stale (dropped by _handle): a W_j(k) nobody needed may trail RoundStart(k+1)
-            if not (msg.round <= self.round + 1 and msg.step < T_c):
-                return "window"
-            if j in self.inbox.get((msg.round, msg.step), ()):
-                return "duplicate"  # the first W_j(t) counts; a second one cannot replace it
-            if not in_critic_ball(msg.W, self._W0, self.init.radius):
-                return "range"  # every W_j(t) a peer sends is projected onto S_B^W
+            v = self._W_verdict(msg)
+            return v if isinstance(v, str) else None
         elif isinstance(msg, pr.Reward):
             if msg.r.shape != [T_c] or msg.r.dtype != "<f8":
                 return "shape"
@@ -152,12 +148,42 @@ class AgentCore(Emitter):
                     return "range"
         return None
 
+    def _W_verdict(self, msg: pr.WMsg) -> str | bool:
+        """A W_j(t): the rejection reason, False to drop it (stale, or j is no neighbour of i at step t in the
+        schedule: it can never be mixed, so its values are not even looked at), True to keep it."""
+        if msg.W.shape != self._W_shape or msg.W.dtype != "<f8":
+            return "shape"
+        j = self._W_sender.get(msg.sender)
+        if j not in self.neighbours:
+            return "sender"
+        if msg.round < self.round or (msg.round == self.round and msg.step < max(self.t, 0)):
+            return False  # stale, not an error: every subscriber of W_j gets it, needed at step t or not
+        if not (msg.round <= self.round + 1 and msg.step < self.T_c):
+            return "window"
+        if j not in self._phase_nbrs[(msg.round * self.T_c + msg.step) % self._period]:
+            return False  # for a neighbour of step t' != t (both subscribe to W_j): not an error either
+        if j in self.inbox.get((msg.round, msg.step), ()):
+            return "duplicate"  # the first W_j(t) counts; a second one cannot replace it
+        if not in_critic_ball(msg.W, self._W0, self.init.radius, self._ball_buf):
+            return "range"  # every W_j(t) a peer sends is projected onto S_B^W
+        return True
+
+    def _on_W(self, msg: pr.WMsg) -> list[Out]:
+        v = self._W_verdict(msg)
+        if v is not True:
+            return self._reject(v) if v else []
+        self.inbox.setdefault((msg.round, msg.step), {})[self._W_sender[msg.sender]] = msg.W
+        self.stats["W_received"] += 1
+        return self._advance()
+
     # ---- events ----------------------------------------------------------------------------
     def handle(self, msg: pr.Header) -> list[Out]:
         with torch.inference_mode():  # no autograd bookkeeping: about 25% off every critic step
             return self._handle(msg)
 
     def _handle(self, msg: pr.Header) -> list[Out]:
+        if msg.kind == "W":  # the hot path: T_c of them per neighbour and round
+            return self._on_W(msg)
         reason = self._fits(msg)
         if reason is not None:
             return self._reject(reason)
@@ -175,13 +201,6 @@ class AgentCore(Emitter):
                 self.reward = msg
                 return self._maybe_start()
             return []
-        if isinstance(msg, pr.WMsg):
-            j = self._W_sender.get(msg.sender) or int(msg.sender.split("/")[1])
-            if msg.round < self.round or (msg.round == self.round and msg.step < max(self.t, 0)):
-                return []  # stale, not an error: every subscriber of W_j gets it, needed at step t or not
-            self.inbox.setdefault((msg.round, msg.step), {})[j] = msg.W
-            self.stats["W_received"] += 1
-            return self._advance()
         return []
 
     def give_up(self, step: int, agents: set[int]) -> list[Out]:
@@ -262,8 +281,8 @@ class AgentCore(Emitter):
             return []  # nobody listens at this step
         self.stats["W_sent"] += 1
         self.seq += 1  # as Emitter._out, minus its per-call overhead (hot path)
-        return [Out(self.keys.W(self.i), pr.w_message(self.keys.run, self.sender, self.round, self.t, self.seq,
-                                                      self.W.numpy().tobytes(), self._W_shape))]
+        return [Out(self._W_key, pr.w_message(self.keys.run, self.sender, self.round, self.t, self.seq,
+                                              self.W.numpy().tobytes(), self._W_shape))]
 
     def waiting_for(self) -> set[int]:
         """Neighbours whose W_j(t) the current step still needs."""

@@ -56,6 +56,7 @@ class CriticWorkspace:
         self.init, self.sb3, self.radius = init, init.sb.unsqueeze(-1), init.radius
         self.pre, self.relu, self.q = e(n, m, 2), e(n, m, 2), e(2)
         self.mask, self.coef = e(n, m, dtype=torch.bool), e(n, m)
+        self.pre0, self.coef3 = self.pre[:, :, 0], self.coef.unsqueeze(-1)  # fixed views of the buffers
         self.mix = (e(n, m, d), e(n, m, d))
         self.diff, self.sq, self.norm2 = e(n, m, d), e(n, m, d), e(n)
 
@@ -68,13 +69,13 @@ class CriticWorkspace:
         relu = torch.clamp_min(pre, 0.0, out=self.relu).mul_(self.sb3)
         q, q2 = torch.sum(relu, (0, 1), out=self.q).tolist()
         delta = q - (1.0 - gamma) * r - gamma * q2
-        coef = torch.mul(self.init.sb, torch.gt(pre[:, :, 0], 0, out=self.mask), out=self.coef).mul_(delta)
+        torch.mul(self.init.sb, torch.gt(self.pre0, 0, out=self.mask), out=self.coef).mul_(delta)
         # consensus_mix, in row order, then the TD step
         out = self.mix[1] if own is self.mix[0] else self.mix[0]
         torch.mul(Ws[0], row[0][1], out=out)
         for k in range(1, len(row)):
             out.add_(Ws[k], alpha=row[k][1])
-        out.addcmul_(coef.unsqueeze(-1), x0, value=-eta)
+        out.addcmul_(self.coef3, x0, value=-eta)  # coef3 is coef (N, m) as (N, m, 1)
         # project_blocks: max over blocks of the squared distance decides (sqrt is monotone and correctly rounded)
         diff = torch.sub(out, self.init.W0, out=self.diff)
         norm2 = torch.sum(torch.square(diff, out=self.sq), (1, 2), out=self.norm2)
