@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal, Union, get_args
 
 import msgpack
 import numpy as np
@@ -197,6 +197,7 @@ class Eval(Header):
 
 Message = Annotated[Union[RoundStart, Stop, Live, Resend, Control, Ack, Theta, Batch, Reward, WMsg, Report, Eval], Field(discriminator="kind")]
 _ADAPTER: TypeAdapter = TypeAdapter(Message)
+KINDS: dict[str, type[Header]] = {c.model_fields["kind"].default: c for c in get_args(get_args(Message)[0])}  # kind -> model
 
 
 def _plain(msg: BaseModel) -> dict:

@@ -76,8 +76,6 @@ STOP_QUIET_S = 0.3   # after a valid Stop: keep writing until the bus was quiet 
 STOP_MAX_S = 3.0     # ... but no longer than this
 SWITCH_INTERVAL_S = 0.0005  # GIL slice of the recorder process (Python's default is 5 ms)
 DRAIN_S = 0.002      # the recorder's main thread takes queued samples every 2 ms when idle
-_KINDS = {"round": pr.RoundStart, "stop": pr.Stop, "theta": pr.Theta, "batch": pr.Batch, "reward": pr.Reward,
-          "W": pr.WMsg, "report": pr.Report, "eval": pr.Eval}
 
 _TENSOR_SCHEMA = {
     "title": "Tensor", "type": "object",
@@ -112,7 +110,7 @@ _REJECTED_SCHEMA = {
 
 def message_schema(kind: str) -> dict:
     """JSON Schema of the JSON form of one message kind (what Foxglove shows)."""
-    s = _KINDS[kind].model_json_schema()
+    s = pr.KINDS[kind].model_json_schema()
     if "Tensor" in s.get("$defs", {}):
         s["$defs"]["Tensor"] = _TENSOR_SCHEMA
     s["properties"]["wire_bytes"] = {"type": "integer", "description": "size of the encoded message on the bus"}

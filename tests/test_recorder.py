@@ -194,3 +194,29 @@ def test_sigint_finishes_the_log(tmp_path):
     assert (run_dir / "messages.mcap").exists() and not (run_dir / "messages.mcap.partial").exists()
     W = W_by_step(run_dir)
     assert len({k for _, k, _ in W}) >= 2 and all(r.doc["W"]["sha256"] for r in W.values())
+
+
+def test_every_message_kind_is_logged_with_its_schema(tmp_path):
+    """The recorder knows every kind the protocol has (a Resend or Live once crashed it: no schema)."""
+    from dnpg import protocol as pr
+    from dnpg.logs import Log
+    from dnpg.recorder import McapLog, message_schema
+    keys = pr.Keys("kinds")
+    msgs = [(keys.live, pr.Live(run="kinds", sender="coord", round=0, live=[1, 2])),
+            (keys.resend, pr.Resend(run="kinds", sender="coord", round=0)),
+            (keys.control("request"), pr.Control(run="kinds", sender="cli", round=0, action="isolate", agents=[2],
+                                                  request="r1")),
+            (keys.ack, pr.Ack(run="kinds", sender="coord", round=0, request="r1", ok=True))]
+    assert {m.kind for _, m in msgs} | {"round", "stop", "theta", "batch", "reward", "W", "report", "eval"} \
+        == set(pr.KINDS)
+    for kind in pr.KINDS:
+        assert message_schema(kind)["title"] == f"dnpg.{kind}"
+    (tmp_path / "config.toml").write_text((Path(__file__).parent.parent / "scenarios/path-1-1.toml").read_text())
+    mlog = McapLog(tmp_path / "messages.mcap", run="kinds", mode="distributed", record="sample", every=1, rounds=1,
+                   publish_time="test")
+    for key, m in msgs:
+        assert mlog.add_payload(key, pr.encode(m), 1) is not None
+    mlog.close()
+    with Log(tmp_path) as lg:
+        got = sorted(r.doc["kind"] for r in lg.records(f"{lg.root}/**"))
+    assert got == sorted(m.kind for _, m in msgs)
