@@ -183,3 +183,24 @@ def test_frozen_agent_counts_as_dead_after_its_lease_and_rejoins(tmp_path):
         kill_all(run_dir, proc)
     s = assert_every_round_once(run_dir)
     assert [e["event"] for e in s["faults"] if e.get("agents") == [4]][:2] == ["dead", "rejoins"]
+
+
+def test_impatient_resends_are_harmless_and_recorded(tmp_path):
+    """A coordinator that re-requests every round (resend_s far below the round time) costs a few duplicate
+    messages, not a flood: the run finishes with the serial run's digests, and the recorder logs the Resends."""
+    sets = ["--set", "train.rounds=4", "--set", "critic.T_c=60", "--set", "runtime.resend_s=0.05"]
+    dnpg("sim", "scenarios/path-3-2-1.toml", "--out", str(tmp_path / "sim"), "--quiet", *sets, timeout=120)
+    run_dir = tmp_path / "run"
+    try:
+        dnpg("run", "scenarios/path-3-2-1.toml", "--out", str(run_dir), "--quiet", "--record", "sample", *sets,
+             timeout=300)
+    finally:
+        kill_all(run_dir)
+    s = assert_every_round_once(run_dir)
+    assert s["digests"] == json.loads((tmp_path / "sim" / "summary.json").read_text())["digests"]
+    assert any(e.get("event") == "resend" for e in s.get("faults", [])), s.get("faults")
+    resent = [int(line.split("published ")[1].split()[0]) for p in (run_dir / "logs").glob("agent-*.log")
+              for line in p.read_text().splitlines() if "resend for round" in line]
+    assert resent and max(resent) <= 4, resent  # Theta + Report + the last period+1 W_i(t), never the round's T_c
+    out = dnpg("logs", "info", str(run_dir)).stdout
+    assert "clock/resend" in out, out
