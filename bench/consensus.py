@@ -1,13 +1,15 @@
 """Consensus throughput: dnpg's critic-step loop against a raw Zenoh ring, side by side.
 
-    python bench/consensus.py [--n 6 12] [--steps 2000] [--rounds 6] [--t-c 200]
+    python bench/consensus.py [--n 6 12] [--steps 2000] [--rounds 6] [--t-c 200] [--no-auth-too]
 
-For each N: (1) the raw ring of bench/raw_ring.py (N processes, each publishes its vector and
-waits for both neighbours' step-t vectors) with the payload of dnpg's W_i at that N; (2) a real
-``dnpg run`` with N agent processes, the ring topology and T_c critic steps per round (J is
-evaluated only at the start and the end). dnpg's steps/s is T_c / critic time of a round (median
-over agents and rounds, round 0 excluded), read from the agents' reports. Agent RSS is sampled
-while the run goes on. Prints one JSON object.
+For each N, interleaved so that a change of load shows as a spread of the raw figures: (1) the raw ring
+of bench/raw_ring.py (N processes, each publishes its vector and waits for both neighbours' step-t
+vectors) with the payload of dnpg's W_i at that N; (2) a real ``dnpg run`` with N agent processes,
+the ring topology and T_c critic steps per round (J is evaluated only at the start and the end);
+(3) the raw ring again; with ``--no-auth-too`` (4) the same ``dnpg run --no-auth`` (what
+authentication and access control cost). dnpg's steps/s is T_c / critic time of a round (median
+over rounds, round 0 excluded), read from the agents' reports; the ratio is against the mean of
+the two raw runs. RSS of every process is sampled while the run goes on. Prints one JSON object.
 """
 from __future__ import annotations
 
@@ -54,17 +56,18 @@ def sample_rss(run_dir: Path, stop: threading.Event, peaks: dict) -> None:
         except (OSError, ValueError):
             continue
         for p in procs:
-            try:
-                rss = psutil.Process(p["pid"]).memory_info().rss / 2**20
+            try:  # RSS counts the shared torch/Zenoh pages in full; PSS shares them out, USS leaves them out
+                m = psutil.Process(p["pid"]).memory_full_info()
             except psutil.Error:
                 continue
-            key = p["role"]
-            peaks[key] = max(peaks.get(key, 0.0), rss)
+            for name, v in (("", m.rss), ("pss:", m.pss), ("uss:", m.uss)):
+                key = name + p["role"]
+                peaks[key] = max(peaks.get(key, 0.0), v / 2**20)
 
 
-def run_dnpg(n: int, rounds: int, t_c: int, tmp: Path) -> dict:
+def run_dnpg(n: int, rounds: int, t_c: int, tmp: Path, extra: tuple[str, ...] = ()) -> dict:
     scen, size = scenario_for(n, tmp)
-    out = tmp / f"run-{n}"
+    out = tmp / f"run-{n}{'-'.join(('',) + tuple(x.strip('-') for x in extra))}"
     stop, peaks = threading.Event(), {}
     th = threading.Thread(target=sample_rss, args=(out, stop, peaks), daemon=True)
     th.start()
@@ -72,7 +75,7 @@ def run_dnpg(n: int, rounds: int, t_c: int, tmp: Path) -> dict:
     try:
         p = subprocess.run([sys.executable, "-m", "dnpg.cli", "run", str(scen), "--out", str(out), "--quiet",
                             "--set", f"train.rounds={rounds}", "--set", f"critic.T_c={t_c}",
-                            "--set", "train.eval_every=1000000"], cwd=ROOT, capture_output=True, text=True,
+                            "--set", "train.eval_every=1000000", *extra], cwd=ROOT, capture_output=True, text=True,
                            timeout=1800)
     finally:
         stop.set()
@@ -91,16 +94,23 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=2000, help="raw ring steps")
     ap.add_argument("--rounds", type=int, default=6)
     ap.add_argument("--t-c", type=int, default=200)
+    ap.add_argument("--no-auth-too", action="store_true", help="also run dnpg without authentication / ACL")
     a = ap.parse_args()
     res = {}
     with tempfile.TemporaryDirectory(prefix="dnpg-bench-") as td:
         for n in a.n:
             _, size = scenario_for(n, Path(td))
-            raw = run_raw_ring(n=n, steps=a.steps, payload=size)
+            raw1 = run_raw_ring(n=n, steps=a.steps, payload=size)
             dn = run_dnpg(n, a.rounds, a.t_c, Path(td))
-            res[str(n)] = {"raw_steps_per_s": raw["steps_per_s"], "dnpg_steps_per_s": dn["steps_per_s"],
-                           "ratio": dn["steps_per_s"] / raw["steps_per_s"], "payload_bytes": size * 8,
-                           "dnpg_rss_mb": dn["rss_mb"], "raw_rss_mb": raw["rss_mb"], "dnpg": dn}
+            raw2 = run_raw_ring(n=n, steps=a.steps, payload=size)
+            raw = (raw1["steps_per_s"] + raw2["steps_per_s"]) / 2
+            res[str(n)] = {"raw_steps_per_s": raw, "raw_runs_steps_per_s": [raw1["steps_per_s"], raw2["steps_per_s"]],
+                           "dnpg_steps_per_s": dn["steps_per_s"], "ratio": dn["steps_per_s"] / raw,
+                           "payload_bytes": size * 8, "dnpg_rss_mb": dn["rss_mb"], "raw_rss_mb": raw1["rss_mb"],
+                           "dnpg": dn}
+            if a.no_auth_too:
+                na = run_dnpg(n, a.rounds, a.t_c, Path(td), ("--no-auth",))
+                res[str(n)].update(dnpg_no_auth_steps_per_s=na["steps_per_s"], ratio_no_auth=na["steps_per_s"] / raw)
     print(json.dumps(res, indent=2))
     return 0
 
