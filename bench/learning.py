@@ -28,7 +28,22 @@ def _run(cmd: list[str], out: Path) -> dict:
                        capture_output=True, text=True, timeout=3600)
     if p.returncode != 0:
         return {"error": p.stderr.strip()[-500:]}
-    return json.loads((out / "summary.json").read_text())
+    s = json.loads((out / "summary.json").read_text())
+    s["gap_at"] = _gap_at(out, s)
+    return s
+
+
+def _gap_at(out: Path, s: dict) -> dict:
+    """The gap after every 500 rounds (from the J column of metrics.jsonl; J after round k is row k's)."""
+    J0, Js = s.get("J_initial"), s.get("J_star")
+    if J0 is None or Js is None or Js == J0:
+        return {}
+    got = {}
+    for line in open(out / "metrics.jsonl"):
+        r = json.loads(line)
+        if (r["round"] + 1) % 500 == 0 and r.get("J") is not None:
+            got[str(r["round"] + 1)] = (Js - r["J"]) / (Js - J0)
+    return got
 
 
 def main() -> int:
@@ -65,6 +80,7 @@ def main() -> int:
                 "rounds": ok[0]["rounds"] if ok else None,
                 "gaps": gaps, "median_gap": statistics.median(gaps) if gaps else None,
                 "J_final": [r["J_final"] for r in ok], "wall_s": walls, "max_wall_s": max(walls, default=None),
+                "gap_at": [r.get("gap_at", {}) for r in ok],
                 "errors": [r["error"] for r in runs if "error" in r],
                 "target_met": bool(gaps) and len(ok) == len(runs) and statistics.median(gaps) <= 0.05
                 and max(walls) < 120,
