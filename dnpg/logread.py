@@ -151,3 +151,11 @@ def natural(s: str) -> list:
 
 def _open(run_dir: Path) -> Log:
     return Log(run_dir)
+
+
+def human_bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} GiB"
