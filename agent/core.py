@@ -97,10 +97,6 @@ class AgentCore(Emitter):
         self.stats.update(state["stats"])
 
     # ---- validation of what decoded fine but does not fit this run ---------------------------
-    def _reject(self, reason: str) -> list[Out]:
-        self.rejected[reason] = self.rejected.get(reason, 0) + 1
-        return []
-
     def _fits(self, msg: pr.Header) -> str | None:
         """None if the message fits this run's shapes, ranges and round window, else the rejection reason.
         Nothing a legitimate peer sends is ever rejected: each window is what the round protocol allows."""

@@ -67,7 +67,7 @@ def sample_rss(run_dir: Path, stop: threading.Event, peaks: dict) -> None:
 
 def run_dnpg(n: int, rounds: int, t_c: int, tmp: Path, extra: tuple[str, ...] = ()) -> dict:
     scen, size = scenario_for(n, tmp)
-    out = tmp / f"run-{n}{'-'.join(('',) + tuple(x.strip('-') for x in extra))}"
+    out = tmp / ("-".join([f"run-{n}", *(x.strip("-") for x in extra)]))
     stop, peaks = threading.Event(), {}
     th = threading.Thread(target=sample_rss, args=(out, stop, peaks), daemon=True)
     th.start()

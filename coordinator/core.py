@@ -67,7 +67,7 @@ class CoordCore(Emitter):
 
     def _start_round(self, k: int, now: float) -> list[Out]:
         self.round = k
-        self.t_progress, self.resends_in_round = now, 0
+        self._progress(now)
         live = sorted(self.alive)
         if not live and k < self.K:  # nobody to train: wait for an agent to come back (agent_up)
             self.pending_start = k
@@ -119,8 +119,7 @@ class CoordCore(Emitter):
         out: list[Out] = []
         reason = self._fits(msg)
         if reason is not None:
-            self.rejected[reason] = self.rejected.get(reason, 0) + 1
-            return []
+            return self._reject(reason)
         if isinstance(msg, pr.Report):
             i = int(msg.sender.split("/")[1])
             self.reports.setdefault(msg.round, {})[i] = msg
@@ -128,7 +127,7 @@ class CoordCore(Emitter):
             self.agent_stats[i] = {"W_mixed": msg.W_mixed, "missed": msg.missed}
             if msg.resumed_from >= 0:
                 self._event(msg.round, now, "resumed", agents=[i], checkpoint_round=msg.resumed_from)
-            self.t_progress, self.resends_in_round = now, 0
+            self._progress(now)
             out += self._maybe_next(now)
         elif isinstance(msg, pr.Eval):
             self.evals[msg.round] = msg
@@ -137,7 +136,7 @@ class CoordCore(Emitter):
                 self.J_half_width["initial"] = msg.J_half_width
             if msg.J is not None:
                 self.last_J = msg.J
-            self.t_progress, self.resends_in_round = now, 0
+            self._progress(now)
         elif isinstance(msg, pr.Control):
             return self._control(msg, now)
         else:
@@ -177,6 +176,10 @@ class CoordCore(Emitter):
         if self.pending_start is not None and not self.finished:
             return self._start_round(self.pending_start, now)
         return []
+
+    def _progress(self, now: float) -> None:
+        """The run moved (a round started, a report or an evaluation came in): stall detection starts over."""
+        self.t_progress, self.resends_in_round = now, 0
 
     def tick(self, now: float) -> list[Out]:
         """No progress for ``resend_s``: publish the round again and ask everyone to resend theirs."""

@@ -27,6 +27,11 @@ class Emitter:
         self.sender = sender
         self.seq = 0
 
+    def _reject(self, reason: str) -> list[Out]:
+        """Count a message that decoded fine but does not fit this core (``self.rejected``: the shell's counter)."""
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        return []
+
     def _out(self, key: str, cls: type[pr.Header], **fields) -> Out:
         self.seq += 1
         return Out(key, cls.model_construct(run=self.keys.run, sender=self.sender, seq=self.seq, **fields))

@@ -94,8 +94,7 @@ class EnvCore(Emitter):
             return []
         reason = self._fits(msg)
         if reason is not None:
-            self.rejected[reason] = self.rejected.get(reason, 0) + 1
-            return []
+            return self._reject(reason)
         if isinstance(msg, pr.Theta):
             i = int(msg.sender.split("/")[1])
             if msg.round >= self.last_round.get(i, -1):  # a dead agent's robot keeps this policy
