@@ -48,7 +48,14 @@ class CriticWorkspace:
 
     ``step`` returns W_i(t+1) in one of two alternating mix buffers (never the one holding ``own``), or a new
     tensor when a block had to be projected; the caller keeps it until the next step.
+
+    The projection test is skipped when a bound proves it unnecessary: every block of a convex combination of
+    points of S_B^W is within max_k ||W_k,j - W(0)_j|| of W(0)_j (a ball is convex), and the TD step moves block j
+    by eta |delta| (mN)^-p sqrt(#active rows) ||x_j|| <= eta |delta| (mN)^-p sqrt(m) max_j ||x_j||. ``dist`` is
+    such a bound for ``own`` (exact after each test); the result is the same bits either way.
     """
+
+    SLACK = 1e-9  # relative margin of the bound against rounding in the mix (about 1e-16 relative)
 
     def __init__(self, init: nw.Init):
         n, m, d = init.W0.shape
@@ -59,11 +66,16 @@ class CriticWorkspace:
         self.pre0, self.coef3 = self.pre[:, :, 0], self.coef.unsqueeze(-1)  # fixed views of the buffers
         self.mix = (e(n, m, d), e(n, m, d))
         self.diff, self.sq, self.norm2 = e(n, m, d), e(n, m, d), e(n)
+        self.step_bound = init.scale * math.sqrt(m)  # ||TD step of block j|| <= eta |delta| this ||x_j||
+        self.dist = 0.0  # bound on max_j ||own_j - W(0)_j|| (own = W(0) at the start)
+        self.tests = 0  # projection tests made (the rest were skipped by the bound)
 
     def step(self, row: list[tuple[int, float]], Ws: list[torch.Tensor], own: torch.Tensor, xx: torch.Tensor,
-             x0: torch.Tensor, r: float, eta: float, gamma: float) -> tuple[torch.Tensor, float]:
-        """critic_step(row, {j: W_j}, i, xx, ...) with ``Ws`` the W_j in ``row`` order (``own`` = W_i among them)
-        and ``x0`` = ``xx[:, None, :, 0]``."""
+             x0: torch.Tensor, r: float, eta: float, gamma: float, far: float = math.inf,
+             x_max: float = math.inf) -> tuple[torch.Tensor, float]:
+        """critic_step(row, {j: W_j}, i, xx, ...) with ``Ws`` the W_j in ``row`` order (``own`` = W_i among them),
+        ``x0`` = ``xx[:, None, :, 0]``, ``far`` >= the neighbours' max_j ||W_k,j - W(0)_j|| and
+        ``x_max`` >= max_j ||x_j|| (their defaults always run the projection test)."""
         # td_semigradient
         pre = torch.bmm(own, xx, out=self.pre)
         relu = torch.clamp_min(pre, 0.0, out=self.relu).mul_(self.sb3)
@@ -76,11 +88,19 @@ class CriticWorkspace:
         for k in range(1, len(row)):
             out.add_(Ws[k], alpha=row[k][1])
         out.addcmul_(self.coef3, x0, value=-eta)  # coef3 is coef (N, m) as (N, m, 1)
+        bound = max(self.dist, far) + abs(eta * delta) * self.step_bound * x_max
+        if bound <= self.radius * (1.0 - self.SLACK):
+            self.dist = bound
+            return out, delta
         # project_blocks: max over blocks of the squared distance decides (sqrt is monotone and correctly rounded)
+        self.tests += 1
         diff = torch.sub(out, self.init.W0, out=self.diff)
         norm2 = torch.sum(torch.square(diff, out=self.sq), (1, 2), out=self.norm2)
-        if math.sqrt(norm2.max().item()) <= self.radius:
+        dist = math.sqrt(norm2.max().item())
+        if dist <= self.radius:
+            self.dist = dist
             return out, delta
+        self.dist = self.radius * (1.0 + self.SLACK)  # projected blocks sit on the sphere, up to rounding
         return nw.project_blocks(out, self.init), delta
 
 

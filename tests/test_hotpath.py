@@ -5,6 +5,7 @@ import numpy as np
 import torch
 
 from agent import steps
+from dnpg import networks as nw
 from dnpg import protocol as pr
 from dnpg.config import load_scenario
 from dnpg.problem import Problem
@@ -47,3 +48,32 @@ def test_trusted_W_message_equals_model_construct():
     assert a == b and pr.encode(a) == pr.encode(b) and a.model_fields_set == b.model_fields_set
     assert pr.decode(pr.encode(a)) == a
     assert torch.equal(a.W.view(), b.W.torch())
+
+
+def test_projection_bound_skips_only_tests_that_cannot_project():
+    """With the neighbours' distances and max ||x_j|| given, CriticWorkspace.step skips the projection test
+    whenever the bound proves it unnecessary, and still returns critic_step's bits, on a chain of steps that
+    drifts from the initialisation to the sphere and gets projected there."""
+    init = Problem(load_scenario("scenarios/path-3-2-1.toml")).init
+    ws = steps.CriticWorkspace(init)
+    g = torch.Generator().manual_seed(1)
+    randn = lambda *shape: torch.randn(shape, generator=g, dtype=torch.float64)  # noqa: E731
+    dist = lambda W: float((W - init.W0).square().sum((1, 2)).sqrt().max())  # noqa: E731
+    W, projected, n, early = init.W0.clone(), 0, 900, None
+    with torch.inference_mode():
+        for it in range(n):
+            if it == n // 2:
+                early = ws.tests
+            nb = nw.project_blocks(W + (0.02 if it < n // 2 else 3.0) * randn(*W.shape), init).clone()  # in S_B^W
+            row = [(1, 0.5), (2, 0.5)]
+            xx = randn(6, init.W0.shape[2], 2)
+            xx = (xx / xx.norm(dim=1, keepdim=True)).contiguous()  # unit-norm x_j
+            r, eta = float(randn(1)), (5.0 if it < n // 2 else 500.0)
+            want, d_want = steps.critic_step(row, {1: W, 2: nb}, 1, xx, r, eta, 0.9, init)
+            got, d_got = ws.step(row, [W, nb], W, xx, xx[:, None, :, 0], r, eta, 0.9, dist(nb), 1.0)
+            assert d_got == d_want and got.numpy().tobytes() == want.numpy().tobytes()
+            assert ws.dist >= dist(got) * (1 - 1e-12)  # the bound holds
+            projected += not (got is ws.mix[0] or got is ws.mix[1])
+            W = got
+    assert early <= 5 and ws.tests > 100 and projected > 10  # skipped far inside; made (and projecting) near the sphere
+
