@@ -10,6 +10,7 @@ The same object runs inside ``dnpg sim`` (in-memory bus) and ``dnpg agent`` (Zen
 """
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -34,13 +35,19 @@ def _agent_set(ids: list[int], n: int) -> bool:
     return len(set(ids)) == len(ids) and all(1 <= j <= n for j in ids)
 
 
-def in_critic_ball(W: pr.Tensor, W0: np.ndarray, radius: float, buf: np.ndarray | None = None) -> bool:
-    """Every block of W within B/sqrt(N) of W(0), as the projection S_B^W leaves it (1e-9 relative slack).
-    ``W0`` may be given flat, (N, m*d); ``buf`` (its shape) saves the allocation of W - W(0)."""
+def ball_distance(W: pr.Tensor, W0: np.ndarray, buf: np.ndarray | None = None) -> float:
+    """max over blocks j of ||W_j - W(0)_j|| (inf for non-finite values). ``W0`` may be given flat, (N, m*d);
+    ``buf`` (its shape) saves the allocation of W - W(0)."""
     diff = np.subtract(np.frombuffer(W.data, "<f8").reshape(W0.shape), W0, out=buf)
-    with np.errstate(over="ignore"):  # inf is out of the ball (NaN too: max is NaN, the comparison False)
-        return bool(np.einsum("ji,ji->j", diff.reshape(W0.shape[0], -1), diff.reshape(W0.shape[0], -1)).max()
-                    <= (radius * (1 + 1e-9)) ** 2)
+    flat = diff.reshape(W0.shape[0], -1)
+    with np.errstate(over="ignore", invalid="ignore"):  # 1e300**2 = inf; NaN: max is NaN
+        d2 = float(np.einsum("ji,ji->j", flat, flat).max())
+    return math.sqrt(d2) if d2 <= math.inf else math.inf
+
+
+def in_critic_ball(W: pr.Tensor, W0: np.ndarray, radius: float, buf: np.ndarray | None = None) -> bool:
+    """Every block of W within B/sqrt(N) of W(0), as the projection S_B^W leaves it (1e-9 relative slack)."""
+    return ball_distance(W, W0, buf) <= radius * (1 + 1e-9)
 
 
 class AgentCore(Emitter):
@@ -60,7 +67,7 @@ class AgentCore(Emitter):
         self.batch: pr.Batch | None = None
         self.reward: pr.Reward | None = None
         self.t = -1  # critic step in progress (-1: not started)
-        self.inbox: dict[tuple[int, int], dict[int, pr.Tensor]] = {}  # (round, step) -> sender -> W_j(t)
+        self.inbox: dict[tuple[int, int], dict[int, tuple[pr.Tensor, float]]] = {}  # (round, step) -> j -> (W_j(t), dist)
         self.missing: dict[int, frozenset[int]] = {}  # step -> neighbours given up on (deadline)
         self.done_round = -1
         self.stats = {"W_sent": 0, "W_received": 0, "W_mixed": 0, "missed": 0}
@@ -93,6 +100,7 @@ class AgentCore(Emitter):
     def restore(self, state: dict) -> None:
         as_t = lambda b, like: torch.frombuffer(bytearray(b), dtype=torch.float64).reshape(like.shape).clone()
         self.theta, self.W = as_t(state["theta"], self.theta0), as_t(state["W"], self.init.W0)
+        self.ws.dist = math.inf  # unknown: the first critic step measures it
         self.round = self.done_round = self.resumed_from = int(state["round"])
         self.stats.update(state["stats"])
 
@@ -142,44 +150,51 @@ class AgentCore(Emitter):
                 st, ac = getattr(msg, sf).numpy(), getattr(msg, af).numpy()
                 if st.min() < 0 or st.max() >= world.n_nodes or ac.min() < 0 or (ac >= world.n_actions[st]).any():
                     return "range"
+                if not world.reachable_mask[np.arange(n), st].all():
+                    return "range"  # a robot where it can never be (no draw of the samplers puts it there)
         return None
 
-    def _W_verdict(self, msg: pr.WMsg) -> str | bool:
-        """A W_j(t): the rejection reason, False to drop it (stale, or j is no neighbour of i at step t in the
-        schedule: it can never be mixed, so its values are not even looked at), True to keep it."""
+    def _W_verdict(self, msg: pr.WMsg) -> str | float | None:
+        """A W_j(t): the rejection reason, None to drop it (stale, or j is no neighbour of i at step t in the
+        schedule: it can never be mixed, so its values are not even looked at), or, to keep it, its distance
+        max_j ||W_j - W(0)_j|| from the initialisation (the critic step bounds its own distance with it)."""
         if msg.W.shape != self._W_shape or msg.W.dtype != "<f8":
             return "shape"
         j = self._W_sender.get(msg.sender)
         if j not in self.neighbours:
             return "sender"
         if msg.round < self.round or (msg.round == self.round and msg.step < max(self.t, 0)):
-            return False  # stale, not an error: every subscriber of W_j gets it, needed at step t or not
+            return None  # stale, not an error: every subscriber of W_j gets it, needed at step t or not
         if not (msg.round <= self.round + 1 and msg.step < self.T_c):
             return "window"
         if j not in self._phase_nbrs[(msg.round * self.T_c + msg.step) % self._period]:
-            return False  # for a neighbour of step t' != t (both subscribe to W_j): not an error either
+            return None  # for a neighbour of step t' != t (both subscribe to W_j): not an error either
         if j in self.inbox.get((msg.round, msg.step), ()):
             return "duplicate"  # the first W_j(t) counts; a second one cannot replace it
-        if not in_critic_ball(msg.W, self._W0, self.init.radius, self._ball_buf):
+        dist = ball_distance(msg.W, self._W0, self._ball_buf)
+        if not dist <= self.init.radius * (1 + 1e-9):
             return "range"  # every W_j(t) a peer sends is projected onto S_B^W
-        return True
+        return dist
 
     def _on_W(self, msg: pr.WMsg) -> list[Out]:
         v = self._W_verdict(msg)
-        if v is not True:
-            return self._reject(v) if v else []
-        self.inbox.setdefault((msg.round, msg.step), {})[self._W_sender[msg.sender]] = msg.W
+        if v is None:
+            return []
+        if isinstance(v, str):
+            return self._reject(v)
+        self.inbox.setdefault((msg.round, msg.step), {})[self._W_sender[msg.sender]] = (msg.W, v)
         self.stats["W_received"] += 1
-        return self._advance()
+        with torch.inference_mode():  # no autograd bookkeeping: about 25% off every critic step
+            return self._advance()
 
     # ---- events ----------------------------------------------------------------------------
     def handle(self, msg: pr.Header) -> list[Out]:
-        with torch.inference_mode():  # no autograd bookkeeping: about 25% off every critic step
+        if msg.kind == "W":  # the hot path: T_c of them per neighbour and round (half of them dropped unread)
+            return self._on_W(msg)
+        with torch.inference_mode():
             return self._handle(msg)
 
     def _handle(self, msg: pr.Header) -> list[Out]:
-        if msg.kind == "W":  # the hot path: T_c of them per neighbour and round
-            return self._on_W(msg)
         reason = self._fits(msg)
         if reason is not None:
             return self._reject(reason)
@@ -247,10 +262,12 @@ class AgentCore(Emitter):
         X2 = features(self.p.feature_name, world, b.s2.numpy(), b.a2.numpy())
         self.XX = torch.stack([X, X2], dim=-1).contiguous()  # (T_c, N, d, 2): features of z and z'
         self.X0 = self.XX[:, :, None, :, 0]  # x of z as critic_step's TD term reads it: XX[t][:, None, :, 0]
+        self.x_max = X.norm(dim=-1).amax(-1).tolist()  # max_j ||x_j(z_t)||: bounds the TD step's size
         self.etas = [steps.step_size(t, sc.critic.eta_c, sc.critic.schedule, self.gamma) for t in range(self.T_c)]
         self.r = self.reward.r.numpy().tolist()
         if not sc.critic.warm_start:
             self.W = self.init.W0.clone()
+            self.ws.dist = 0.0
         self.acc = torch.zeros_like(self.W)
         self.eta_sum = 0.0
         self.td_abs = 0.0
@@ -300,12 +317,14 @@ class AgentCore(Emitter):
             self.inbox.pop((self.round, t), None)
             # steps.critic_step(row, {j: W_j}, i, XX[t], ...) on preallocated buffers (bitwise the same);
             # neighbours' W_j(t) are read-only views of the message bytes
-            Ws = [self.W if j == self.i else got[j].view() for j, _ in row]
+            Ws = [self.W if j == self.i else got[j][0].view() for j, _ in row]
+            far = max((got[j][1] for j in self._nbrs[id(row)]), default=0.0)  # neighbours' distances from W(0)
             eta = self.etas[t]
             self.stats["W_mixed"] += len(row) - 1
             self.acc.add_(self.W, alpha=eta)  # W_i,out accumulates W_i(t), t = 0..T_c-1
             self.eta_sum += eta
-            self.W, delta = self.ws.step(row, Ws, self.W, self.XX[t], self.X0[t], self.r[t], eta, self.gamma)
+            self.W, delta = self.ws.step(row, Ws, self.W, self.XX[t], self.X0[t], self.r[t], eta, self.gamma, far,
+                                         self.x_max[t])
             self.td_abs += abs(delta)
             self.t = t + 1
             if self.t < self.T_c:

@@ -60,6 +60,52 @@ def onehot_id(world: World, states: np.ndarray, actions: np.ndarray) -> np.ndarr
     return np.concatenate([base, ident], axis=-1) / np.sqrt(n + 2.0)
 
 
+def _centered_tables(world) -> tuple[np.ndarray, np.ndarray, int]:
+    """The tables of ``onehot-centered``: (N, V) column of (robot k, node v) among the pairs robot k can reach
+    from its start (-1 elsewhere: no dimension for a node a robot never visits), (V, A, A) the unit-norm
+    zero-sum action codes c(v, a), and the number of pairs. Cached on the world (it is immutable)."""
+    got = world.__dict__.get("_centered_tables")
+    if got is None:
+        cols = np.full((world.n_agents, world.n_nodes), -1, dtype=np.int64)
+        c = 0
+        for k, nodes in enumerate(world.reachable_nodes):
+            cols[k, nodes] = np.arange(c, c + len(nodes))
+            c += len(nodes)
+        A = world.a_max
+        code = np.zeros((world.n_nodes, A, A))
+        for v, k in enumerate(world.n_actions.tolist()):
+            if k == 1:
+                code[v, :, 0] = 1.0  # only "stay": e_0 (its actor has no choice to make)
+                continue
+            code[v, :, :k] = -1.0 / k
+            code[v] += np.eye(A)  # row a: e_a - mean of the valid e's (a >= k is invalid, masked out wherever used)
+            code[v] /= np.linalg.norm(code[v], axis=-1, keepdims=True)
+        got = (cols, code, c)
+        world.__dict__["_centered_tables"] = got  # a frozen dataclass: bypass __setattr__, like cached_property
+    return got
+
+
+@register("onehot-centered", dim=lambda w: _centered_tables(w)[2] * w.a_max)
+def onehot_centered(world: World, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """u(s) (x) c(s_j, a_j): the one-hot u of every robot's node (over the (robot, node) pairs reachable from the
+    starts, unit norm) times a zero-sum code c of the action.
+
+    c(n, a) = e_a - mean of e_0..e_{k-1} over the k valid actions at node n, scaled to unit norm (e_0 if k = 1).
+    For any parameter row theta_r the pre-activations theta_r . x(s, a) over the valid actions sum to zero, so
+    every actor neuron is active at some valid action of every state: no state can lose all its neurons
+    (the dead-ReLU trap of ``onehot``, where a shared state part can push all of them below zero).
+    """
+    n, a_max = world.n_agents, world.a_max
+    cols, code, n_pairs = _centered_tables(world)
+    b = states.shape[0]
+    col = cols[np.arange(n), states]  # (B, N)
+    if (col < 0).any():
+        raise ValueError("a robot is on a node it cannot reach from its start")
+    c = code[states, actions] / np.sqrt(n)  # (B, N, A): robot j's code, times u's 1/sqrt(N)
+    x = np.zeros((b, n, n_pairs, a_max))
+    x[np.arange(b)[:, None, None], np.arange(n)[None, :, None], col[:, None, :]] = c[:, :, None, :]
+    return x.reshape(b, n, n_pairs * a_max)
+
 def features(name: str, world: World, states: np.ndarray, actions: np.ndarray) -> torch.Tensor:
     """(B, N, d) float64 torch tensor of phi_j(s_b, a_b,j) for every robot j."""
     try:

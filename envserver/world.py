@@ -106,6 +106,14 @@ class PathNetwork:
 
     # ---- enumeration (exact evaluator, baseline) ---------------------------------------
     @cached_property
+    def reachable_mask(self) -> np.ndarray:
+        """(N, V) bool: node v is reachable by robot k from its start."""
+        mask = np.zeros((self.n_agents, self.n_nodes), dtype=bool)
+        for k, nodes in enumerate(self.reachable_nodes):
+            mask[k, nodes] = True
+        return mask
+
+    @cached_property
     def reachable_nodes(self) -> list[np.ndarray]:
         """Per robot, the sorted nodes reachable from its start (start included)."""
         res = []

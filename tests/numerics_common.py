@@ -42,9 +42,12 @@ def ev11(problem):
 def moving_thetas(ev321):
     """A clearly non-uniform 3-2-1 policy (J well above the uniform value): noise plus a push along grad J."""
     p, ev = ev321
-    th = perturbed_thetas(p, 2)
+    # onehot-centered moves the logits differences with the whole of theta_r (onehot: with its action part only),
+    # so the same noise would saturate most policies; these scales leave about 3% of them above 0.999
+    sigma, push = (0.3, 3.0) if p.feature_name == "onehot-centered" else (3.0, 50.0)
+    th = perturbed_thetas(p, 2, sigma)
     _, g, _ = ev.J_and_grad(th)
-    th = th + 50.0 * g / g.abs().max()
+    th = th + push * g / g.abs().max()
     assert ev.J(th) > uniform_J(p.world) + 0.02
     return th
 

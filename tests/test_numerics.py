@@ -23,7 +23,7 @@ from tests.numerics_common import M8, ev11, ev321, moving_thetas, perturbed_thet
 
 def test_features_are_unit_norm_onehots(problem):
     """phi_j(s, a_j): one-hot of every robot's node plus one-hot of a_j, unit L2 norm, as in ALGORITHM.md 2."""
-    p = problem("path-3-2-1", M8)
+    p = problem("path-3-2-1", M8, "model.features=onehot")
     w = p.world
     rng = np.random.default_rng(0)
     s = w.states[rng.choice(w.n_states, 20, replace=False)]
