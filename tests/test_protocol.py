@@ -128,3 +128,19 @@ def test_agent_core_rejects_misfits(problem):
     assert core.handle(pr.Reward(run=RUN, sender="env", round=0, agent=1, r=T(np.zeros(4)))) == []
     assert core.rejected == {"shape": 2, "window": 2, "range": 1}
     assert core.inbox == {} and core.batch is None and core.reward is None
+
+
+def test_agent_core_rejects_a_batch_with_a_robot_where_it_cannot_be():
+    """3-2-1: robot 1 starts at b1 and can never be on c2; a Batch putting it there is out of range (its
+    features do not exist under onehot-centered), counted and dropped."""
+    p = Problem(load_scenario("scenarios/path-3-2-1.toml", ["critic.T_c=3", "actor.batch=3"]))
+    core = AgentCore(p, 1, RUN)
+    core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, 7))))
+    w, T = p.world, pr.Tensor.of
+    far = np.repeat(w.start[None], 3, 0)
+    far[:, 0] = p.scenario.env.nodes.index("c2")
+    assert not w.reachable_mask[0, far[0, 0]]
+    zero = np.zeros_like(far)  # "stay" is valid everywhere
+    assert core.handle(pr.Batch(run=RUN, sender="env", round=0, s=T(far), a=T(zero), s2=T(far), a2=T(zero),
+                                bs=T(far), ba=T(zero))) == []
+    assert core.rejected == {"range": 1} and core.batch is None
