@@ -7,7 +7,9 @@ from __future__ import annotations
 import logging
 import os
 import queue
+import resource
 import sys
+import threading
 import time
 from collections import deque
 from pathlib import Path
@@ -21,6 +23,12 @@ log = logging.getLogger("dnpg.recorder")
 # vector (measured in bench/recording.py: with --record all about a third of the recorder's time), which it
 # takes from the agents on a small machine.
 COMPRESSION = "none"
+# The writer (main) thread runs at a lower priority while its backlog is small, so that decoding, hashing and
+# writing take the CPU the run leaves idle instead of the agents' (Zenoh's intake threads keep theirs: the router
+# is never held back). Above BACKLOG_HIGH bytes queued it gets its own priority back until the backlog is under
+# BACKLOG_LOW: memory stays bounded and nothing is dropped.
+BACKGROUND_NICE = 10
+BACKLOG_HIGH, BACKLOG_LOW = 256 << 20, 32 << 20
 
 
 # ---- the recorder process -------------------------------------------------------------------
@@ -59,16 +67,18 @@ def recorder_main(run_dir: Path, connect: list[str], run: str | None = None, rec
             untimed += 1
         return mlog.add_payload(key, payload, log_ns, pub_ns)
 
-    shell, intake, stopped_by = None, None, "error"
+    shell, intake, prio, stopped_by = None, None, None, "error"
     try:
         shell = join(client_config(connect, **auth), "recorder", connect, auth.get("transport/auth/usrpwd/user"))
         intake = _Intake(shell, keys.all)
+        prio = Background(threading.get_native_id())  # after the session opened: its threads keep their priority
         shell.token(keys.alive("recorder", 0))
         if ready_file:
             write_ready_file(ready_file, {"pid": os.getpid(), "run": run, "file": str(mlog.path)})
         log.info("recording %s to %s (record %s, every %d)", keys.all, mlog.path, record, every)
         stop_seen = quiet_since = None
         while not shell.stop.is_set():
+            prio.update(intake.backlog())
             item = intake.get(0.05)
             if item is None:
                 now = time.monotonic()
@@ -83,6 +93,8 @@ def recorder_main(run_dir: Path, connect: list[str], run: str | None = None, rec
         stopped_by = "signal" if shell.stop.is_set() else "stop"
     finally:
         try:
+            if prio is not None:
+                prio.restore()  # the final drain at full speed
             if intake is not None:
                 for item in intake.close():  # what arrived before the subscriber went away
                     write(item)
@@ -92,9 +104,53 @@ def recorder_main(run_dir: Path, connect: list[str], run: str | None = None, rec
             path = mlog.close()  # whatever happened: a complete file with its summary section
     cpu = time.process_time()
     log.info("stopped (%s); %d messages (%d rejected, %d without a timestamp) in %s, %.1f MiB; cpu %.2f s "
-             "(%.0f us/message)", stopped_by, mlog.count, sum(t["rejected"] for t in mlog.totals.values()), untimed,
-             path, path.stat().st_size / 2**20, cpu, 1e6 * cpu / max(mlog.count, 1))
+             "(%.0f us/message); backlog max %.1f MiB, writer at nice +%d %s", stopped_by, mlog.count,
+             sum(t["rejected"] for t in mlog.totals.values()), untimed, path, path.stat().st_size / 2**20, cpu,
+             1e6 * cpu / max(mlog.count, 1), (intake.max_backlog if intake else 0) / 2**20, BACKGROUND_NICE,
+             f"{prio.lowered_s:.1f} s, restored {prio.restores} times" if prio and prio.ok else "never (not allowed)")
     return 0
+
+
+class Background:
+    """One thread's priority: BACKGROUND_NICE below its own while the backlog is under BACKLOG_LOW, its own again
+    above BACKLOG_HIGH. Only if this process may raise it back (root, or RLIMIT_NICE): otherwise never lowered."""
+
+    def __init__(self, tid: int, setprio=os.setpriority, getprio=os.getpriority, may_raise: bool | None = None):
+        self.tid, self._set = tid, setprio
+        self.base = getprio(os.PRIO_PROCESS, tid)
+        self.ok = _may_raise_to(self.base) if may_raise is None else may_raise
+        self.low, self.since, self.lowered_s, self.restores = False, 0.0, 0.0, 0
+
+    def update(self, backlog: int) -> None:
+        if not self.ok:
+            return
+        if not self.low and backlog < BACKLOG_LOW:
+            self._to(self.base + BACKGROUND_NICE)
+            self.low, self.since = True, time.monotonic()
+        elif self.low and backlog > BACKLOG_HIGH:
+            self.restore()
+            self.restores += 1
+
+    def restore(self) -> None:
+        if self.low:
+            self._to(self.base)
+            self.low = False
+            self.lowered_s += time.monotonic() - self.since
+
+    def _to(self, nice: int) -> None:
+        try:
+            self._set(os.PRIO_PROCESS, self.tid, nice)
+        except OSError as e:  # cannot happen after _may_raise_to; never worth a crash of the recorder
+            log.warning("priority of the writer thread: %s", e)
+            self.ok = False
+
+
+def _may_raise_to(nice: int) -> bool:
+    """May this process set a thread's nice value back to ``nice`` once it raised it? (root, or RLIMIT_NICE)"""
+    if os.geteuid() == 0:
+        return True
+    soft, _ = resource.getrlimit(resource.RLIMIT_NICE)  # the lowest nice value allowed is 20 - soft
+    return soft == resource.RLIM_INFINITY or 20 - soft <= nice
 
 
 class _Intake:
@@ -105,10 +161,19 @@ class _Intake:
     def __init__(self, shell, expr: str):
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.batch: deque = deque()
+        self.added = self.taken = self.max_backlog = 0  # payload bytes (each counter has one writing thread)
         self.sub = shell.session.declare_subscriber(expr, self._on_sample)
 
     def _on_sample(self, sample) -> None:  # Zenoh thread: enqueue only
-        self.q.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns(), sample.timestamp))
+        payload = sample.payload.to_bytes()
+        self.q.put((str(sample.key_expr), payload, time.time_ns(), sample.timestamp))
+        self.added += len(payload)
+
+    def backlog(self) -> int:
+        """Payload bytes received and not yet taken by the writer."""
+        b = self.added - self.taken
+        self.max_backlog = max(self.max_backlog, b)
+        return b
 
     def get(self, timeout: float):
         """The next sample, or None after ``timeout`` s without one."""
@@ -124,7 +189,9 @@ class _Intake:
             if time.monotonic() >= deadline:
                 return None
             time.sleep(DRAIN_S)
-        return self.batch.popleft()
+        item = self.batch.popleft()
+        self.taken += len(item[1])
+        return item
 
     def close(self) -> list:
         try:

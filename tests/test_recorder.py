@@ -55,7 +55,10 @@ def test_serial_log_counts_and_mode(runs):
     assert not (runs["sim"] / "messages.mcap.partial").exists()
     W = W_by_step(runs["sim"])
     assert len(W) == N * ROUNDS * T_C  # matchings, no isolation: every agent has a partner at every step
-    assert all(r.doc["W"]["stored"] and r.vectors["W"].size == 6 * 16 * 39 for r in W.values())
+    from dnpg.config import load_scenario
+    from dnpg.problem import Problem
+    size = Problem(load_scenario("scenarios/path-3-2-1.toml")).init.W0.numel()  # N x m x d
+    assert all(r.doc["W"]["stored"] and r.vectors["W"].size == size for r in W.values())
     kinds = [r.kind for _, r in records(runs["sim"])]
     assert kinds.count("theta") == N * (ROUNDS + 1) and kinds.count("stop") == 1 and kinds.count("rejected") == 0
 
@@ -220,3 +223,28 @@ def test_every_message_kind_is_logged_with_its_schema(tmp_path):
     with Log(tmp_path) as lg:
         got = sorted(r.doc["kind"] for r in lg.records(f"{lg.root}/**"))
     assert got == sorted(m.kind for _, m in msgs)
+
+
+def test_writer_priority_follows_the_backlog():
+    """The recorder's writer thread is lowered while its backlog is small, gets its own priority back above
+    BACKLOG_HIGH (until it is under BACKLOG_LOW), and is never lowered where it could not be raised again."""
+    from dnpg import recorder_proc as rp
+    calls = []
+    bg = rp.Background(123, setprio=lambda which, tid, nice: calls.append((tid, nice)), getprio=lambda w, t: 0,
+                       may_raise=True)
+    bg.update(0)
+    assert calls == [(123, rp.BACKGROUND_NICE)] and bg.low
+    bg.update(rp.BACKLOG_HIGH)  # at the threshold: stays low
+    bg.update(rp.BACKLOG_HIGH + 1)
+    assert calls[-1] == (123, 0) and not bg.low and bg.restores == 1
+    bg.update(rp.BACKLOG_LOW)  # between the thresholds: stays at its own priority
+    assert len(calls) == 2
+    bg.update(rp.BACKLOG_LOW - 1)
+    assert calls[-1] == (123, rp.BACKGROUND_NICE)
+    bg.restore()
+    assert calls[-1] == (123, 0) and bg.lowered_s >= 0
+    never = rp.Background(5, setprio=lambda *a: calls.append(a), getprio=lambda w, t: 0, may_raise=False)
+    n = len(calls)
+    never.update(0)
+    never.restore()
+    assert len(calls) == n and not never.low
