@@ -11,7 +11,9 @@ listed in increasing k, so action 1 is the lower successor. This rule gives exac
 paper's 3-2-1 and Zhou et al.'s 4-3-1 networks (``--layers 3-2-1``, ``--layers 4-3-1``).
 Robots start on the first layer's nodes round-robin (robot r at node (r-1) mod w_0).
 The learning settings are the shipped 3-2-1 ones; ``--seed`` sets ``train.seed``. A world too
-large to enumerate gets ``train.eval_every = 10`` (Monte Carlo J every 10 rounds).
+large to enumerate gets ``train.eval_every = 10`` (Monte Carlo J every 10 rounds) and keeps the
+built-in ``onehot`` features (``onehot-centered`` needs sum_k |reachable nodes of robot k| x A_max
+dimensions, about 1.7x as many at 48 robots: the agents would no longer fit in memory).
 
 The file is validated by loading it back through :func:`dnpg.config.load_scenario`.
 """
@@ -85,7 +87,9 @@ def layered_scenario(widths: list[int], agents: int, seed: int = 0) -> dict:
         data[section] = defaults[section]
     data["topology"].pop("isolate", None)
     data["train"]["seed"] = seed
-    if not PathNetwork(scenario_from_dict(data, "generated").env).enumerable:
+    if PathNetwork(scenario_from_dict(data, "generated").env).enumerable:
+        data["model"]["features"] = "onehot-centered"  # as the shipped 1-1 and 3-2-1 files
+    else:
         data["train"]["eval_every"] = 10
     return data
 
