@@ -294,11 +294,16 @@ def paper(out: Path = typer.Option(..., "--out", help="experiment directory (run
                                                f"{FULL_ROUNDS}; --quick: {QUICK_ROUNDS}); tests use a tiny one"),
           report_only: bool = typer.Option(False, "--report-only", help="run nothing: figures and tables from the "
                                            "runs that finished so far"),
+          only: str = typer.Option("all", "--only", help="all, or main: only the centralized baseline and DNPG with "
+                                   "the scenario files' settings (the headline comparison and the forward "
+                                   "probabilities; no |B| ablation, no isolation)"),
           progress_every: float = typer.Option(30.0, "--progress-every", min=0.5, help="seconds between progress lines")):
     """The paper's Section VI: DNPG vs centralized, forward probabilities, |B| ablations, isolated agents."""
     from dnpg import experiment_report
     K = rounds or (QUICK_ROUNDS if quick else FULL_ROUNDS)
     S = seeds or (QUICK_SEEDS if quick else FULL_SEEDS)
+    if only not in ("all", "main"):
+        raise UserError(f"--only {only!r}: expected all or main")
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a directory")
     if not SCENARIOS.is_dir():
@@ -306,8 +311,10 @@ def paper(out: Path = typer.Option(..., "--out", help="experiment directory (run
     out.mkdir(parents=True, exist_ok=True)
     configs = paper_configs()
     todo = plan_jobs(configs, S, K, distributed)
+    if only == "main":
+        todo = [j for j in todo if j.config.method == "central" or (j.config.batch is None and not j.config.isolate)]
     meta = {"command": " ".join(["dnpg", "experiment", "paper", *sys.argv[3:]]) if sys.argv[1:3] == ["experiment", "paper"]
-            else "dnpg experiment paper", "quick": quick, "distributed": distributed, "rounds": K, "seeds": S,
+            else "dnpg experiment paper", "quick": quick, "distributed": distributed, "rounds": K, "seeds": S, "only": only,
             "jobs": jobs, "commit": _commit(), "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     if not report_only:
         atomic_write(out / "plan.json", json.dumps({**meta, "runs": [{"dir": j.rel, "argv": j.argv(out, SCENARIOS)[2:]}

@@ -151,3 +151,19 @@ def test_experiment_bad_out(tmp_path):
     f.write_text("x")
     p = dnpg(["experiment", "paper", "--out", f, "--rounds", "1"], timeout=60)
     assert p.returncode == 2 and p.stderr.strip().startswith("error:") and "not a directory" in p.stderr
+
+
+def test_experiment_only_main_runs_the_headline_configurations(tmp_path):
+    """--only main: the centralized baselines and DNPG with the scenario files' settings, nothing else; the report
+    is written all the same. An unknown value is one line and exit 2, before anything is created."""
+    out = tmp_path / "main"
+    p = dnpg(["experiment", "paper", "--only", "main", "--rounds", "2", "--seeds", "1", "--jobs", "2", "--out", out],
+             timeout=600)
+    assert p.returncode == 0, p.stderr
+    runs = sorted(str(d.relative_to(out)) for d in out.glob("path-*/*") if d.is_dir())
+    assert runs == ["path-1-1/central-K2", "path-1-1/dnpg-K2", "path-3-2-1/central-K2", "path-3-2-1/dnpg-K2"]
+    assert (out / "results.md").stat().st_size > 0 and json.loads((out / "plan.json").read_text())["only"] == "main"
+    bad = tmp_path / "bad"
+    p = dnpg(["experiment", "paper", "--only", "ablations", "--out", bad], timeout=60)
+    assert p.returncode == 2 and p.stderr.strip().startswith("error:") and "--only" in p.stderr
+    assert not bad.exists()
