@@ -106,6 +106,7 @@ def onehot_centered(world: World, states: np.ndarray, actions: np.ndarray) -> np
     x[np.arange(b)[:, None, None], np.arange(n)[None, :, None], col[:, None, :]] = c[:, :, None, :]
     return x.reshape(b, n, n_pairs * a_max)
 
+
 def features(name: str, world: World, states: np.ndarray, actions: np.ndarray) -> torch.Tensor:
     """(B, N, d) float64 torch tensor of phi_j(s_b, a_b,j) for every robot j."""
     try:
