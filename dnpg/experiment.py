@@ -56,6 +56,11 @@ class Config:
     isolate: tuple[int, ...] = ()
 
     @property
+    def headline(self) -> bool:
+        """The centralized baseline or DNPG with the scenario file's settings (no ablation, no isolation)."""
+        return self.method == "central" or (self.batch is None and not self.isolate)
+
+    @property
     def tag(self) -> str:
         if self.method == "central":
             return "central"
@@ -111,7 +116,7 @@ def plan_jobs(configs: list[Config], seeds: int, rounds: int, distributed: bool)
     """In execution order: baselines, the main DNPG runs (every seed), then the rest seed by seed,
     so that an unfinished experiment has the headline comparison first and every figure early."""
     central = [Job(c, 0, rounds, distributed) for c in configs if c.method == "central"]
-    main = [c for c in configs if c.method == "dnpg" and c.batch is None and not c.isolate]
+    main = [c for c in configs if c.method == "dnpg" and c.headline]
     rest = [c for c in configs if c.method == "dnpg" and c not in main]
     return central + [Job(c, s, rounds, distributed) for s in range(seeds) for c in main] + \
         [Job(c, s, rounds, distributed) for s in range(seeds) for c in rest]
@@ -312,7 +317,7 @@ def paper(out: Path = typer.Option(..., "--out", help="experiment directory (run
     configs = paper_configs()
     todo = plan_jobs(configs, S, K, distributed)
     if only == "main":
-        todo = [j for j in todo if j.config.method == "central" or (j.config.batch is None and not j.config.isolate)]
+        todo = [j for j in todo if j.config.headline]
     meta = {"command": " ".join(["dnpg", "experiment", "paper", *sys.argv[3:]]) if sys.argv[1:3] == ["experiment", "paper"]
             else "dnpg experiment paper", "quick": quick, "distributed": distributed, "rounds": K, "seeds": S, "only": only,
             "jobs": jobs, "commit": _commit(), "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

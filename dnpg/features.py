@@ -66,11 +66,9 @@ def _centered_tables(world) -> tuple[np.ndarray, np.ndarray, int]:
     zero-sum action codes c(v, a), and the number of pairs. Cached on the world (it is immutable)."""
     got = world.__dict__.get("_centered_tables")
     if got is None:
-        cols = np.full((world.n_agents, world.n_nodes), -1, dtype=np.int64)
-        c = 0
-        for k, nodes in enumerate(world.reachable_nodes):
-            cols[k, nodes] = np.arange(c, c + len(nodes))
-            c += len(nodes)
+        mask = world.reachable_mask  # (N, V); its True entries, robot-major, are the pairs in column order
+        cols = np.where(mask, np.cumsum(mask.ravel()).reshape(mask.shape) - 1, -1)
+        c = int(mask.sum())
         A = world.a_max
         code = np.zeros((world.n_nodes, A, A))
         for v, k in enumerate(world.n_actions.tolist()):
