@@ -14,6 +14,10 @@ If a neighbour is silent for RESEND_S, the worker re-puts its current step (rece
 drop duplicates by step); the steps at which that happened are in the result. With BLOCK
 nothing is lost; on a loaded machine step-0 vectors have been seen to arrive ~2 s late.
 
+With ``--scenario`` (the floor ring of ``bench/_ring_floor.py``) the vectors are dnpg W messages on dnpg's
+W keys, decoded, checked and range-checked on arrival, and the averaging is the agent's critic step (in
+the main thread, where the raw ring averages).
+
 Timing starts when step 0 is complete (the first ring-wide sync point) and covers steps
 1..S-1. The result JSON goes to ``--out`` (atomically).
 """
@@ -94,17 +98,27 @@ class Members:
 
 
 def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
-        timeout: float) -> dict:
+        timeout: float, scenario: str | None = None) -> dict:
+    """The ring; with ``scenario``, each step does a dnpg agent's unavoidable work (``_ring_floor``)."""
     deadline = time.monotonic() + timeout
     left, right = (i - 1) % n, (i + 1) % n
     prefix = f"bench/{run_id}"
-    ring = Ring(left, right)
+    floor = None
+    if scenario is not None:
+        import torch
+        from _ring_floor import FloorRing
+        torch.set_num_threads(1)
+        floor = ring = FloorRing(scenario, i, n, run_id)
+    else:
+        ring = Ring(left, right)
     alive, done = Members(), Members()
     with Shell(client_config([connect])) as sh:  # BLOCK, express
         for j in {left, right}:
-            sh.subscribe(f"{prefix}/ring/{j}",
-                         lambda s, j=j: ring.on_sample(j, s.payload.to_bytes()))
-        pub = sh.publisher(f"{prefix}/ring/{i}")
+            if floor is None:
+                sh.subscribe(f"{prefix}/ring/{j}", lambda s, j=j: ring.on_sample(j, s.payload.to_bytes()))
+            else:
+                sh.subscribe(floor.key(j), lambda s, j=j: floor.on_sample(j, str(s.key_expr), s.payload.to_bytes()))
+        pub = sh.publisher(f"{prefix}/ring/{i}" if floor is None else floor.key(i))
         sh.watch_liveliness(f"{prefix}/alive/*", alive.put, alive.delete)
         sh.watch_liveliness(f"{prefix}/done/*", done.put)  # sticky: a done worker may exit
         sh.token(f"{prefix}/alive/{i}")
@@ -115,7 +129,7 @@ def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
         resends: list[int] = []  # steps at which we re-put (should stay empty)
         t0 = time.perf_counter()
         for t in range(steps):
-            msg = _HDR.pack(t) + x.tobytes()
+            msg = _HDR.pack(t) + x.tobytes() if floor is None else floor.message(t)
             pub.put(msg)
             while True:
                 got = ring.take(t, RESEND_S)
@@ -125,7 +139,10 @@ def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
                     raise TimeoutError(f"worker {i}: stuck at step {t}")
                 pub.put(msg)  # insurance against a lost message; receivers dedupe by step
                 resends.append(t)
-            x = (got[0] + x + got[1]) / 3.0
+            if floor is None:
+                x = (got[0] + x + got[1]) / 3.0
+            else:
+                floor.step(got)
             if sh.stop.is_set() or time.monotonic() > deadline:
                 raise TimeoutError(f"worker {i}: out of time at step {t}")
             if t == 0:
@@ -141,7 +158,9 @@ def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
     return {"i": i, "steps": steps, "timed_steps": timed, "elapsed_s": elapsed,
             "steps_per_s": timed / elapsed if elapsed > 0 else 0.0,
             "rss_mb": rss / 2**20, "resends": resends,
-            "x_mean": float(x.mean()), "x_spread": float(x.max() - x.min())}
+            "x_mean": float(x.mean()), "x_spread": float(x.max() - x.min()),
+            "rejected": floor.rejected if floor is not None else 0,
+            "W_sha256": floor.digest() if floor is not None else None}
 
 
 def main() -> int:
@@ -154,8 +173,9 @@ def main() -> int:
     ap.add_argument("--run", required=True)
     ap.add_argument("--timeout", type=float, default=120.0)
     ap.add_argument("--out", required=True)
+    ap.add_argument("--scenario", default=None, help="the dnpg floor: decode, check, range check, critic step")
     a = ap.parse_args()
-    res = run(a.i, a.n, a.steps, a.payload, a.connect, a.run, a.timeout)
+    res = run(a.i, a.n, a.steps, a.payload, a.connect, a.run, a.timeout, a.scenario)
     tmp = a.out + ".tmp"
     with open(tmp, "w") as f:
         json.dump(res, f)

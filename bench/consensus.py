@@ -6,8 +6,12 @@ For each N, interleaved so that a change of load shows as a spread of the raw fi
 of bench/raw_ring.py (N processes, each publishes its vector and waits for both neighbours' step-t
 vectors) with the payload of dnpg's W_i at that N; (2) a real ``dnpg run`` with N agent processes,
 the ring topology and T_c critic steps per round (J is evaluated only at the start and the end);
-(3) the raw ring again; with ``--no-auth-too`` (4) the same ``dnpg run --no-auth`` (what
-authentication and access control cost). dnpg's steps/s is T_c / critic time of a round (median
+(3) the raw ring again; (4) the *floor* ring (bench/_ring_floor.py): the raw ring's processes doing, per step,
+the work no dnpg agent can skip -- decode and check both W_j(t) with dnpg's codec, their range check, the
+critic step of agent.steps.CriticWorkspace, the encoding of W_i(t+1) -- and nothing of the agent's protocol
+state machine; with ``--no-auth-too`` (5) the same ``dnpg run --no-auth`` (what authentication and access
+control cost). floor / raw is what the stack (torch, msgpack, the checks) costs; dnpg / floor is what dnpg's
+own glue costs. dnpg's steps/s is T_c / critic time of a round (median
 over rounds, round 0 excluded), read from the agents' reports; the ratio is against the mean of
 the two raw runs. RSS of every process is sampled while the run goes on. Prints one JSON object.
 """
@@ -103,9 +107,13 @@ def main() -> int:
             raw1 = run_raw_ring(n=n, steps=a.steps, payload=size)
             dn = run_dnpg(n, a.rounds, a.t_c, Path(td))
             raw2 = run_raw_ring(n=n, steps=a.steps, payload=size)
+            floor = run_raw_ring(n=n, steps=a.steps, payload=size, floor_scenario=scenario_for(n, Path(td))[0])
             raw = (raw1["steps_per_s"] + raw2["steps_per_s"]) / 2
             res[str(n)] = {"raw_steps_per_s": raw, "raw_runs_steps_per_s": [raw1["steps_per_s"], raw2["steps_per_s"]],
                            "dnpg_steps_per_s": dn["steps_per_s"], "ratio": dn["steps_per_s"] / raw,
+                           "floor_steps_per_s": floor["steps_per_s"], "floor_ratio": floor["steps_per_s"] / raw,
+                           "dnpg_vs_floor": dn["steps_per_s"] / floor["steps_per_s"],
+                           "floor_rss_mb": floor["rss_mb"], "floor_rejected": floor["rejected"],
                            "payload_bytes": size * 8, "dnpg_rss_mb": dn["rss_mb"], "raw_rss_mb": raw1["rss_mb"],
                            "dnpg": dn}
             if a.no_auth_too:

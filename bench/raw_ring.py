@@ -45,8 +45,9 @@ def _rss_mb(pid: int) -> float | None:
 
 
 def run_raw_ring(n: int = 6, steps: int = 2000, payload: int = 3744,
-                 timeout: float = 120.0) -> dict:
-    """Run the ring once; raise ``RuntimeError``/``TimeoutError`` on any failure."""
+                 timeout: float = 120.0, floor_scenario: Path | None = None) -> dict:
+    """Run the ring once; raise ``RuntimeError``/``TimeoutError`` on any failure. With ``floor_scenario`` (a
+    scenario of n agents) every worker does a dnpg agent's unavoidable per-step work (bench/_ring_floor.py)."""
     if n < 2:
         raise ValueError("n must be >= 2")
     run_id = uuid.uuid4().hex[:8]
@@ -71,7 +72,8 @@ def run_raw_ring(n: int = 6, steps: int = 2000, payload: int = 3744,
                 workers.append(subprocess.Popen(
                     [sys.executable, str(WORKER), "--i", str(i), "--n", str(n),
                      "--steps", str(steps), "--payload", str(payload), "--connect", endpoint,
-                     "--run", run_id, "--timeout", str(timeout), "--out", str(outs[i])],
+                     "--run", run_id, "--timeout", str(timeout), "--out", str(outs[i]),
+                     *(["--scenario", str(floor_scenario)] if floor_scenario else [])],
                     cwd=ROOT, env=child_env(), stdout=logs[-1], stderr=subprocess.STDOUT))
 
             def finished() -> bool:
@@ -103,6 +105,8 @@ def run_raw_ring(n: int = 6, steps: int = 2000, payload: int = 3744,
         # Re-puts after a 0.5 s silence (messages are never lost with BLOCK; a busy machine
         # can delay them, mostly at step 0).
         "resends": sum(len(r["resends"]) for r in results),
+        "rejected": sum(r.get("rejected", 0) for r in results),
+        "W_sha256": [r.get("W_sha256") for r in results],  # floor ring: every worker's final W_i
         # Ring averaging keeps the mean (n-1)/2 and shrinks the spread between workers.
         "consensus_spread": max(r["x_mean"] for r in results) - min(r["x_mean"] for r in results),
     }

@@ -1,0 +1,102 @@
+"""The per-step work a dnpg agent cannot skip, on the raw ring (``_ring_worker.py --work dnpg``).
+
+The raw ring averages bare vectors. This variant does, per step and neighbour, what every dnpg agent
+must do with a W_j(t) whatever its protocol: decode it with dnpg's codec (msgpack, the W model's field
+checks, isfinite), check it against its key (run, sender), measure its distance from W(0) (the range
+check of S_B^W), and, once both neighbours are in, the critic step of ``agent.steps.CriticWorkspace``
+(the TD semi-gradient, the mix in row order, the bound or the projection) and the encoding of
+W_i(t+1). It leaves out the agent's protocol state machine (rounds, inbox, deadlines, W_out, stats):
+``bench/consensus.py`` reports dnpg against this floor and the floor against the raw ring, which
+splits the gap between the stack (torch, msgpack, validation) and dnpg's own glue.
+
+The features are those of the scenario's start state (a fixed z = z'), the reward a constant of the
+worker (-0.1 (i+1): the W_i differ, so the mix matters): the operations and shapes are the agent's.
+"""
+from __future__ import annotations
+
+import hashlib
+import threading
+
+import numpy as np
+import torch
+
+from agent import steps
+from agent.core import ball_distance
+from dnpg import protocol as pr
+from dnpg.config import load_scenario
+from dnpg.features import features
+from dnpg.problem import Problem
+
+
+class FloorRing:
+    """Worker i's (0-based) view: decoded, checked W_j(t) of both ring neighbours per step."""
+
+    def __init__(self, scenario: str, i: int, n: int, run_id: str):
+        self.p = Problem(load_scenario(scenario))
+        if self.p.n != n:
+            raise ValueError(f"{scenario}: {self.p.n} agents, the ring has {n}")
+        self.i, self.left, self.right = i, (i - 1) % n, (i + 1) % n
+        self.keys, self.sender = pr.Keys(run_id), f"agent/{i + 1}"
+        self.cap = pr.message_cap(self.p)
+        init = self.p.init
+        self.W0 = init.W0.numpy().reshape(n, -1)
+        self.buf_np = np.empty_like(self.W0)
+        self.ws = steps.CriticWorkspace(init)
+        self.W = init.W0.clone()
+        self.shape = list(self.W.shape)
+        world = self.p.world
+        s = world.start[None]
+        X = features(self.p.feature_name, world, s, np.zeros_like(s))[0]  # (N, d): z = (s_0, stay)
+        self.xx = torch.stack([X, X], dim=-1).contiguous()
+        self.x0 = self.xx[:, None, :, 0]
+        self.x_max = float(X.norm(dim=-1).max())
+        self.eta, self.gamma, self.r = self.p.scenario.critic.eta_c, self.p.scenario.env.gamma, -0.1 * (i + 1)
+        third = 1.0 / 3.0
+        self.row = sorted({(j + 1, third) for j in (self.left, i, self.right)})  # agent ids, weights
+        self.cond = threading.Condition()
+        self.buf: dict[int, dict[int, tuple[torch.Tensor, float]]] = {}
+        self.done_step = -1
+        self.rejected = 0
+
+    def key(self, j: int) -> str:
+        return self.keys.W(j + 1)
+
+    def message(self, t: int) -> bytes:
+        """W_i(t), encoded as the agent encodes it."""
+        return pr.encode(pr.w_message(self.keys.run, self.sender, 0, t, t + 1, self.W.numpy().tobytes(), self.shape))
+
+    def on_sample(self, j: int, key: str, data: bytes) -> None:  # Zenoh thread
+        try:
+            msg = pr.decode(data, self.cap)
+            pr.check(self.keys, key, msg)
+        except pr.ProtocolError:
+            self.rejected += 1
+            return
+        dist = ball_distance(msg.W, self.W0, self.buf_np)
+        if not dist <= self.p.init.radius * (1 + 1e-9):
+            self.rejected += 1
+            return
+        with self.cond:
+            if msg.step > self.done_step:
+                self.buf.setdefault(msg.step, {})[j] = (msg.W.view(), dist)
+                self.cond.notify_all()
+
+    def take(self, step: int, timeout: float) -> dict[int, tuple[torch.Tensor, float]] | None:
+        with self.cond:
+            want = 1 if self.left == self.right else 2
+            if not self.cond.wait_for(lambda: len(self.buf.get(step, ())) == want, timeout):
+                return None
+            self.done_step = step
+            return self.buf.pop(step)
+
+    def step(self, got: dict[int, tuple[torch.Tensor, float]]) -> None:
+        """W_i(t+1) by the agent's critic step, with the neighbours' W_j(t) in row order."""
+        by_id = {j + 1: v for j, v in got.items()}
+        Ws = [self.W if j == self.i + 1 else by_id[j][0] for j, _ in self.row]
+        far = max(v[1] for v in got.values())
+        with torch.inference_mode():
+            self.W, _ = self.ws.step(self.row, Ws, self.W, self.xx, self.x0, self.r, self.eta, self.gamma, far,
+                                     self.x_max)
+
+    def digest(self) -> str:
+        return hashlib.sha256(self.W.numpy().tobytes()).hexdigest()
