@@ -15,6 +15,7 @@ worker (-0.1 (i+1): the W_i differ, so the mix matters): the operations and shap
 from __future__ import annotations
 
 import hashlib
+import struct
 import threading
 
 import numpy as np
@@ -28,10 +29,18 @@ from dnpg.features import features
 from dnpg.problem import Problem
 
 
-class FloorRing:
-    """Worker i's (0-based) view: decoded, checked W_j(t) of both ring neighbours per step."""
+PARTS = ("codec", "step")
+_HDR = struct.Struct("<q")
 
-    def __init__(self, scenario: str, i: int, n: int, run_id: str):
+
+class FloorRing:
+    """Worker i's (0-based) view: decoded, checked W_j(t) of both ring neighbours per step.
+
+    ``parts`` takes the floor apart: without "codec", W travels as the raw ring's step header + bytes (no
+    decode, check, or range check); without "step", W_i(t+1) is the plain average of the three W."""
+
+    def __init__(self, scenario: str, i: int, n: int, run_id: str, parts: tuple[str, ...] = PARTS):
+        self.codec, self.critic = "codec" in parts, "step" in parts
         self.p = Problem(load_scenario(scenario))
         if self.p.n != n:
             raise ValueError(f"{scenario}: {self.p.n} agents, the ring has {n}")
@@ -63,9 +72,15 @@ class FloorRing:
 
     def message(self, t: int) -> bytes:
         """W_i(t), encoded as the agent encodes it."""
+        if not self.codec:
+            return _HDR.pack(t) + self.W.numpy().tobytes()
         return pr.encode(pr.w_message(self.keys.run, self.sender, 0, t, t + 1, self.W.numpy().tobytes(), self.shape))
 
     def on_sample(self, j: int, key: str, data: bytes) -> None:  # Zenoh thread
+        if not self.codec:
+            (step,) = _HDR.unpack_from(data)
+            W = torch.from_numpy(np.frombuffer(data, "<f8", offset=_HDR.size).reshape(self.shape))
+            return self._keep(step, j, W, self.p.init.radius)
         try:
             msg = pr.decode(data, self.cap)
             pr.check(self.keys, key, msg)
@@ -76,9 +91,12 @@ class FloorRing:
         if not dist <= self.p.init.radius * (1 + 1e-9):
             self.rejected += 1
             return
+        self._keep(msg.step, j, msg.W.view(), dist)
+
+    def _keep(self, step: int, j: int, W: torch.Tensor, dist: float) -> None:
         with self.cond:
-            if msg.step > self.done_step:
-                self.buf.setdefault(msg.step, {})[j] = (msg.W.view(), dist)
+            if step > self.done_step:
+                self.buf.setdefault(step, {})[j] = (W, dist)
                 self.cond.notify_all()
 
     def take(self, step: int, timeout: float) -> dict[int, tuple[torch.Tensor, float]] | None:
@@ -93,6 +111,9 @@ class FloorRing:
         """W_i(t+1) by the agent's critic step, with the neighbours' W_j(t) in row order."""
         by_id = {j + 1: v for j, v in got.items()}
         Ws = [self.W if j == self.i + 1 else by_id[j][0] for j, _ in self.row]
+        if not self.critic:
+            self.W = (Ws[0] + Ws[1] + Ws[2]) / 3.0 if len(Ws) == 3 else (Ws[0] + Ws[1]) / 2.0
+            return
         far = max(v[1] for v in got.values())
         with torch.inference_mode():
             self.W, _ = self.ws.step(self.row, Ws, self.W, self.xx, self.x0, self.r, self.eta, self.gamma, far,

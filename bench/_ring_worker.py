@@ -98,7 +98,7 @@ class Members:
 
 
 def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
-        timeout: float, scenario: str | None = None) -> dict:
+        timeout: float, scenario: str | None = None, parts: tuple[str, ...] = ("codec", "step")) -> dict:
     """The ring; with ``scenario``, each step does a dnpg agent's unavoidable work (``_ring_floor``)."""
     deadline = time.monotonic() + timeout
     left, right = (i - 1) % n, (i + 1) % n
@@ -108,7 +108,7 @@ def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
         import torch
         from _ring_floor import FloorRing
         torch.set_num_threads(1)
-        floor = ring = FloorRing(scenario, i, n, run_id)
+        floor = ring = FloorRing(scenario, i, n, run_id, parts)
     else:
         ring = Ring(left, right)
     alive, done = Members(), Members()
@@ -174,8 +174,10 @@ def main() -> int:
     ap.add_argument("--timeout", type=float, default=120.0)
     ap.add_argument("--out", required=True)
     ap.add_argument("--scenario", default=None, help="the dnpg floor: decode, check, range check, critic step")
+    ap.add_argument("--parts", nargs="*", default=["codec", "step"], choices=["codec", "step"],
+                    help="with --scenario: which of the agent's work to do")
     a = ap.parse_args()
-    res = run(a.i, a.n, a.steps, a.payload, a.connect, a.run, a.timeout, a.scenario)
+    res = run(a.i, a.n, a.steps, a.payload, a.connect, a.run, a.timeout, a.scenario, tuple(a.parts))
     tmp = a.out + ".tmp"
     with open(tmp, "w") as f:
         json.dump(res, f)

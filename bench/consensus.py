@@ -1,17 +1,18 @@
 """Consensus throughput: dnpg's critic-step loop against a raw Zenoh ring, side by side.
 
-    python bench/consensus.py [--n 6 12] [--steps 2000] [--rounds 6] [--t-c 200] [--no-auth-too]
+    python bench/consensus.py [--n 6 12] [--steps 2000] [--rounds 6] [--t-c 200] [--floor-parts] [--no-auth-too]
 
 For each N, interleaved so that a change of load shows as a spread of the raw figures: (1) the raw ring
 of bench/raw_ring.py (N processes, each publishes its vector and waits for both neighbours' step-t
 vectors) with the payload of dnpg's W_i at that N; (2) a real ``dnpg run`` with N agent processes,
 the ring topology and T_c critic steps per round (J is evaluated only at the start and the end);
-(3) the raw ring again; (4) the *floor* ring (bench/_ring_floor.py): the raw ring's processes doing, per step,
-the work no dnpg agent can skip -- decode and check both W_j(t) with dnpg's codec, their range check, the
-critic step of agent.steps.CriticWorkspace, the encoding of W_i(t+1) -- and nothing of the agent's protocol
-state machine; with ``--no-auth-too`` (5) the same ``dnpg run --no-auth`` (what authentication and access
-control cost). floor / raw is what the stack (torch, msgpack, the checks) costs; dnpg / floor is what dnpg's
-own glue costs. dnpg's steps/s is T_c / critic time of a round (median
+(3) the raw ring again; (4) the *floor* ring (bench/_ring_floor.py): the raw ring's processes doing,
+per step, the work no dnpg agent can skip -- decode and check both W_j(t) with dnpg's codec, their range
+check, the critic step of agent.steps.CriticWorkspace, the encoding of W_i(t+1) -- and nothing of the
+agent's protocol state machine; with ``--floor-parts`` (5, 6) the floor with only its codec, only its
+critic step; with ``--no-auth-too`` (7) the same ``dnpg run --no-auth`` (what authentication and access
+control cost). floor / raw is what the stack (torch, msgpack, the checks) costs; dnpg / floor is what
+dnpg's own glue costs. dnpg's steps/s is T_c / critic time of a round (median
 over rounds, round 0 excluded), read from the agents' reports; the ratio is against the mean of
 the two raw runs. RSS of every process is sampled while the run goes on. Prints one JSON object.
 """
@@ -99,6 +100,8 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=6)
     ap.add_argument("--t-c", type=int, default=200)
     ap.add_argument("--no-auth-too", action="store_true", help="also run dnpg without authentication / ACL")
+    ap.add_argument("--floor-parts", action="store_true", help="also the floor ring with only the codec and "
+                    "only the critic step")
     a = ap.parse_args()
     res = {}
     with tempfile.TemporaryDirectory(prefix="dnpg-bench-") as td:
@@ -116,6 +119,12 @@ def main() -> int:
                            "floor_rss_mb": floor["rss_mb"], "floor_rejected": floor["rejected"],
                            "payload_bytes": size * 8, "dnpg_rss_mb": dn["rss_mb"], "raw_rss_mb": raw1["rss_mb"],
                            "dnpg": dn}
+            if a.floor_parts:
+                for part in ("codec", "step"):
+                    got = run_raw_ring(n=n, steps=a.steps, payload=size, floor_scenario=scenario_for(n, Path(td))[0],
+                                       floor_parts=(part,))
+                    res[str(n)][f"floor_{part}_only_steps_per_s"] = got["steps_per_s"]
+                    res[str(n)][f"floor_{part}_only_ratio"] = got["steps_per_s"] / raw
             if a.no_auth_too:
                 na = run_dnpg(n, a.rounds, a.t_c, Path(td), ("--no-auth",))
                 res[str(n)].update(dnpg_no_auth_steps_per_s=na["steps_per_s"], ratio_no_auth=na["steps_per_s"] / raw)

@@ -45,7 +45,8 @@ def _rss_mb(pid: int) -> float | None:
 
 
 def run_raw_ring(n: int = 6, steps: int = 2000, payload: int = 3744,
-                 timeout: float = 120.0, floor_scenario: Path | None = None) -> dict:
+                 timeout: float = 120.0, floor_scenario: Path | None = None,
+                 floor_parts: tuple[str, ...] = ("codec", "step")) -> dict:
     """Run the ring once; raise ``RuntimeError``/``TimeoutError`` on any failure. With ``floor_scenario`` (a
     scenario of n agents) every worker does a dnpg agent's unavoidable per-step work (bench/_ring_floor.py)."""
     if n < 2:
@@ -73,7 +74,7 @@ def run_raw_ring(n: int = 6, steps: int = 2000, payload: int = 3744,
                     [sys.executable, str(WORKER), "--i", str(i), "--n", str(n),
                      "--steps", str(steps), "--payload", str(payload), "--connect", endpoint,
                      "--run", run_id, "--timeout", str(timeout), "--out", str(outs[i]),
-                     *(["--scenario", str(floor_scenario)] if floor_scenario else [])],
+                     *(["--scenario", str(floor_scenario), "--parts", *floor_parts] if floor_scenario else [])],
                     cwd=ROOT, env=child_env(), stdout=logs[-1], stderr=subprocess.STDOUT))
 
             def finished() -> bool:
