@@ -38,9 +38,9 @@ from dnpg.errors import UserError
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
 FULL_ROUNDS, FULL_SEEDS = 4000, 5      # the paper's policy figures run to iteration 4000
-QUICK_ROUNDS, QUICK_SEEDS = 250, 2     # --quick: 100 rounds took 97 s on a quiet machine (2 jobs), 250 about 4 min
+QUICK_ROUNDS, QUICK_SEEDS = 250, 2     # --quick: 225 s on a quiet machine (2 jobs, 9411053)
 STARTUP_S = 3.0                        # per subprocess: interpreter + torch import
-PRIOR_S_PER_ROUND = {("path-1-1", "dnpg"): 0.10, ("path-3-2-1", "dnpg"): 0.15,
+PRIOR_S_PER_ROUND = {("path-1-1", "dnpg"): 0.07, ("path-3-2-1", "dnpg"): 0.09,  # 2 jobs, quiet machine
                      ("path-1-1", "central"): 0.002, ("path-3-2-1", "central"): 0.01}
 
 
