@@ -1,4 +1,4 @@
-"""The per-step work a dnpg agent cannot skip, on the raw ring (``_ring_worker.py --work dnpg``).
+"""The per-step work a dnpg agent cannot skip, on the raw ring (``_ring_worker.py --scenario FILE``).
 
 The raw ring averages bare vectors. This variant does, per step and neighbour, what every dnpg agent
 must do with a W_j(t) whatever its protocol: decode it with dnpg's codec (msgpack, the W model's field
@@ -30,14 +30,15 @@ from dnpg.problem import Problem
 
 
 PARTS = ("codec", "step")
-_HDR = struct.Struct("<q")
+_HDR = struct.Struct("<qd")  # without the codec: step t, the sender's bound on its distance from W(0)
 
 
 class FloorRing:
     """Worker i's (0-based) view: decoded, checked W_j(t) of both ring neighbours per step.
 
-    ``parts`` takes the floor apart: without "codec", W travels as the raw ring's step header + bytes (no
-    decode, check, or range check); without "step", W_i(t+1) is the plain average of the three W."""
+    ``parts`` takes the floor apart: without "codec", W travels as a raw header (step, and the sender's own
+    bound on its distance from W(0), which the critic step's projection bound needs) + bytes: no decode,
+    check, or range check; without "step", W_i(t+1) is the plain average of the three W."""
 
     def __init__(self, scenario: str, i: int, n: int, run_id: str, parts: tuple[str, ...] = PARTS):
         self.codec, self.critic = "codec" in parts, "step" in parts
@@ -73,14 +74,14 @@ class FloorRing:
     def message(self, t: int) -> bytes:
         """W_i(t), encoded as the agent encodes it."""
         if not self.codec:
-            return _HDR.pack(t) + self.W.numpy().tobytes()
+            return _HDR.pack(t, self.ws.dist) + self.W.numpy().tobytes()
         return pr.encode(pr.w_message(self.keys.run, self.sender, 0, t, t + 1, self.W.numpy().tobytes(), self.shape))
 
     def on_sample(self, j: int, key: str, data: bytes) -> None:  # Zenoh thread
         if not self.codec:
-            (step,) = _HDR.unpack_from(data)
+            step, dist = _HDR.unpack_from(data)
             W = torch.from_numpy(np.frombuffer(data, "<f8", offset=_HDR.size).reshape(self.shape))
-            return self._keep(step, j, W, self.p.init.radius)
+            return self._keep(step, j, W, dist)
         try:
             msg = pr.decode(data, self.cap)
             pr.check(self.keys, key, msg)
