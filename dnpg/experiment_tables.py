@@ -27,6 +27,11 @@ def _range(xs, fmt):
     return f"{fmt.format(statistics.median(xs))} [{fmt.format(min(xs))}, {fmt.format(max(xs))}]"
 
 
+def _cell(text: str) -> str:
+    """A markdown table cell: a literal | (as in |B|) would end the cell."""
+    return text.replace("|", "\\|")
+
+
 def table(rows: list[dict]) -> list[str]:
     k_mid = rows[0]["gap_at_round"] if rows else 1000
     head = ("| network | configuration | runs | final J: mean [min, max] | gap to J*: median [min, max] | "
@@ -38,7 +43,7 @@ def table(rows: list[dict]) -> list[str]:
         Jtxt = "—" if not Jf else (f"{statistics.fmean(Jf):.5f}" + (f" [{min(Jf):.5f}, {max(Jf):.5f}]" if len(Jf) > 1 else ""))
         reached = sum(t is not None for t in r["t95_s"])
         t95 = _range(r["t95_s"], "{:.1f} s") + f" ({reached}/{r['runs']})"
-        out.append(f"| {r['network']} | {r['label']} | {r['runs']} | {Jtxt} | {_range(r['gap'], '{:.2%}')} | "
+        out.append(f"| {r['network']} | {_cell(r['label'])} | {r['runs']} | {Jtxt} | {_range(r['gap'], '{:.2%}')} | "
                    f"{_f(_med(r[f'gap_at_{k_mid}']), '{:.2%}')} | {t95} | {_f(_med(r['k95']), '{:.0f}')} | "
                    f"{_f(_med(r['s_per_iteration']), '{:.4f} s')} |")
     return out

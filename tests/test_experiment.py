@@ -6,6 +6,7 @@ a time); the plot tests draw its run directories, so no extra simulation is star
 from __future__ import annotations
 
 import json
+import re
 import os
 import signal
 import struct
@@ -75,9 +76,10 @@ def test_experiment_writes_every_figure_and_the_table(tiny):
     md = (out / "results.md").read_text()
     rows = [ln for ln in md.splitlines() if ln.startswith("| 1-1 ") or ln.startswith("| 3-2-1 ")]
     assert len(rows) == CONFIG_LABELS, md
+    assert all(len(re.split(r"(?<!\\)\|", r)) == 11 for r in rows), rows  # 9 cells: no bare | inside one (|B|)
     for label in ("centralized exact PG", "DNPG |B|=4", "DNPG |B|=6", "DNPG |B|=8", "DNPG |B|=10", "DNPG |B|=20",
                   "agents {1,4} isolated", "agents {2,5} isolated"):
-        assert label in md, label
+        assert label.replace("|", "\\|") in md, label  # as a table cell
     for name in FIGURES:
         assert f"figures/{name}" in md
     res = json.loads((out / "results.json").read_text())
