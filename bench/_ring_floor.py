@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import hashlib
 import struct
-import threading
 
 import numpy as np
 import torch
@@ -34,18 +33,22 @@ _HDR = struct.Struct("<qd")  # without the codec: step t, the sender's bound on 
 
 
 class FloorRing:
-    """Worker i's (0-based) view: decoded, checked W_j(t) of both ring neighbours per step.
+    """Worker i's (0-based) view: decodes and checks each W_j(t), keeps (W_j(t), its distance from W(0)) in the
+    worker's per-step buffer ``ring`` (``_ring_worker.Ring``), and makes the critic step.
 
     ``parts`` takes the floor apart: without "codec", W travels as a raw header (step, and the sender's own
     bound on its distance from W(0), which the critic step's projection bound needs) + bytes: no decode,
     check, or range check; without "step", W_i(t+1) is the plain average of the three W."""
 
-    def __init__(self, scenario: str, i: int, n: int, run_id: str, parts: tuple[str, ...] = PARTS):
+    def __init__(self, scenario: str, i: int, n: int, run_id: str, ring, parts: tuple[str, ...] = PARTS):
+        if not parts or set(parts) - set(PARTS):
+            raise ValueError(f"parts {parts}: a non-empty subset of {PARTS}")
         self.codec, self.critic = "codec" in parts, "step" in parts
+        self.ring = ring
         self.p = Problem(load_scenario(scenario))
         if self.p.n != n:
             raise ValueError(f"{scenario}: {self.p.n} agents, the ring has {n}")
-        self.i, self.left, self.right = i, (i - 1) % n, (i + 1) % n
+        self.i = i
         self.keys, self.sender = pr.Keys(run_id), f"agent/{i + 1}"
         self.cap = pr.message_cap(self.p)
         init = self.p.init
@@ -62,10 +65,7 @@ class FloorRing:
         self.x_max = float(X.norm(dim=-1).max())
         self.eta, self.gamma, self.r = self.p.scenario.critic.eta_c, self.p.scenario.env.gamma, -0.1 * (i + 1)
         third = 1.0 / 3.0
-        self.row = sorted({(j + 1, third) for j in (self.left, i, self.right)})  # agent ids, weights
-        self.cond = threading.Condition()
-        self.buf: dict[int, dict[int, tuple[torch.Tensor, float]]] = {}
-        self.done_step = -1
+        self.row = sorted({(j + 1, third) for j in (ring.left, i, ring.right)})  # agent ids, weights
         self.rejected = 0
 
     def key(self, j: int) -> str:
@@ -81,7 +81,7 @@ class FloorRing:
         if not self.codec:
             step, dist = _HDR.unpack_from(data)
             W = torch.from_numpy(np.frombuffer(data, "<f8", offset=_HDR.size).reshape(self.shape))
-            return self._keep(step, j, W, dist)
+            return self.ring.keep(step, j, (W, dist))
         try:
             msg = pr.decode(data, self.cap)
             pr.check(self.keys, key, msg)
@@ -92,28 +92,14 @@ class FloorRing:
         if not dist <= self.p.init.radius * (1 + 1e-9):
             self.rejected += 1
             return
-        self._keep(msg.step, j, msg.W.view(), dist)
-
-    def _keep(self, step: int, j: int, W: torch.Tensor, dist: float) -> None:
-        with self.cond:
-            if step > self.done_step:
-                self.buf.setdefault(step, {})[j] = (W, dist)
-                self.cond.notify_all()
-
-    def take(self, step: int, timeout: float) -> dict[int, tuple[torch.Tensor, float]] | None:
-        with self.cond:
-            want = 1 if self.left == self.right else 2
-            if not self.cond.wait_for(lambda: len(self.buf.get(step, ())) == want, timeout):
-                return None
-            self.done_step = step
-            return self.buf.pop(step)
+        self.ring.keep(msg.step, j, (msg.W.view(), dist))
 
     def step(self, got: dict[int, tuple[torch.Tensor, float]]) -> None:
         """W_i(t+1) by the agent's critic step, with the neighbours' W_j(t) in row order."""
         by_id = {j + 1: v for j, v in got.items()}
         Ws = [self.W if j == self.i + 1 else by_id[j][0] for j, _ in self.row]
         if not self.critic:
-            self.W = (Ws[0] + Ws[1] + Ws[2]) / 3.0 if len(Ws) == 3 else (Ws[0] + Ws[1]) / 2.0
+            self.W = sum(Ws[1:], Ws[0]) / len(Ws)
             return
         far = max(v[1] for v in got.values())
         with torch.inference_mode():

@@ -41,24 +41,27 @@ RESEND_S = 0.5  # republish the current step if a neighbour is silent this long
 
 
 class Ring:
-    """Per-step buffers of the two neighbours' vectors, guarded by one Condition."""
+    """Per-step buffers of the two neighbours' values (raw vectors; the floor ring's checked W_j(t)), guarded by
+    one Condition."""
 
     def __init__(self, left: int, right: int) -> None:
         self.left, self.right = left, right
         self.cond = threading.Condition()
-        self.buf: dict[int, dict[int, np.ndarray]] = {}
+        self.buf: dict[int, dict[int, object]] = {}
         self.done_step = -1  # steps <= this are consumed; late duplicates are ignored
 
     def on_sample(self, j: int, data: bytes) -> None:
         (step,) = _HDR.unpack_from(data)
-        x = np.frombuffer(data, dtype="<f8", offset=_HDR.size)
+        self.keep(step, j, np.frombuffer(data, dtype="<f8", offset=_HDR.size))
+
+    def keep(self, step: int, j: int, value) -> None:
         with self.cond:
             if step > self.done_step:
-                self.buf.setdefault(step, {})[j] = x
+                self.buf.setdefault(step, {})[j] = value
                 self.cond.notify_all()
 
-    def take(self, step: int, timeout: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """Both neighbours' step vectors, or None if not both within ``timeout`` s."""
+    def take(self, step: int, timeout: float) -> dict[int, object] | None:
+        """Both neighbours' step values by neighbour, or None if not both within ``timeout`` s."""
         with self.cond:
             ok = self.cond.wait_for(
                 lambda: len(self.buf.get(step, ())) == (1 if self.left == self.right else 2),
@@ -67,7 +70,7 @@ class Ring:
                 return None
             got = self.buf.pop(step)
             self.done_step = step
-            return got[self.left], got[self.right]
+            return got
 
 
 class Members:
@@ -98,19 +101,17 @@ class Members:
 
 
 def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
-        timeout: float, scenario: str | None = None, parts: tuple[str, ...] = ("codec", "step")) -> dict:
+        timeout: float, scenario: str | None = None, parts: tuple[str, ...] | None = None) -> dict:
     """The ring; with ``scenario``, each step does a dnpg agent's unavoidable work (``_ring_floor``)."""
     deadline = time.monotonic() + timeout
     left, right = (i - 1) % n, (i + 1) % n
     prefix = f"bench/{run_id}"
-    floor = None
+    ring, floor = Ring(left, right), None
     if scenario is not None:
         import torch
-        from _ring_floor import FloorRing
+        from _ring_floor import PARTS, FloorRing
         torch.set_num_threads(1)
-        floor = ring = FloorRing(scenario, i, n, run_id, parts)
-    else:
-        ring = Ring(left, right)
+        floor = FloorRing(scenario, i, n, run_id, ring, parts or PARTS)
     alive, done = Members(), Members()
     with Shell(client_config([connect])) as sh:  # BLOCK, express
         for j in {left, right}:
@@ -140,7 +141,7 @@ def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
                 pub.put(msg)  # insurance against a lost message; receivers dedupe by step
                 resends.append(t)
             if floor is None:
-                x = (got[0] + x + got[1]) / 3.0
+                x = (got[left] + x + got[right]) / 3.0
             else:
                 floor.step(got)
             if sh.stop.is_set() or time.monotonic() > deadline:
@@ -174,10 +175,11 @@ def main() -> int:
     ap.add_argument("--timeout", type=float, default=120.0)
     ap.add_argument("--out", required=True)
     ap.add_argument("--scenario", default=None, help="the dnpg floor: decode, check, range check, critic step")
-    ap.add_argument("--parts", nargs="*", default=["codec", "step"], choices=["codec", "step"],
-                    help="with --scenario: which of the agent's work to do")
+    ap.add_argument("--parts", nargs="+", default=None,
+                    help="with --scenario: which of the agent's work to do (codec, step; default both)")
     a = ap.parse_args()
-    res = run(a.i, a.n, a.steps, a.payload, a.connect, a.run, a.timeout, a.scenario, tuple(a.parts))
+    res = run(a.i, a.n, a.steps, a.payload, a.connect, a.run, a.timeout, a.scenario,
+              tuple(a.parts) if a.parts else None)
     tmp = a.out + ".tmp"
     with open(tmp, "w") as f:
         json.dump(res, f)

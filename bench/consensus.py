@@ -106,11 +106,11 @@ def main() -> int:
     res = {}
     with tempfile.TemporaryDirectory(prefix="dnpg-bench-") as td:
         for n in a.n:
-            _, size = scenario_for(n, Path(td))
+            scen, size = scenario_for(n, Path(td))
             raw1 = run_raw_ring(n=n, steps=a.steps, payload=size)
             dn = run_dnpg(n, a.rounds, a.t_c, Path(td))
             raw2 = run_raw_ring(n=n, steps=a.steps, payload=size)
-            floor = run_raw_ring(n=n, steps=a.steps, payload=size, floor_scenario=scenario_for(n, Path(td))[0])
+            floor = run_raw_ring(n=n, steps=a.steps, payload=size, floor_scenario=scen)
             raw = (raw1["steps_per_s"] + raw2["steps_per_s"]) / 2
             res[str(n)] = {"raw_steps_per_s": raw, "raw_runs_steps_per_s": [raw1["steps_per_s"], raw2["steps_per_s"]],
                            "dnpg_steps_per_s": dn["steps_per_s"], "ratio": dn["steps_per_s"] / raw,
@@ -121,8 +121,7 @@ def main() -> int:
                            "dnpg": dn}
             if a.floor_parts:
                 for part in ("codec", "step"):
-                    got = run_raw_ring(n=n, steps=a.steps, payload=size, floor_scenario=scenario_for(n, Path(td))[0],
-                                       floor_parts=(part,))
+                    got = run_raw_ring(n=n, steps=a.steps, payload=size, floor_scenario=scen, floor_parts=(part,))
                     res[str(n)][f"floor_{part}_only_steps_per_s"] = got["steps_per_s"]
                     res[str(n)][f"floor_{part}_only_ratio"] = got["steps_per_s"] / raw
             if a.no_auth_too:

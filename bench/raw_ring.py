@@ -46,9 +46,10 @@ def _rss_mb(pid: int) -> float | None:
 
 def run_raw_ring(n: int = 6, steps: int = 2000, payload: int = 3744,
                  timeout: float = 120.0, floor_scenario: Path | None = None,
-                 floor_parts: tuple[str, ...] = ("codec", "step")) -> dict:
+                 floor_parts: tuple[str, ...] = ()) -> dict:
     """Run the ring once; raise ``RuntimeError``/``TimeoutError`` on any failure. With ``floor_scenario`` (a
-    scenario of n agents) every worker does a dnpg agent's unavoidable per-step work (bench/_ring_floor.py)."""
+    scenario of n agents) every worker does a dnpg agent's unavoidable per-step work (bench/_ring_floor.py), or
+    only the ``floor_parts`` of it (empty: all)."""
     if n < 2:
         raise ValueError("n must be >= 2")
     run_id = uuid.uuid4().hex[:8]
@@ -74,7 +75,8 @@ def run_raw_ring(n: int = 6, steps: int = 2000, payload: int = 3744,
                     [sys.executable, str(WORKER), "--i", str(i), "--n", str(n),
                      "--steps", str(steps), "--payload", str(payload), "--connect", endpoint,
                      "--run", run_id, "--timeout", str(timeout), "--out", str(outs[i]),
-                     *(["--scenario", str(floor_scenario), "--parts", *floor_parts] if floor_scenario else [])],
+                     *(["--scenario", str(floor_scenario)] if floor_scenario else []),
+                     *(["--parts", *floor_parts] if floor_scenario and floor_parts else [])],
                     cwd=ROOT, env=child_env(), stdout=logs[-1], stderr=subprocess.STDOUT))
 
             def finished() -> bool:

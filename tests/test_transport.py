@@ -184,6 +184,7 @@ def test_floor_ring_does_the_agents_work(tmp_path):
     """The floor ring's workers really decode, check and step: their final W_i equal a replay of the same
     critic steps in one process, bit for bit, and no honest message is rejected."""
     from _ring_floor import FloorRing
+    from _ring_worker import Ring
     from consensus import scenario_for
     from raw_ring import run_raw_ring
 
@@ -191,13 +192,13 @@ def test_floor_ring_does_the_agents_work(tmp_path):
     steps = 25
     res = run_raw_ring(n=3, steps=steps, payload=size, timeout=60, floor_scenario=scen)
     assert res["rejected"] == 0 and res["steps_per_s"] > 0
-    rings = [FloorRing(str(scen), i, 3, "replay") for i in range(3)]
+    rings = [FloorRing(str(scen), i, 3, "replay", Ring((i - 1) % 3, (i + 1) % 3)) for i in range(3)]
     W0 = rings[0].digest()
     for t in range(steps):
         Ws = [r.W.clone() for r in rings]
         dists = [r.ws.dist for r in rings]  # a bound on each W_j(t)'s distance from W(0): the same bits
         for r in rings:
-            r.step({j: (Ws[j], dists[j]) for j in (r.left, r.right)})
+            r.step({j: (Ws[j], dists[j]) for j in (r.ring.left, r.ring.right)})
     want = [r.digest() for r in rings]
     assert want[0] != W0
     assert res["W_sha256"] == want
