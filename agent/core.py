@@ -17,37 +17,15 @@ import numpy as np
 import torch
 
 from agent import steps
-from dnpg import protocol as pr
-from dnpg.emit import Emitter, Out, digest
-from dnpg.features import action_features, features
-from dnpg.problem import Problem
-
-
-def agent_neighbours(problem: Problem, i: int) -> list[int]:
-    """Every agent whose W agent i mixes in some graph of the schedule (none if isolated for the whole run)."""
-    cut = set(problem.scenario.topology.isolate)  # isolated for the whole run: no link at all
-    if i in cut:
-        return []
-    return sorted({j for g in problem.schedule.graphs for j in g.neighbours(i)} - cut)
+from dnpg.wire import protocol as pr
+from dnpg.wire.machine import Emitter, Out
+from dnpg.model.networks import ball_distance, digest
+from dnpg.model.features import action_features, features
+from dnpg.model.problem import Problem, agent_neighbours
 
 
 def _agent_set(ids: list[int], n: int) -> bool:
     return len(set(ids)) == len(ids) and all(1 <= j <= n for j in ids)
-
-
-def ball_distance(W: pr.Tensor, W0: np.ndarray, buf: np.ndarray | None = None) -> float:
-    """max over blocks j of ||W_j - W(0)_j|| (inf for non-finite values). ``W0`` may be given flat, (N, m*d);
-    ``buf`` (its shape) saves the allocation of W - W(0)."""
-    diff = np.subtract(np.frombuffer(W.data, "<f8").reshape(W0.shape), W0, out=buf)
-    flat = diff.reshape(W0.shape[0], -1)
-    with np.errstate(over="ignore", invalid="ignore"):  # 1e300**2 = inf; NaN: max is NaN
-        d2 = float(np.einsum("ji,ji->j", flat, flat).max())
-    return math.sqrt(d2) if d2 <= math.inf else math.inf
-
-
-def in_critic_ball(W: pr.Tensor, W0: np.ndarray, radius: float, buf: np.ndarray | None = None) -> bool:
-    """Every block of W within B/sqrt(N) of W(0), as the projection S_B^W leaves it (1e-9 relative slack)."""
-    return ball_distance(W, W0, buf) <= radius * (1 + 1e-9)
 
 
 class AgentCore(Emitter):
@@ -171,7 +149,7 @@ class AgentCore(Emitter):
             return None  # for a neighbour of step t' != t (both subscribe to W_j): not an error either
         if j in self.inbox.get((msg.round, msg.step), ()):
             return "duplicate"  # the first W_j(t) counts; a second one cannot replace it
-        dist = ball_distance(msg.W, self._W0, self._ball_buf)
+        dist = ball_distance(msg.W.data, self._W0, self._ball_buf)
         if not dist <= self.init.radius * (1 + 1e-9):
             return "range"  # every W_j(t) a peer sends is projected onto S_B^W
         return dist

@@ -8,7 +8,7 @@ import math
 
 import torch
 
-from dnpg import networks as nw
+from dnpg.model import networks as nw
 
 
 def td_semigradient(W: torch.Tensor, xx: torch.Tensor, r: float, gamma: float,

@@ -21,11 +21,11 @@ import numpy as np
 import torch
 
 from agent import steps
-from agent.core import ball_distance
-from dnpg import protocol as pr
-from dnpg.config import load_scenario
-from dnpg.features import features
-from dnpg.problem import Problem
+from dnpg.model.networks import ball_distance
+from dnpg.wire import protocol as pr
+from dnpg.model.config import load_scenario
+from dnpg.model.features import features
+from dnpg.model.problem import Problem
 
 
 PARTS = ("codec", "step")
@@ -88,7 +88,7 @@ class FloorRing:
         except pr.ProtocolError:
             self.rejected += 1
             return
-        dist = ball_distance(msg.W, self.W0, self.buf_np)
+        dist = ball_distance(msg.W.data, self.W0, self.buf_np)
         if not dist <= self.p.init.radius * (1 + 1e-9):
             self.rejected += 1
             return

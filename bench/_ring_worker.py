@@ -34,7 +34,7 @@ import time
 import numpy as np
 import psutil
 
-from dnpg.transport import Shell, client_config
+from dnpg.net.transport import Shell, client_config
 
 _HDR = struct.Struct("<q")
 RESEND_S = 0.5  # republish the current step if a neighbour is silent this long

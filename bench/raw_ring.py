@@ -2,7 +2,7 @@
 
     python bench/raw_ring.py --n 6 --steps 2000 --payload 3744
 
-Starts a router (``python -m dnpg.router``) and n worker processes
+Starts a router (``python -m dnpg.net.router``) and n worker processes
 (``bench/_ring_worker.py``, Zenoh clients of the router on 127.0.0.1). Worker i averages
 its float64 vector with its two ring neighbours every step, exchanging raw little-endian
 vectors with BLOCK congestion control. Prints one JSON object::
@@ -31,8 +31,8 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from dnpg.router import child_env, spawn_router, stop_process, stop_processes  # noqa: E402
-from dnpg.transport import free_port, wait_until  # noqa: E402
+from dnpg.net.router import child_env, spawn_router, stop_process, stop_processes  # noqa: E402
+from dnpg.net.transport import free_port, wait_until  # noqa: E402
 
 WORKER = Path(__file__).resolve().parent / "_ring_worker.py"
 

@@ -189,9 +189,9 @@ def serial(scenario: str, rounds: int, t_c: int, td: Path) -> dict:
 
 def null_subscriber(endpoint: str, expr: str, ready: str, secret: str) -> int:
     sys.path.insert(0, str(ROOT))
-    from dnpg.router import write_ready_file
-    from dnpg.security import client_auth
-    from dnpg.transport import Shell, client_config
+    from dnpg.net.router import write_ready_file
+    from dnpg.net.security import client_auth
+    from dnpg.net.transport import Shell, client_config
     count = [0]
     auth = client_auth(secret) if os.path.exists(secret) else {}
     with Shell(client_config([endpoint], **auth)) as shell:

@@ -17,9 +17,9 @@ from __future__ import annotations
 import math
 import statistics
 
-from dnpg import protocol as pr
-from dnpg.emit import Emitter, Out
-from dnpg.problem import Problem
+from dnpg.wire import protocol as pr
+from dnpg.wire.machine import Emitter, Out
+from dnpg.model.problem import Problem
 from coordinator.isolation import IsolationPlan
 
 

@@ -17,8 +17,8 @@ SetOpt = typer.Option(None, "--set", help="override a scenario value: section.ke
 
 
 def _problem(scenario: Path, overrides: list[str] | None):
-    from dnpg.config import load_scenario
-    from dnpg.problem import Problem
+    from dnpg.model.config import load_scenario
+    from dnpg.model.problem import Problem
     p = Problem(load_scenario(scenario, overrides or []))
     _ = p.d, p.schedule  # validate features and topology now: errors are one line
     return p
@@ -40,8 +40,8 @@ def sim(scenario: Path, out: Path = typer.Option(..., "--out", help="run directo
         record: str = typer.Option("off", "--record", help="message log RUN_DIR/messages.mcap: sample | all | off"),
         record_every: int = typer.Option(10, "--record-every", help="with --record sample: full vectors every R-th round")):
     """Run Algorithm 1 in one process: the agents', envserver's and coordinator's cores on an in-memory bus."""
-    from dnpg.recorder import check_record_options
-    from dnpg.serial import run_serial
+    from dnpg.msglog.recorder import check_record_options
+    from dnpg.run.serial import run_serial
     check_record_options(record, record_every)
     problem = _problem(scenario, set_)
     _done(out, run_serial(problem, out, progress=not quiet, record=record, record_every=record_every))
@@ -51,7 +51,7 @@ def sim(scenario: Path, out: Path = typer.Option(..., "--out", help="run directo
 def baseline(scenario: Path, out: Path = typer.Option(..., "--out", help="run directory to write"),
              set_: Optional[List[str]] = SetOpt, quiet: bool = typer.Option(False, "--quiet")):
     """Run the centralized exact tabular softmax policy gradient (Mei et al. 2020)."""
-    from envserver.centralized import run_baseline
+    from dnpg.experiments.centralized import run_baseline
     problem = _problem(scenario, set_)
     _done(out, run_baseline(problem, out, progress=not quiet))
 
@@ -60,7 +60,7 @@ def baseline(scenario: Path, out: Path = typer.Option(..., "--out", help="run di
 def optimum(scenario: Path, as_json: bool = typer.Option(False, "--json", help="print JSON"),
             set_: Optional[List[str]] = SetOpt):
     """States, J of the uniform policy and the optimum J* (exact evaluator and value iteration)."""
-    from envserver.evaluator import optimal_J, uniform_J
+    from dnpg.model.exact import optimal_J, uniform_J
     problem = _problem(scenario, set_)
     w = problem.world
     if not w.enumerable:
@@ -74,16 +74,16 @@ def optimum(scenario: Path, as_json: bool = typer.Option(False, "--json", help="
 
 def _register_runtime() -> None:
     try:
-        from dnpg import launcher
+        from dnpg.run import launcher
     except ImportError:  # the distributed runtime is optional at import time of this module
         return
     launcher.register(app)
-    from dnpg import control  # live control: kill, restart, isolate, heal, status
+    from dnpg.run import control  # live control: kill, restart, isolate, heal, status
     control.register(app)
 
 
 def _register_extras() -> None:  # dnpg plot, dnpg experiment (matplotlib is imported only when drawing)
-    from dnpg import experiment, plot
+    from dnpg.experiments import plan as experiment, plot
     plot.register(app)
     experiment.register(app)
 
@@ -93,7 +93,7 @@ def main() -> None:
     limit_env()  # one OpenMP/BLAS thread, before numpy/torch load; children inherit it
     _register_runtime()
     _register_extras()
-    from dnpg.scenario_gen import register as register_scenario  # dnpg scenario layered
+    from dnpg.experiments.scenario_gen import register as register_scenario  # dnpg scenario layered
     register_scenario(app)
     try:
         rc = app(standalone_mode=False)  # without standalone mode, click returns a command's typer.Exit code

@@ -10,12 +10,13 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from agent.core import in_critic_ball
-from dnpg import protocol as pr
-from dnpg.emit import Emitter, Out
-from dnpg.problem import Problem
-from dnpg.rng import stream
-from envserver.evaluator import ExactEvaluator, monte_carlo_J
+from dnpg.model.networks import in_critic_ball
+from dnpg.wire import protocol as pr
+from dnpg.wire.machine import Emitter, Out
+from dnpg.model.problem import Problem
+from dnpg.model.rng import stream
+from dnpg.model.exact import ExactEvaluator
+from envserver.sampler import monte_carlo_J
 from envserver.sampler import PolicySampler, actor_batch, restart_chain
 
 
@@ -75,7 +76,7 @@ class EnvCore(Emitter):
             theta = np.frombuffer(msg.theta.data, "<f8") - self._theta0[i - 1].ravel()
             with np.errstate(over="ignore"):  # 1e300**2 = inf: out of the ball, as it should be
                 far = not float(np.dot(theta, theta)) <= (init.radius * (1 + 1e-9)) ** 2
-            if far or not in_critic_ball(msg.W, self._W0, init.radius):
+            if far or not in_critic_ball(msg.W.data, self._W0, init.radius):
                 return "range"  # theta_i and W_i are projected onto their balls
         elif isinstance(msg, pr.RoundStart):
             if msg.round in self.starts:

@@ -8,14 +8,15 @@ Every draw comes from the Generator it is handed (dnpg.rng.stream(seed, "env", .
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from dnpg import networks as nw
-from dnpg.features import action_features
-from envserver.world import PathNetwork
+from dnpg.model import networks as nw
+from dnpg.model.features import action_features
+from dnpg.model.world import PathNetwork
 
 
 class PolicySampler:
@@ -87,3 +88,39 @@ def actor_batch(world: PathNetwork, pol: PolicySampler, size: int, rng: np.rando
     """|B| draws z_b = (s_b, a_b) from the state-action visitation measure sigma_k."""
     s = visitation_states(world, pol, size, rng)
     return s, pol.act(s, rng)
+
+
+# ---- Monte Carlo ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class MCEstimate:
+    J: float
+    half_width: float  # 95% normal confidence half-width
+    episodes: int
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        return self.J - self.half_width, self.J + self.half_width
+
+
+def monte_carlo_J(world: PathNetwork, feature_name: str, init: nw.Init, thetas: torch.Tensor,
+                  rng: np.random.Generator, episodes: int = 2000, tol: float = 1e-10) -> MCEstimate:
+    """Unbiased rollouts of pi_theta from zeta, truncated when gamma^t < tol (bias < tol)."""
+    g = world.gamma
+    horizon = int(math.ceil(math.log(tol) / math.log(g)))
+    pol = PolicySampler(world, feature_name, init, thetas)
+    s = np.broadcast_to(world.start, (episodes, world.n_agents)).copy()
+    ret = np.zeros(episodes)
+    disc = 1.0
+    with torch.no_grad():
+        for _ in range(horizon):
+            live = (s != world.dest).any(1)
+            if not live.any():
+                break
+            a = pol.act(s[live], rng)
+            s_next, r = world.step(s[live], a)
+            ret[live] += disc * r.mean(1)
+            s[live] = s_next
+            disc *= g
+    ret *= 1 - g
+    hw = 1.96 * ret.std(ddof=1) / math.sqrt(episodes) if episodes > 1 else math.inf
+    return MCEstimate(float(ret.mean()), float(hw), episodes)

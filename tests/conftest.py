@@ -18,8 +18,8 @@ SCENARIOS = ROOT / "scenarios"
 
 @lru_cache(maxsize=None)
 def _problem(name: str, overrides: tuple[str, ...]):
-    from dnpg.config import load_scenario
-    from dnpg.problem import Problem
+    from dnpg.model.config import load_scenario
+    from dnpg.model.problem import Problem
     return Problem(load_scenario(SCENARIOS / f"{name}.toml", list(overrides)))
 
 

@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from dnpg.transport import wait_until
+from dnpg.net.transport import wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 DNPG = [sys.executable, "-m", "dnpg.cli"]

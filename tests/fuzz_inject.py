@@ -18,8 +18,8 @@ import numpy as np
 import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from dnpg.security import client_auth  # noqa: E402
-from dnpg.transport import client_config, open_session, wait_until  # noqa: E402
+from dnpg.net.security import client_auth  # noqa: E402
+from dnpg.net.transport import client_config, open_session, wait_until  # noqa: E402
 from tests import mutate  # noqa: E402
 
 endpoint, secret, templates_file, per_type, run_dir = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), Path(sys.argv[5])

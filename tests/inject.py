@@ -13,9 +13,9 @@ import msgpack
 import numpy as np
 import zenoh
 
-from dnpg import protocol as pr
-from dnpg.security import client_auth
-from dnpg.transport import client_config, open_session
+from dnpg.wire import protocol as pr
+from dnpg.net.security import client_auth
+from dnpg.net.transport import client_config, open_session
 
 endpoint, run = sys.argv[1], sys.argv[2]
 keys = pr.Keys(run)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from envserver.evaluator import ExactEvaluator, uniform_J
+from dnpg.model.exact import ExactEvaluator, uniform_J
 
 M8 = "model.m=8"
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dnpg.config import load_scenario
+from dnpg.model.config import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 DNPG = ROOT / ".venv" / "bin" / "dnpg"
@@ -180,7 +180,7 @@ def test_sim_run_directory_format(results, problem):
     gap = (summary["J_star"] - summary["J_final"]) / (summary["J_star"] - summary["J_initial"])
     assert summary["gap"] == pytest.approx(gap, rel=1e-12)
     # J_initial is the exact J of the shared init theta_i(0) = block i of W'(0)
-    from envserver.evaluator import ExactEvaluator
+    from dnpg.model.exact import ExactEvaluator
     p = problem("path-1-1")
     assert summary["J_initial"] == pytest.approx(ExactEvaluator(p.world, p.feature_name, p.init).J(p.init.W0),
                                                  abs=1e-12)

@@ -111,7 +111,7 @@ def test_plot_overlays_runs(tiny, tmp_path):
     assert p.returncode == 0, p.stderr
     assert png_size(png) == (1500, 850) and png.stat().st_size > 20000
     # the same figure in-process: both runs are drawn and named in the legend
-    from dnpg.plot import draw_runs, load_run
+    from dnpg.experiments.plot import draw_runs, load_run
     fig = draw_runs([load_run(a, "DNPG"), load_run(b, "central")])
     aJ, legend_ax = fig.axes[0], fig.axes[5]
     labels = [ln.get_label() for ln in aJ.get_lines()]

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from dnpg import networks as nw
-from dnpg.features import action_features, feature_dim, features
+from dnpg.model import networks as nw
+from dnpg.model.features import action_features, feature_dim, features
 from tests.numerics_common import random_valid_actions
 
 

@@ -25,11 +25,11 @@ import pytest
 
 from agent.core import AgentCore
 from coordinator.core import CoordCore
-from dnpg import protocol as pr
-from dnpg.bus import key_matches
-from dnpg.config import load_scenario
-from dnpg.problem import Problem
-from dnpg.serial import run_serial
+from dnpg.wire import protocol as pr
+from dnpg.wire.bus import key_matches
+from dnpg.model.config import load_scenario
+from dnpg.model.problem import Problem
+from dnpg.run.serial import run_serial
 from envserver.core import EnvCore
 from tests import mutate
 from tests.e2e import ROOT, dnpg, kill_all, metrics_rows, start, wait_for

@@ -5,10 +5,10 @@ import numpy as np
 import torch
 
 from agent import steps
-from dnpg import networks as nw
-from dnpg import protocol as pr
-from dnpg.config import load_scenario
-from dnpg.problem import Problem
+from dnpg.model import networks as nw
+from dnpg.wire import protocol as pr
+from dnpg.model.config import load_scenario
+from dnpg.model.problem import Problem
 
 
 def test_critic_workspace_is_bitwise_critic_step():

@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 import torch
 
-from dnpg import networks as nw
-from dnpg.features import action_features, features
-from dnpg.rng import stream
-from envserver.evaluator import ExactEvaluator, JointSolver, monte_carlo_J, optimal_J, uniform_J
+from dnpg.model import networks as nw
+from dnpg.model.features import action_features, features
+from dnpg.model.rng import stream
+from dnpg.model.exact import ExactEvaluator, JointSolver, optimal_J, uniform_J
+from envserver.sampler import monte_carlo_J
 from tests.numerics_common import M8, ev11, ev321, moving_thetas, perturbed_thetas, randn, random_valid_actions  # noqa: F401 (fixtures)
 
 

@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from agent import steps
-from dnpg import networks as nw
-from dnpg.features import action_features, features
-from dnpg.rng import stream
+from dnpg.model import networks as nw
+from dnpg.model.features import action_features, features
+from dnpg.model.rng import stream
 from envserver.sampler import PolicySampler, actor_batch, restart_chain, visitation_states
 from tests.numerics_common import M8, ev11, ev321, moving_thetas, randn, random_valid_actions  # noqa: F401 (fixtures)
 

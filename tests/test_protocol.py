@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from agent.core import AgentCore
-from dnpg import protocol as pr
-from dnpg.bus import key_matches
-from dnpg.config import load_scenario
-from dnpg.problem import Problem
-from dnpg.serial import run_serial
+from dnpg.wire import protocol as pr
+from dnpg.wire.bus import key_matches
+from dnpg.model.config import load_scenario
+from dnpg.model.problem import Problem
+from dnpg.run.serial import run_serial
 
 RUN = "t-run"
 

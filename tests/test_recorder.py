@@ -40,7 +40,7 @@ def runs(tmp_path_factory):
 
 
 def records(run_dir: Path, expr: str = "**"):
-    from dnpg.logs import Log
+    from dnpg.msglog.logs import Log
     with Log(run_dir) as lg:
         return [(lg.rel(r.key), r) for r in lg.records(f"{lg.root}/{expr}")]
 
@@ -55,8 +55,8 @@ def test_serial_log_counts_and_mode(runs):
     assert not (runs["sim"] / "messages.mcap.partial").exists()
     W = W_by_step(runs["sim"])
     assert len(W) == N * ROUNDS * T_C  # matchings, no isolation: every agent has a partner at every step
-    from dnpg.config import load_scenario
-    from dnpg.problem import Problem
+    from dnpg.model.config import load_scenario
+    from dnpg.model.problem import Problem
     size = Problem(load_scenario("scenarios/path-3-2-1.toml")).init.W0.numel()  # N x m x d
     assert all(r.doc["W"]["stored"] and r.vectors["W"].size == size for r in W.values())
     kinds = [r.kind for _, r in records(runs["sim"])]
@@ -84,8 +84,8 @@ def test_distributed_log_equals_serial_bit_for_bit(runs):
 
 
 def test_isolated_agents_publish_no_W(runs):
-    from dnpg.config import load_scenario
-    from dnpg.problem import Problem
+    from dnpg.model.config import load_scenario
+    from dnpg.model.problem import Problem
     problem = Problem(load_scenario(runs["iso"] / "config.toml"))
     sched, iso = problem.schedule, frozenset(ISOLATE)
     expected = {(f"agent/{i}/W", k, t) for k in range(ROUNDS) for t in range(T_C)
@@ -173,7 +173,7 @@ def test_cli_stats_isolated_and_errors(runs, tmp_path, capsys, monkeypatch):
 
 
 def test_record_off_and_stale_log(tmp_path, problem):
-    from dnpg.serial import run_serial
+    from dnpg.run.serial import run_serial
     p = problem("path-3-2-1", f"train.rounds=1", "critic.T_c=2")
     run_serial(p, tmp_path, progress=False, record="sample")
     assert (tmp_path / "messages.mcap").exists()
@@ -201,9 +201,9 @@ def test_sigint_finishes_the_log(tmp_path):
 
 def test_every_message_kind_is_logged_with_its_schema(tmp_path):
     """The recorder knows every kind the protocol has (a Resend or Live once crashed it: no schema)."""
-    from dnpg import protocol as pr
-    from dnpg.logs import Log
-    from dnpg.recorder import McapLog, message_schema
+    from dnpg.wire import protocol as pr
+    from dnpg.msglog.logs import Log
+    from dnpg.msglog.recorder import McapLog, message_schema
     keys = pr.Keys("kinds")
     msgs = [(keys.live, pr.Live(run="kinds", sender="coord", round=0, live=[1, 2])),
             (keys.resend, pr.Resend(run="kinds", sender="coord", round=0)),
@@ -228,7 +228,7 @@ def test_every_message_kind_is_logged_with_its_schema(tmp_path):
 def test_writer_priority_follows_the_backlog():
     """The recorder's writer thread is lowered while its backlog is small, gets its own priority back above
     BACKLOG_HIGH (until it is under BACKLOG_LOW), and is never lowered where it could not be raised again."""
-    from dnpg import recorder_proc as rp
+    from dnpg.msglog import process as rp
     calls = []
     bg = rp.Background(123, setprio=lambda which, tid, nice: calls.append((tid, nice)), getprio=lambda w, t: 0,
                        may_raise=True)

@@ -10,9 +10,9 @@ import torch
 from agent.core import AgentCore
 from coordinator.core import CoordCore
 from coordinator.isolation import IsolationPlan
-from dnpg import protocol as pr
-from dnpg.config import load_scenario
-from dnpg.problem import Problem
+from dnpg.wire import protocol as pr
+from dnpg.model.config import load_scenario
+from dnpg.model.problem import Problem
 from envserver.core import EnvCore
 
 RUN = "t"
@@ -189,8 +189,8 @@ def test_node_resend_republishes_the_rounds_messages_and_only_the_last_W(problem
     W_i(t) stream only the last ``w_keep`` (what a stuck neighbour can be waiting for)."""
     from collections import deque
 
-    from dnpg.emit import Out
-    from dnpg.node import Node
+    from dnpg.wire.machine import Out
+    from dnpg.net.node import Node
 
     class FakeShell:
         def __init__(self):

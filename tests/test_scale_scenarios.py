@@ -5,8 +5,8 @@ import json
 
 import pytest
 
-from dnpg.config import load_scenario
-from dnpg.problem import Problem
+from dnpg.model.config import load_scenario
+from dnpg.model.problem import Problem
 from tests.e2e import ROOT, dnpg
 
 S431 = ROOT / "scenarios" / "path-4-3-1.toml"
@@ -67,7 +67,7 @@ def test_layered_reproduces_the_papers_networks(tmp_path, layers, agents, shippe
 
 
 def test_layered_48_agents(tmp_path):
-    from dnpg.scenario_gen import check_file
+    from dnpg.experiments.scenario_gen import check_file
     out = tmp_path / "g.toml"
     dnpg("scenario", "layered", "--layers", "6-5-4-3-2-1", "--agents", "48", "--out", str(out), "--seed", "7")
     p = check_file(out)
@@ -90,7 +90,7 @@ def test_layered_is_deterministic_and_stdout_equals_file(tmp_path):
 
 
 def test_layered_successor_rule():
-    from dnpg.scenario_gen import successors
+    from dnpg.experiments.scenario_gen import successors
     assert [successors(j, 3, 2) for j in range(3)] == [[0], [0, 1], [1]]
     assert [successors(j, 4, 3) for j in range(4)] == [[0], [0, 1], [1, 2], [2]]
     assert [successors(j, 2, 2) for j in range(2)] == [[0], [1]]

@@ -1,6 +1,6 @@
 """Authentication and access control with real Zenoh sessions against a router with auth + ACL.
 
-The router is ``python -m dnpg.router`` with the dictionary and ACL that dnpg.security provisions for
+The router is ``python -m dnpg.net.router`` with the dictionary and ACL that dnpg.security provisions for
 a path-1-1 run; every other session is a client holding one process's credentials. Every wait is a
 condition with a deadline; the router is stopped by PID in a fixture.
 """
@@ -17,13 +17,13 @@ import pytest
 
 from agent.core import AgentCore
 from coordinator.core import CoordCore
-from dnpg import protocol as pr
-from dnpg import security as sec
-from dnpg.config import load_scenario
-from dnpg.problem import Problem
-from dnpg.rundir import RunDir
-from dnpg.router import spawn_router, stop_process
-from dnpg.transport import Shell, client_config, free_port, wait_until
+from dnpg.wire import protocol as pr
+from dnpg.net import security as sec
+from dnpg.model.config import load_scenario
+from dnpg.model.problem import Problem
+from dnpg.store.rundir import RunDir
+from dnpg.net.router import spawn_router, stop_process
+from dnpg.net.transport import Shell, client_config, free_port, wait_until
 from envserver.core import EnvCore
 from tests.e2e import DNPG, ROOT
 

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dnpg.config import TopologyConfig
+from dnpg.model.config import TopologyConfig
 from dnpg.errors import UserError
 from topologies.schedule import (Graph, Schedule, TopologyWarning, build_schedule, check_assumption, complete,
                                  from_file, matchings, metropolis, ring)

@@ -22,8 +22,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from dnpg.router import child_env, spawn_router, stop_process  # noqa: E402
-from dnpg.transport import (Shell, client_config, free_port, router_config,  # noqa: E402
+from dnpg.net.router import child_env, spawn_router, stop_process  # noqa: E402
+from dnpg.net.transport import (Shell, client_config, free_port, router_config,  # noqa: E402
                             wait_event, wait_until)
 
 pytestmark = pytest.mark.e2e
@@ -101,7 +101,7 @@ def test_router_port_taken_exits_1(tmp_path):
 
 _TOKEN_CHILD = """
 import sys, threading
-from dnpg.transport import Shell, client_config
+from dnpg.net.transport import Shell, client_config
 with Shell(client_config([sys.argv[1]])) as sh:
     sh.token(sys.argv[2])
     print("ready", flush=True)

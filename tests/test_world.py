@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dnpg.config import EnvConfig, load_scenario
-from dnpg.problem import Problem
-from envserver.evaluator import ExactEvaluator, JointSolver, optimal_J, uniform_J
-from envserver.world import PathNetwork
+from dnpg.model.config import EnvConfig, load_scenario
+from dnpg.model.problem import Problem
+from dnpg.model.exact import ExactEvaluator, JointSolver, optimal_J, uniform_J
+from dnpg.model.world import PathNetwork
 
 SCENARIOS = sorted((Path(__file__).resolve().parent.parent / "scenarios").glob("*.toml"))
 
@@ -151,8 +151,8 @@ def test_user_diamond_dag_works(dense):
     assert uniform_J(w) == pytest.approx(V[w.start_index], abs=1e-12)
     assert uniform_J(w) < optimal_J(w)
     # the neural machinery runs on it too
-    from dnpg import networks as nw
-    from dnpg.features import feature_dim
+    from dnpg.model import networks as nw
+    from dnpg.model.features import feature_dim
     d = feature_dim("onehot", w)
     init = nw.shared_init(2, 4, d, 0.55, 10.0, np.random.default_rng(0))
     ev = ExactEvaluator(w, "onehot", init)

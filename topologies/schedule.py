@@ -37,7 +37,7 @@ from dnpg.errors import UserError
 from topologies.assumption import AssumptionReport, check_assumption  # noqa: F401 (AssumptionReport re-exported)
 
 if TYPE_CHECKING:  # pragma: no cover
-    from dnpg.config import TopologyConfig
+    from dnpg.model.config import TopologyConfig
 
 __all__ = ["Graph", "Schedule", "AssumptionReport", "TopologyWarning", "metropolis", "matchings", "ring",
            "complete", "from_file", "build_schedule", "check_assumption"]
@@ -291,7 +291,7 @@ def from_file(path: str | Path, n: int) -> Schedule:
     """Read a topology TOML file for ``n`` agents; any problem is a one-line UserError."""
     _check_n(n)
     path = Path(path)
-    from dnpg.config import read_toml  # config imports this module's users, not this module
+    from dnpg.model.config import read_toml  # config imports this module's users, not this module
     data = read_toml(path, "topology")
     try:
         spec = _TopologyFile.model_validate(data, context={"n": n})

@@ -1,0 +1,55 @@
+"""Everything every process derives identically from a scenario: world, features, shared init."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+from dnpg.model import networks as nw
+from dnpg.model.config import Scenario
+from dnpg.model.features import feature_dim, names
+from dnpg.errors import UserError
+from dnpg.model.rng import stream
+from dnpg.model.world import PathNetwork
+
+
+@dataclass(frozen=True)
+class Problem:
+    scenario: Scenario
+
+    @cached_property
+    def world(self) -> PathNetwork:
+        return PathNetwork(self.scenario.env)
+
+    @property
+    def n(self) -> int:
+        return self.scenario.n_agents
+
+    @property
+    def feature_name(self) -> str:
+        return self.scenario.model.features
+
+    @cached_property
+    def d(self) -> int:
+        if self.feature_name not in names():
+            raise UserError(f"model.features: unknown feature map {self.feature_name!r} (known: {', '.join(names())})")
+        return feature_dim(self.feature_name, self.world)
+
+    @cached_property
+    def init(self) -> nw.Init:
+        """b, W'(0) from the stream (seed, "init"): the same in every process."""
+        m = self.scenario.model
+        return nw.shared_init(self.n, m.m, self.d, m.p, m.B, stream(self.scenario.train.seed, "init"))
+
+    @cached_property
+    def schedule(self):
+        from topologies.schedule import build_schedule
+        return build_schedule(self.scenario.topology, self.n, self.scenario.base_dir)
+
+
+def agent_neighbours(problem: Problem, i: int) -> list[int]:
+    """Every agent whose W agent i mixes in some graph of the schedule (none if isolated for the whole run)."""
+    cut = set(problem.scenario.topology.isolate)  # isolated for the whole run: no link at all
+    if i in cut:
+        return []
+    return sorted({j for g in problem.schedule.graphs for j in g.neighbours(i)} - cut)
+

@@ -1,0 +1,207 @@
+"""The recorder process of ``dnpg run``: a trusted Zenoh client writing RUN_DIR/messages.mcap.
+
+The file format and the writer (:class:`~dnpg.recorder.McapLog`) are in :mod:`dnpg.recorder`.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import resource
+import sys
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+from dnpg.wire import protocol as pr
+from dnpg.msglog.recorder import DRAIN_S, LOG_NAME, STOP_MAX_S, STOP_QUIET_S, SWITCH_INTERVAL_S, McapLog, _ntp_ns, \
+    check_record_options
+
+log = logging.getLogger("dnpg.recorder")
+# Uncompressed chunks: LZ4 of float64 parameter vectors saves little space and costs the recorder's CPU on every
+# vector (measured in bench/recording.py: with --record all about a third of the recorder's time), which it
+# takes from the agents on a small machine.
+COMPRESSION = "none"
+# The writer (main) thread runs at a lower priority while its backlog is small, so that decoding, hashing and
+# writing take the CPU the run leaves idle instead of the agents' (Zenoh's intake threads keep theirs: the router
+# is never held back). Above BACKLOG_HIGH bytes queued it gets its own priority back until the backlog is under
+# BACKLOG_LOW: memory stays bounded and nothing is dropped.
+BACKGROUND_NICE = 10
+BACKLOG_HIGH, BACKLOG_LOW = 256 << 20, 32 << 20
+
+
+# ---- the recorder process -------------------------------------------------------------------
+def recorder_main(run_dir: Path, connect: list[str], run: str | None = None, record: str = "sample",
+                  every: int = 10, ready_file: str | None = None, out: Path | None = None,
+                  secret: Path | None = None) -> int:
+    """``dnpg recorder``: subscribe to ``dnpg/v1/<run>/**`` and write RUN_DIR/messages.mcap until a
+    valid Stop (plus a quiet period) or SIGINT/SIGTERM; always finishes the file."""
+    from dnpg.net.process import load_run, setup_logging
+    from dnpg.net.router import write_ready_file
+    from dnpg.net.transport import client_config
+    check_record_options(record, every)
+    if record == "off":
+        return 0
+    from dnpg.net.node import join
+    from dnpg.net.security import client_auth
+    problem, run = load_run(run_dir, run)
+    auth = client_auth(secret)
+    setup_logging("recorder", 0)
+    # Zenoh's thread must get the GIL at once to enqueue a sample: while it waits, the router's queue towards
+    # this client fills and (CongestionControl.BLOCK) holds back the run's own messages. Short GIL slices.
+    # (Not niced either: a starved recorder slows the router the same way; measured in bench/recording.py.)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    keys = pr.Keys(run)
+    mlog = McapLog(out or Path(run_dir) / LOG_NAME, run=run, mode="distributed", record=record, every=every,
+                   rounds=problem.scenario.train.rounds, compression=COMPRESSION,
+                   publish_time="zenoh sample timestamp (router HLC at ingress unless the publisher stamps "
+                                "its own); log_time if absent")
+    untimed = 0
+
+    def write(item) -> pr.Header | None:
+        nonlocal untimed
+        key, payload, log_ns, ts = item
+        pub_ns = _ntp_ns(ts)
+        if pub_ns is None:
+            untimed += 1
+        return mlog.add_payload(key, payload, log_ns, pub_ns)
+
+    shell, intake, prio, stopped_by = None, None, None, "error"
+    try:
+        shell = join(client_config(connect, **auth), "recorder", connect, auth.get("transport/auth/usrpwd/user"))
+        intake = _Intake(shell, keys.all)
+        prio = Background(threading.get_native_id())  # after the session opened: its threads keep their priority
+        shell.token(keys.alive("recorder", 0))
+        if ready_file:
+            write_ready_file(ready_file, {"pid": os.getpid(), "run": run, "file": str(mlog.path)})
+        log.info("recording %s to %s (record %s, every %d)", keys.all, mlog.path, record, every)
+        stop_seen = quiet_since = None
+        while not shell.stop.is_set():
+            prio.update(intake.backlog())
+            item = intake.get(0.05)
+            if item is None:
+                now = time.monotonic()
+                if stop_seen is not None and (now - quiet_since > STOP_QUIET_S or now - stop_seen > STOP_MAX_S):
+                    break
+                continue
+            msg = write(item)
+            if stop_seen is not None:
+                quiet_since = time.monotonic()
+            elif isinstance(msg, pr.Stop):
+                stop_seen = quiet_since = time.monotonic()
+        stopped_by = "signal" if shell.stop.is_set() else "stop"
+    finally:
+        try:
+            if prio is not None:
+                prio.restore()  # the final drain at full speed
+            if intake is not None:
+                for item in intake.close():  # what arrived before the subscriber went away
+                    write(item)
+            if shell is not None:
+                shell.close()
+        finally:
+            path = mlog.close()  # whatever happened: a complete file with its summary section
+    cpu = time.process_time()
+    log.info("stopped (%s); %d messages (%d rejected, %d without a timestamp) in %s, %.1f MiB; cpu %.2f s "
+             "(%.0f us/message); backlog max %.1f MiB, writer at nice +%d %s", stopped_by, mlog.count,
+             sum(t["rejected"] for t in mlog.totals.values()), untimed, path, path.stat().st_size / 2**20, cpu,
+             1e6 * cpu / max(mlog.count, 1), (intake.max_backlog if intake else 0) / 2**20, BACKGROUND_NICE,
+             f"{prio.lowered_s:.1f} s, restored {prio.restores} times" if prio and prio.ok else "never (not allowed)")
+    return 0
+
+
+class Background:
+    """One thread's priority: BACKGROUND_NICE below its own while the backlog is under BACKLOG_LOW, its own again
+    above BACKLOG_HIGH. Only if this process may raise it back (root, or RLIMIT_NICE): otherwise never lowered."""
+
+    def __init__(self, tid: int, setprio=os.setpriority, getprio=os.getpriority, may_raise: bool | None = None):
+        self.tid, self._set = tid, setprio
+        self.base = getprio(os.PRIO_PROCESS, tid)
+        self.ok = _may_raise_to(self.base) if may_raise is None else may_raise
+        self.low, self.since, self.lowered_s, self.restores = False, 0.0, 0.0, 0
+
+    def update(self, backlog: int) -> None:
+        if not self.ok:
+            return
+        if not self.low and backlog < BACKLOG_LOW:
+            self._to(self.base + BACKGROUND_NICE)
+            self.low, self.since = True, time.monotonic()
+        elif self.low and backlog > BACKLOG_HIGH:
+            self.restore()
+            self.restores += 1
+
+    def restore(self) -> None:
+        if self.low:
+            self._to(self.base)
+            self.low = False
+            self.lowered_s += time.monotonic() - self.since
+
+    def _to(self, nice: int) -> None:
+        try:
+            self._set(os.PRIO_PROCESS, self.tid, nice)
+        except OSError as e:  # cannot happen after _may_raise_to; never worth a crash of the recorder
+            log.warning("priority of the writer thread: %s", e)
+            self.ok = False
+
+
+def _may_raise_to(nice: int) -> bool:
+    """May this process set a thread's nice value back to ``nice`` once it raised it? (root, or RLIMIT_NICE)"""
+    if os.geteuid() == 0:
+        return True
+    soft, _ = resource.getrlimit(resource.RLIMIT_NICE)  # the lowest nice value allowed is 20 - soft
+    return soft == resource.RLIM_INFINITY or 20 - soft <= nice
+
+
+class _Intake:
+    """Samples via a Python callback on Zenoh's thread (log_time = arrival) into a queue; the main
+    thread takes them in batches, every DRAIN_S when idle (one wake-up per batch, not per message:
+    measured ~20% less CPU than a blocking get per message)."""
+
+    def __init__(self, shell, expr: str):
+        self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self.batch: deque = deque()
+        self.added = self.taken = self.max_backlog = 0  # payload bytes (each counter has one writing thread)
+        self.sub = shell.session.declare_subscriber(expr, self._on_sample)
+
+    def _on_sample(self, sample) -> None:  # Zenoh thread: enqueue only
+        payload = sample.payload.to_bytes()
+        self.q.put((str(sample.key_expr), payload, time.time_ns(), sample.timestamp))
+        self.added += len(payload)
+
+    def backlog(self) -> int:
+        """Payload bytes received and not yet taken by the writer."""
+        b = self.added - self.taken
+        self.max_backlog = max(self.max_backlog, b)
+        return b
+
+    def get(self, timeout: float):
+        """The next sample, or None after ``timeout`` s without one."""
+        deadline = time.monotonic() + timeout
+        while not self.batch:
+            try:
+                while True:
+                    self.batch.append(self.q.get_nowait())
+            except queue.Empty:
+                pass
+            if self.batch:
+                break
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(DRAIN_S)
+        item = self.batch.popleft()
+        self.taken += len(item[1])
+        return item
+
+    def close(self) -> list:
+        try:
+            self.sub.undeclare()
+        except Exception:
+            pass
+        out = list(self.batch)
+        while True:
+            try:
+                out.append(self.q.get_nowait())
+            except queue.Empty:
+                return out
+

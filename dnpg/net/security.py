@@ -1,0 +1,208 @@
+"""Per-run credentials and the router's access control (Zenoh usrpwd auth + ``access_control``).
+
+``dnpg run`` calls :func:`provision` once: every process gets its own user name and random password
+in RUN_DIR/secrets/<user>.secret (directory 0700, files 0600, created with that mode before a byte
+is written, then renamed into place), and the router gets the ``user:password`` dictionary
+(``transport/auth/usrpwd/dictionary_file``) and an ACL file. The ACL is default-deny, per user name:
+
+* ``ingress`` = what a client sends to the router (its puts, its subscriber / token declarations);
+* ``egress``  = what the router forwards to a client (puts on keys it subscribed, token
+  declarations it watches).
+
+agent i: publishes agent/<i>/{theta,W,report} and its token alive/agent/<i>; subscribes to and
+receives clock/round, clock/stop, env/batch, env/reward/<i> (its own only) and agent/<j>/W of its
+neighbours (over every graph of the schedule). envserver: publishes env/{batch,eval,reward/*};
+reads clock/* and agent/*/theta. coordinator: publishes clock/* and control/ack; reads everything
+(trusted) and watches every token. recorder: reads everything, publishes nothing. cli (``dnpg isolate /
+heal / stop``): publishes control/request, receives control/ack. A denied subscription is
+refused at the router (a wildcard that is wider than the allowed keys is not "included" in them:
+Zenoh's ACL matches a rule only when its key expression includes the message's), and a put is
+delivered to a client only on a key that client may receive, so ``env/reward/1`` never reaches
+agent 2 whatever it subscribes to.
+
+The optional test channel (``provision(..., test_channel=True)``; ``dnpg run`` does it only when
+DNPG_TEST_CHANNEL=1 is set) adds a user ``tester`` that may publish on every key of the run: the
+fuzz tests use it to reach the cores' validation through a live run.
+"""
+from __future__ import annotations
+
+import json
+import os
+import secrets
+from dataclasses import dataclass
+from pathlib import Path
+
+from dnpg.errors import UserError  # light imports only: the router process loads this module (no torch)
+
+SECRETS_DIR = "secrets"
+DICTIONARY = "router.dictionary"
+ACL_FILE = "router.acl.json"
+TEST_USER = "tester"
+TEST_CHANNEL_ENV = "DNPG_TEST_CHANNEL"
+
+
+@dataclass(frozen=True)
+class Credentials:
+    user: str
+    password: str
+
+    def client_json5(self) -> dict:
+        """Zenoh client config entries that authenticate as this user."""
+        return {"transport/auth/usrpwd/user": self.user, "transport/auth/usrpwd/password": self.password}
+
+
+@dataclass(frozen=True)
+class RunSecrets:
+    dir: Path
+    files: dict[str, Path]  # user -> its secret file
+    dictionary: Path
+    acl: Path
+
+    def secret(self, user: str) -> Path:
+        return self.files[user]
+
+
+def user_name(role: str, ident: int | str = 0) -> str:
+    """The user name of a process: ``agent-<i>``, ``envserver``, ``coordinator``, ``recorder``."""
+    return f"agent-{ident}" if role == "agent" else role
+
+
+# ---- files ------------------------------------------------------------------------------------
+def _write_private(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically; the file has mode 0600 from its creation on."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    try:
+        os.fchmod(fd, 0o600)  # the creation mode is masked by the umask; never wider than 0600
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _private_dir(path: Path) -> Path:
+    path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    os.chmod(path, 0o700)
+    return path
+
+
+def read_secret(path: str | Path) -> Credentials:
+    """The credentials in a secret file; a missing, unreadable or malformed file is a UserError."""
+    try:
+        data = json.loads(Path(path).read_text())
+        user, password = data["user"], data["password"]
+        if not (isinstance(user, str) and isinstance(password, str) and user and password):
+            raise ValueError
+    except OSError as e:
+        raise UserError(f"--secret {path}: cannot read the secret file ({e.strerror or e})") from None
+    except (ValueError, KeyError, TypeError):
+        raise UserError(f"--secret {path}: not a dnpg secret file (JSON with user and password)") from None
+    return Credentials(user, password)
+
+
+def client_auth(secret: str | Path | None) -> dict:
+    """Zenoh config entries for ``--secret FILE`` (none without a secret: an open router)."""
+    return {} if secret is None else read_secret(secret).client_json5()
+
+
+# ---- the access-control list ------------------------------------------------------------------
+def permissions(problem, run: str, test_channel: bool = False) -> dict[str, dict[str, list[str]]]:
+    """user -> {"publish", "subscribe", "token", "watch"}: the key expressions each may use."""
+    from dnpg.model.problem import agent_neighbours  # the same neighbour set the agent subscribes to
+    from dnpg.wire import protocol as pr
+    k = pr.Keys(run)
+    root = k.root
+    public = [k.round, k.stop, k.batch]
+    perms: dict[str, dict[str, list[str]]] = {}
+    for i in range(1, problem.n + 1):
+        perms[user_name("agent", i)] = {
+            "publish": [k.theta(i), k.W(i), k.report(i)],
+            "subscribe": public + [k.live, k.resend, k.reward(i)] + [k.W(j) for j in agent_neighbours(problem, i)],
+            "token": [k.alive("agent", i)], "watch": []}
+    perms["envserver"] = {"publish": [k.batch, k.eval, k.reward("*")],
+                          "subscribe": [k.round, k.stop, k.live, k.resend, k.theta("*")],
+                          "token": [k.alive("env", 0)], "watch": []}
+    perms["coordinator"] = {"publish": [k.round, k.stop, k.live, k.resend, k.ack], "subscribe": [f"{root}/**"],
+                            "token": [k.alive("coord", 0)], "watch": [f"{root}/alive/**"]}
+    perms["recorder"] = {"publish": [], "subscribe": [f"{root}/**"],
+                         "token": [k.alive("recorder", 0)], "watch": []}
+    # dnpg isolate / heal / stop: a Control request to the coordinator and its Ack, nothing else
+    perms["cli"] = {"publish": [k.control("request")], "subscribe": [k.ack], "token": [], "watch": []}
+    if test_channel:
+        perms[TEST_USER] = {"publish": [f"{root}/**"], "subscribe": [], "token": [], "watch": []}
+    return perms
+
+
+def root_all(key: str) -> str:
+    """``dnpg/v1/<run>/**`` for any key of that run."""
+    return "/".join(key.split("/")[:3]) + "/**"
+
+
+def access_control(perms: dict[str, dict[str, list[str]]]) -> dict:
+    """The router's ``access_control`` section (Zenoh 1.10 schema) for these permissions."""
+    rules, subjects, policies = [], [], []
+
+    def rule(user: str, what: str, messages: list[str], flow: str, keys: list[str]) -> None:
+        if keys:
+            rid = f"{user}:{what}"
+            rules.append({"id": rid, "permission": "allow", "flows": [flow], "messages": messages,
+                          "key_exprs": sorted(set(keys))})
+            policies[-1]["rules"].append(rid)
+
+    for user, p in perms.items():
+        subjects.append({"id": user, "usernames": [user]})
+        policies.append({"id": user, "subjects": [user], "rules": []})
+        rule(user, "publish", ["put"], "ingress", p["publish"])
+        # A publisher sends only while it knows a matching subscriber: the router must forward it the
+        # subscriber declarations (key expressions only, e.g. the envserver's agent/*/theta, the recorder's
+        # **). Only declarations that passed some user's ingress rule exist, so ``root/**`` reveals no more.
+        if p["publish"]:
+            rule(user, "publish-matching", ["declare_subscriber"], "egress", [root_all(p["publish"][0])])
+        rule(user, "subscribe", ["declare_subscriber"], "ingress", p["subscribe"])
+        rule(user, "receive", ["put"], "egress", p["subscribe"])
+        rule(user, "token", ["liveliness_token"], "ingress", p["token"])
+        rule(user, "watch", ["declare_liveliness_subscriber", "liveliness_query"], "ingress", p["watch"])
+        rule(user, "watch-receive", ["liveliness_token"], "egress", p["watch"])
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+# ---- provisioning -----------------------------------------------------------------------------
+def provision(run_dir: Path, problem, run: str, test_channel: bool = False) -> RunSecrets:
+    """Fresh credentials for every process of this run, the router's dictionary and its ACL."""
+    sdir = _private_dir(Path(run_dir) / SECRETS_DIR)
+    for old in sdir.iterdir():  # a previous run's secrets must not stay valid
+        if old.is_file():
+            old.unlink()
+    perms = permissions(problem, run, test_channel)
+    creds = {u: Credentials(u, secrets.token_urlsafe(24)) for u in perms}
+    files = {}
+    for u, c in creds.items():
+        files[u] = sdir / f"{u}.secret"
+        _write_private(files[u], json.dumps({"user": c.user, "password": c.password, "run": run}))
+    dictionary = sdir / DICTIONARY
+    _write_private(dictionary, "".join(f"{c.user}:{c.password}\n" for c in creds.values()))
+    acl = sdir / ACL_FILE
+    _write_private(acl, json.dumps(access_control(perms), indent=1))
+    return RunSecrets(sdir, files, dictionary, acl)
+
+
+def router_auth(dictionary: str | Path | None, acl: str | Path | None) -> dict:
+    """Zenoh router config entries for ``--dictionary FILE --acl FILE``."""
+    extra: dict = {}
+    if dictionary is not None:
+        if not os.access(dictionary, os.R_OK):
+            raise UserError(f"--dictionary {dictionary}: cannot read the file")
+        extra["transport/auth/usrpwd/dictionary_file"] = str(Path(dictionary).resolve())
+    if acl is not None:
+        try:
+            extra["access_control"] = json.loads(Path(acl).read_text())
+        except OSError as e:
+            raise UserError(f"--acl {acl}: cannot read the file ({e.strerror or e})") from None
+        except ValueError as e:
+            raise UserError(f"--acl {acl}: not JSON ({e})") from None
+    return extra

@@ -1,0 +1,28 @@
+"""summary.json: the same format for dnpg sim, dnpg run and dnpg baseline."""
+from __future__ import annotations
+
+from dnpg.model.problem import Problem
+from dnpg.store.rundir import gap
+from dnpg.model.exact import optimal_J
+
+
+def reference_values(problem: Problem) -> dict:
+    w = problem.world
+    return {"states": w.n_states, "J_star": optimal_J(w) if w.enumerable else None}
+
+
+def build_summary(problem: Problem, *, mode: str, run: str, rounds: int, J_initial, J_final, wall_s: float,
+                  digests: dict, extra: dict | None = None, J_half_width: dict | None = None) -> dict:
+    """``J_half_width``: {"initial", "final"} 95% Monte Carlo half-widths (0.0 = exact J; default exact)."""
+    ref = reference_values(problem)
+    sc = problem.scenario
+    out = {
+        "run": run, "mode": mode, "scenario": sc.name, "seed": sc.train.seed, "agents": problem.n,
+        "rounds": rounds, "states": ref["states"], "J_initial": J_initial, "J_final": J_final,
+        "J_initial_half_width": (J_half_width or {}).get("initial", 0.0),
+        "J_final_half_width": (J_half_width or {}).get("final", 0.0),
+        "J_star": ref["J_star"], "gap": gap(ref["J_star"], J_initial, J_final), "wall_s": wall_s,
+        "digests": {str(k): v for k, v in sorted(digests.items())},
+    }
+    out.update(extra or {})
+    return out
