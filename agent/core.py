@@ -1,152 +1,267 @@
-"""The agent's sans-IO core: events in, messages out. No sockets, no clocks, no threads.
+"""The agent's sans-IO core: events in, instructions out. No sockets, no clock of its own, no threads.
 
-Round k, as seen by agent i:
-  RoundStart(k)            -> publish Theta(k) = (theta_i(k), W_i)
-  Batch(k) + Reward_i(k)   -> critic step t = 0: publish W_i(0) (if it has neighbours at t)
-  W_j(t) of every in-neighbour j of step t
-                           -> W_i(t+1) by the distributed critic step; publish W_i(t+1) ...
-  after T_c steps          -> actor step with W_i,out -> theta_i(k+1); publish Report(k)
+Round k (Algorithm 1), as seen by agent i:
+
+  RoundStart(k)           -> publish Theta(k) = (theta_i(k), W_i)                       (to the envserver)
+  Batch(k) + Reward_i(k)  -> the critic starts: publish W_i(0) on the key of step 0's phase
+  W_j(t) of every neighbour j of step t
+                          -> W_i(t+1) by the distributed critic step, eqs. (28a)-(28c); publish W_i(t+1)
+  after T_c steps         -> W_i,out (eq. 29), the actor step (eqs. 30, 31) -> theta_i(k+1);
+                             checkpoint, then publish Report(k)                          (to the coordinator)
+
+A neighbour whose W_j(t) does not come within ``runtime.step_timeout_s`` (checked on Tick) or that dies (Live)
+is mixed out of step t: its weight stays on the diagonal, on both ends (DESIGN.md, failure rules).
 The same object runs inside ``dnpg sim`` (in-memory bus) and ``dnpg agent`` (Zenoh shell).
 """
 from __future__ import annotations
 
 import math
-import time
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
 from agent import steps
-from dnpg.wire import protocol as pr
-from dnpg.wire.machine import Emitter, Out
-from dnpg.model.networks import ball_distance, digest
 from dnpg.model.features import action_features, features
-from dnpg.model.problem import Problem, agent_neighbours
+from dnpg.model.networks import ball_distance, digest
+from dnpg.model.problem import Problem, agent_neighbours, agent_phase_neighbours
+from dnpg.wire import protocol as pr
+from dnpg.wire.machine import Checkpoint, CoreBase, Instruction, Notice, Publish, Tick
+from dnpg.wire.routes import agent_of, subscriptions
+
+Row = list[tuple[int, float]]  # (j, a_ij(t)) in sorted j order, i itself included
 
 
-def _agent_set(ids: list[int], n: int) -> bool:
-    return len(set(ids)) == len(ids) and all(1 <= j <= n for j in ids)
+@dataclass
+class Critic:
+    """The round's critic data, fixed once its batch and reward are in (eqs. 28a-28c, 29)."""
+    XX: torch.Tensor         # (T_c, N, d, 2): features of z_t and z'_t
+    X0: torch.Tensor         # (T_c, N, 1, d): x of z_t as the TD term reads it
+    x_max: list[float]       # max_j ||x_j(z_t)||: bounds the TD step's size
+    etas: list[float]        # eta_{c,t}
+    r: list[float]           # r_i(z_t), the agent's own reward
+    started: float           # when step 0 began (the caller's clock)
+    acc: torch.Tensor        # sum_t eta_{c,t} W_i(t): W_i,out's numerator
+    eta_sum: float = 0.0
+    td_abs: float = 0.0
 
 
-class AgentCore(Emitter):
+@dataclass
+class RoundState:
+    """What agent i knows of round k; a new one at every RoundStart."""
+    k: int
+    isolated: frozenset[int]
+    dead: frozenset[int]                  # agents out of this round (not live at its start, or died in it)
+    batch: pr.Batch | None = None
+    reward: pr.Reward | None = None
+    critic: Critic | None = None
+    t: int = -1                           # critic step in progress (-1: not started, T_c: done)
+    waiting_since: float = 0.0            # when step t began waiting for its W_j(t) (its deadline's start)
+    missing: dict[int, frozenset[int]] = field(default_factory=dict)  # step -> neighbours given up on
+
+
+class AgentCore(CoreBase):
     def __init__(self, problem: Problem, agent_id: int, run: str):
-        super().__init__(run, f"agent/{agent_id}")
+        super().__init__(run, "agent", agent_id)
         self.p, self.i = problem, agent_id
         sc = problem.scenario
         self.init = problem.init
+        self.T_c, self.gamma, self.timeout = sc.critic.T_c, sc.env.gamma, sc.runtime.step_timeout_s
+        # the parameters and what survives a round
         self.theta0 = self.init.theta0(agent_id)
         self.theta = self.theta0.clone()
         self.W = self.init.W0.clone()
-        self.T_c, self.gamma = sc.critic.T_c, sc.env.gamma
-        self.round = -1
-        self.isolated: frozenset[int] = frozenset()
-        self.dead: frozenset[int] = frozenset()  # agents out of this round (not live at its start, or died in it)
-        self.resumed_from = -1  # the checkpointed round this process resumed from (-1: a fresh start)
-        self.batch: pr.Batch | None = None
-        self.reward: pr.Reward | None = None
-        self.t = -1  # critic step in progress (-1: not started)
-        self.inbox: dict[tuple[int, int], dict[int, tuple[pr.Tensor, float]]] = {}  # (round, step) -> j -> (W_j(t), dist)
-        self.missing: dict[int, frozenset[int]] = {}  # step -> neighbours given up on (deadline)
         self.done_round = -1
+        self.resumed_from = -1  # the checkpointed round this process resumed from (-1: a fresh start)
         self.stats = {"W_sent": 0, "W_received": 0, "W_mixed": 0, "missed": 0}
-        self.rejected: dict[str, int] = {}  # the shell's rejection counters (shared object), for reports
-        self._rows: dict[tuple, list[tuple[int, float]]] = {}  # mixing rows by (phase, isolated, missing)
-        self.neighbours = frozenset(agent_neighbours(problem, agent_id))  # whose W_j this agent ever mixes
-        self._W0 = self.init.W0.numpy().reshape(problem.n, -1)  # flat blocks: the range check of W_j(t)
-        self._ball_buf = np.empty_like(self._W0)
+        self.r = RoundState(-1, frozenset(), frozenset(), t=self.T_c)
+        # W_j(t) received for steps not yet mixed, also of the next round: (round, step) -> j -> (W_j(t), its distance)
+        self.inbox: dict[tuple[int, int], dict[int, tuple[pr.Vector, float]]] = {}
+        # the topology: whose W this agent ever mixes, and in which phase of the schedule
         sched = problem.schedule
-        self._period = sched.period
-        self._phase_nbrs = [frozenset(g.neighbours(agent_id)) & self.neighbours for g in sched.graphs]
-        self._nbrs: dict[int, tuple[int, ...]] = {}  # id(row) -> the row's neighbours (without i)
-        self.ws = steps.CriticWorkspace(self.init)  # the critic step's buffers (hot path)
+        self.period = sched.period
+        self.neighbours = frozenset(agent_neighbours(problem, agent_id))
+        self.phase_nbrs = [frozenset(g.neighbours(agent_id)) & self.neighbours for g in sched.graphs]
+        self._rows: dict[tuple, Row] = {}  # mixing rows by (phase, isolated, missing pairs)
+        self._nbrs: dict[int, tuple[int, ...]] = {}  # id(row) -> the row's neighbours (i left out)
+        # the range check of W_j(t) and the critic step's buffers (hot path)
+        self._W0 = self.init.W0.numpy().reshape(problem.n, -1)
+        self._ball_buf = np.empty_like(self._W0)
+        self.ws = steps.CriticStep(self.init)
         self._W_shape = list(self.W.shape)
-        self._W_sender = {f"agent/{j}": j for j in range(1, problem.n + 1)}
-        self._W_key = self.keys.W(agent_id)
+        self.on_message.update({"round": self.on_round, "live": self.on_live, "batch": self.on_batch,
+                                "reward": self.on_reward, "W": self.on_W})
+        self.checks.update({"round": self.check_round, "live": self.check_live, "batch": self.check_batch,
+                            "reward": self.check_reward, "W": self.check_W})
+        self.on_event[Tick] = self.on_tick
 
-    # ---- wiring ----------------------------------------------------------------------------
+    def handle(self, event, now: float) -> list[Instruction]:
+        if getattr(event, "kind", None) == "W":  # the hot path, straight to its handler
+            return self.on_W(event, now)
+        with torch.inference_mode():  # no autograd bookkeeping anywhere in the agent
+            return super().handle(event, now)
+
+    @property
+    def round(self) -> int:
+        return self.r.k
+
+    @property
+    def t(self) -> int:
+        return self.r.t
+
     def subscriptions(self) -> list[str]:
-        k = self.keys
-        return [k.round, k.stop, k.live, k.batch, k.reward(self.i)] + [k.W(j) for j in sorted(self.neighbours)]
+        return subscriptions(self.keys, "agent", self.i, agent_phase_neighbours(self.p, self.i))
 
-    # ---- checkpoint (written by the shell after every round; a restarted agent resumes from it) --
+    # ---- checkpoint (by the shell after every round; a restarted agent resumes from it) ---------
     def checkpoint(self) -> dict:
-        """The state at the end of round ``done_round``: theta_i(k+1), W_i(T_c), counters. Nothing else
-        survives a round (W_out's accumulators restart at every round; the agent draws no random numbers)."""
+        """The state at the end of round ``done_round``: theta_i(k+1), W_i(T_c), counters. Nothing else survives
+        a round (W_out's accumulators restart every round; the agent draws no random numbers)."""
         return {"round": self.done_round, "theta": self.theta.numpy().tobytes(), "W": self.W.numpy().tobytes(),
                 "stats": dict(self.stats)}
 
     def restore(self, state: dict) -> None:
-        as_t = lambda b, like: torch.frombuffer(bytearray(b), dtype=torch.float64).reshape(like.shape).clone()
+        as_t = lambda b, like: torch.frombuffer(bytearray(b), dtype=torch.float64).reshape(like.shape).clone()  # noqa: E731
         self.theta, self.W = as_t(state["theta"], self.theta0), as_t(state["W"], self.init.W0)
         self.ws.dist = math.inf  # unknown: the first critic step measures it
-        self.round = self.done_round = self.resumed_from = int(state["round"])
+        self.done_round = self.resumed_from = int(state["round"])
+        self.r = RoundState(self.done_round, frozenset(), frozenset(), t=self.T_c)
         self.stats.update(state["stats"])
 
-    # ---- validation of what decoded fine but does not fit this run ---------------------------
-    def _fits(self, msg: pr.Header) -> str | None:
-        """None if the message fits this run's shapes, ranges and round window, else the rejection reason.
-        Nothing a legitimate peer sends is ever rejected: each window is what the round protocol allows."""
-        world, n, T_c = self.p.world, self.p.n, self.T_c
-        if isinstance(msg, pr.WMsg):
-            v = self._W_verdict(msg)
-            return v if isinstance(v, str) else None
-        elif isinstance(msg, pr.Reward):
-            if msg.r.shape != [T_c] or msg.r.dtype != "<f8":
-                return "shape"
-            if msg.agent != self.i:
-                return "sender"
-            if msg.round != self.round:
-                return "window"
-            if self.reward is not None:
-                return "duplicate"
-            c = self.p.scenario.env
-            r = msg.r.numpy()
-            if r.size and (r.max() > 0.0 or r.min() < -(c.r_cost + c.r_collision)):
-                return "range"  # r_i is 0, -r_cost or -r_cost - (p/N) r_collision
-        elif isinstance(msg, pr.RoundStart):
-            if msg.round <= self.round:
-                return "duplicate"
-            # a later round than the next one is legitimate: a restarted agent resumes from its checkpoint, and an
-            # agent counted out of round k (frozen past its lease) finds the coordinator has moved on; K is the last
-            if msg.round > self.p.scenario.train.rounds:
-                return "window"
-            if not _agent_set(msg.live, n) or not _agent_set(msg.isolated, n):
+    # ---- what fits: pure checks, one per message kind (a misfit is rejected, counted and logged) ----------
+    def check_round(self, msg: pr.RoundStart) -> str | None:
+        if msg.round <= self.round:
+            return "duplicate"
+        # a later round than the next one is legitimate: a restarted agent resumes from its checkpoint, and an agent
+        # counted out of round k (frozen past its lease) finds the coordinator has moved on; K is the last
+        if msg.round > self.p.scenario.train.rounds:
+            return "window"
+        return None if self._agent_set(msg.live) and self._agent_set(msg.isolated) else "range"
+
+    def check_live(self, msg: pr.Live) -> str | None:
+        return None if self._agent_set(msg.live) else "range"
+
+    def check_batch(self, msg: pr.Batch) -> str | None:
+        n, T_c, world = self.p.n, self.T_c, self.p.world
+        want = {"s": [T_c, n], "a": [T_c, n], "s2": [T_c, n], "a2": [T_c, n],
+                "bs": [self.p.scenario.actor.batch, n], "ba": [self.p.scenario.actor.batch, n]}
+        if any(getattr(msg, f).shape != shp or getattr(msg, f).dtype != "<i8" for f, shp in want.items()):
+            return "shape"
+        if msg.round != self.round:
+            return "window"
+        if self.r.batch is not None:
+            return "duplicate"
+        for sf, af in (("s", "a"), ("s2", "a2"), ("bs", "ba")):
+            st, ac = getattr(msg, sf).numpy(), getattr(msg, af).numpy()
+            if st.min() < 0 or st.max() >= world.n_nodes or ac.min() < 0 or (ac >= world.n_actions[st]).any():
                 return "range"
-        elif isinstance(msg, pr.Live):
-            if not _agent_set(msg.live, n):
-                return "range"
-        elif isinstance(msg, pr.Batch):
-            want = {"s": [T_c, n], "a": [T_c, n], "s2": [T_c, n], "a2": [T_c, n],
-                    "bs": [self.p.scenario.actor.batch, n], "ba": [self.p.scenario.actor.batch, n]}
-            if any(getattr(msg, f).shape != shp or getattr(msg, f).dtype != "<i8" for f, shp in want.items()):
-                return "shape"
-            if msg.round != self.round:
-                return "window"
-            if self.batch is not None:
-                return "duplicate"
-            for sf, af in (("s", "a"), ("s2", "a2"), ("bs", "ba")):
-                st, ac = getattr(msg, sf).numpy(), getattr(msg, af).numpy()
-                if st.min() < 0 or st.max() >= world.n_nodes or ac.min() < 0 or (ac >= world.n_actions[st]).any():
-                    return "range"
-                if not world.reachable_mask[np.arange(n), st].all():
-                    return "range"  # a robot where it can never be (no draw of the samplers puts it there)
+            if not world.reachable_mask[np.arange(n), st].all():
+                return "range"  # a robot where it can never be (no draw of the samplers puts it there)
         return None
 
+    def check_reward(self, msg: pr.Reward) -> str | None:
+        if msg.r.shape != [self.T_c] or msg.r.dtype != "<f8":
+            return "shape"
+        if msg.agent != self.i:
+            return "sender"
+        if msg.round != self.round:
+            return "window"
+        if self.r.reward is not None:
+            return "duplicate"
+        c = self.p.scenario.env
+        r = msg.r.numpy()
+        if r.size and (r.max() > 0.0 or r.min() < -(c.r_cost + c.r_collision)):
+            return "range"  # r_i is 0, -r_cost or -r_cost - (p/N) r_collision
+        return None
+
+    def check_W(self, msg: pr.WMsg) -> str | None:
+        v = self._W_verdict(msg)
+        return v if isinstance(v, str) else None
+
+    def _agent_set(self, ids: list[int]) -> bool:
+        return len(set(ids)) == len(ids) and all(1 <= j <= self.p.n for j in ids)
+
+    # ---- round boundaries -------------------------------------------------------------------
+    def on_round(self, msg: pr.RoundStart, now: float) -> list[Instruction]:
+        dead = frozenset(range(1, self.p.n + 1)) - frozenset(msg.live)
+        self.r = RoundState(msg.round, frozenset(msg.isolated), dead, waiting_since=now)
+        self.inbox = {key: v for key, v in self.inbox.items() if key[0] >= msg.round}
+        if self.i in dead:  # not live in this round (e.g. restarted during it): sit it out
+            self._sit_out()
+            return []
+        return [self._publish(self.keys.theta(self.i), pr.Theta, round=msg.round,
+                              theta=pr.Tensor.of(self.theta), W=pr.Tensor.of(self.W))]
+
+    def on_live(self, msg: pr.Live, now: float) -> list[Instruction]:
+        """Agents died during this round: drop their edges from the current step on."""
+        if msg.round != self.round:
+            return []
+        dead = frozenset(range(1, self.p.n + 1)) - frozenset(msg.live)
+        if dead <= self.r.dead:
+            return []
+        self.r.dead = self.r.dead | dead
+        if self.i in dead:  # counted out (frozen past its lease): no actor step, no report this round
+            self._sit_out()
+            return []
+        return self._advance(now)
+
+    def _sit_out(self) -> None:
+        self.r.t, self.done_round = self.T_c, self.round
+
+    # ---- the round's samples: the critic starts once both are in ------------------------------
+    def on_batch(self, msg: pr.Batch, now: float) -> list[Instruction]:
+        self.r.batch = msg
+        return self._start_critic(now)
+
+    def on_reward(self, msg: pr.Reward, now: float) -> list[Instruction]:
+        self.r.reward = msg
+        return self._start_critic(now)
+
+    def _start_critic(self, now: float) -> list[Instruction]:
+        rs = self.r
+        if rs.batch is None or rs.reward is None or rs.t >= 0:
+            return []
+        sc, b, world = self.p.scenario, rs.batch, self.p.world
+        X = features(self.p.feature_name, world, b.s.numpy(), b.a.numpy())
+        X2 = features(self.p.feature_name, world, b.s2.numpy(), b.a2.numpy())
+        XX = torch.stack([X, X2], dim=-1).contiguous()
+        if not sc.critic.warm_start:  # the paper's analysis: every round's critic starts from W'(0)
+            self.W = self.init.W0.clone()
+            self.ws.dist = 0.0
+        rs.critic = Critic(XX=XX, X0=XX[:, :, None, :, 0], x_max=X.norm(dim=-1).amax(-1).tolist(),
+                           etas=[steps.step_size(t, sc.critic.eta_c, sc.critic.schedule, self.gamma)
+                                 for t in range(self.T_c)],
+                           r=rs.reward.r.numpy().tolist(), started=now, acc=torch.zeros_like(self.W))
+        rs.t, rs.waiting_since = 0, now
+        return self._publish_W(self._row(0)) + self._advance(now)
+
+    # ---- the distributed critic step, eqs. (28a)-(28c) -----------------------------------------
+    def on_W(self, msg: pr.WMsg, now: float) -> list[Instruction]:
+        """The hot path: T_c of these per neighbour and round."""
+        v = self._W_verdict(msg)
+        if v is None:
+            return []
+        if isinstance(v, str):
+            return self._reject(v, f"W from {msg.sender}, round {msg.round} step {msg.step}")
+        self.inbox.setdefault((msg.round, msg.step), {})[agent_of(msg.sender)] = (msg.W, v)
+        self.stats["W_received"] += 1
+        with torch.inference_mode():  # no autograd bookkeeping: about 25% off every critic step
+            return self._advance(now)
+
     def _W_verdict(self, msg: pr.WMsg) -> str | float | None:
-        """A W_j(t): the rejection reason, None to drop it (stale, or j is no neighbour of i at step t in the
-        schedule: it can never be mixed, so its values are not even looked at), or, to keep it, its distance
-        max_j ||W_j - W(0)_j|| from the initialisation (the critic step bounds its own distance with it)."""
+        """A W_j(t): the rejection reason; None to drop it unread (stale: a resend, or a step already mixed without
+        it); or, to keep it, its distance max_j ||W_j - W(0)_j|| from the initialisation (the critic step bounds
+        its own distance with it)."""
         if msg.W.shape != self._W_shape or msg.W.dtype != "<f8":
             return "shape"
-        j = self._W_sender.get(msg.sender)
+        j = agent_of(msg.sender)
         if j not in self.neighbours:
             return "sender"
         if msg.round < self.round or (msg.round == self.round and msg.step < max(self.t, 0)):
-            return None  # stale, not an error: every subscriber of W_j gets it, needed at step t or not
+            return None
         if not (msg.round <= self.round + 1 and msg.step < self.T_c):
             return "window"
-        if j not in self._phase_nbrs[(msg.round * self.T_c + msg.step) % self._period]:
-            return None  # for a neighbour of step t' != t (both subscribe to W_j): not an error either
+        if j not in self.phase_nbrs[(msg.round * self.T_c + msg.step) % self.period]:
+            return "phase"  # published on the key of a phase in which j is our neighbour, for a step of another
         if j in self.inbox.get((msg.round, msg.step), ()):
             return "duplicate"  # the first W_j(t) counts; a second one cannot replace it
         dist = ball_distance(msg.W.data, self._W0, self._ball_buf)
@@ -154,184 +269,102 @@ class AgentCore(Emitter):
             return "range"  # every W_j(t) a peer sends is projected onto S_B^W
         return dist
 
-    def _on_W(self, msg: pr.WMsg) -> list[Out]:
-        v = self._W_verdict(msg)
-        if v is None:
-            return []
-        if isinstance(v, str):
-            return self._reject(v)
-        self.inbox.setdefault((msg.round, msg.step), {})[self._W_sender[msg.sender]] = (msg.W, v)
-        self.stats["W_received"] += 1
-        with torch.inference_mode():  # no autograd bookkeeping: about 25% off every critic step
-            return self._advance()
-
-    # ---- events ----------------------------------------------------------------------------
-    def handle(self, msg: pr.Header) -> list[Out]:
-        if msg.kind == "W":  # the hot path: T_c of them per neighbour and round (half of them dropped unread)
-            return self._on_W(msg)
-        with torch.inference_mode():
-            return self._handle(msg)
-
-    def _handle(self, msg: pr.Header) -> list[Out]:
-        reason = self._fits(msg)
-        if reason is not None:
-            return self._reject(reason)
-        if isinstance(msg, pr.RoundStart):
-            return self._on_round(msg)
-        if isinstance(msg, pr.Live):
-            return self._on_live(msg)
-        if isinstance(msg, pr.Batch):
-            if msg.round == self.round and self.batch is None:
-                self.batch = msg
-                return self._maybe_start()
-            return []
-        if isinstance(msg, pr.Reward):
-            if msg.agent == self.i and msg.round == self.round and self.reward is None:
-                self.reward = msg
-                return self._maybe_start()
-            return []
-        return []
-
-    def give_up(self, step: int, agents: set[int]) -> list[Out]:
-        """Deadline for W_j(step) expired: mix without them (their weight stays on the diagonal)."""
-        if step != self.t:
-            return []
-        self.missing[step] = self.missing.get(step, frozenset()) | frozenset(agents)
-        self.stats["missed"] += len(agents)
-        with torch.inference_mode():
-            return self._advance()
-
-    def _on_round(self, msg: pr.RoundStart) -> list[Out]:
-        if msg.round <= self.round:
-            return []
-        self.round = msg.round
-        self.isolated = frozenset(msg.isolated)
-        self.dead = frozenset(range(1, self.p.n + 1)) - frozenset(msg.live)
-        self.batch = self.reward = None
-        self.t = -1
-        self.missing = {}
-        self.inbox = {key: v for key, v in self.inbox.items() if key[0] >= msg.round}
-        if self.i in self.dead:  # not live in this round (e.g. restarted during it): sit it out
-            self.t, self.done_round = self.T_c, self.round
-            return []
-        return [self._out(self.keys.theta(self.i), pr.Theta, round=self.round,
-                          theta=pr.Tensor.of(self.theta), W=pr.Tensor.of(self.W))]
-
-    def _on_live(self, msg: pr.Live) -> list[Out]:
-        """Agents died during this round: drop their edges from the current step on (DESIGN.md, failure rules)."""
-        if msg.round != self.round:
-            return []
-        dead = frozenset(range(1, self.p.n + 1)) - frozenset(msg.live)
-        if dead <= self.dead:
-            return []
-        self.dead = self.dead | dead
-        if self.i in dead:  # counted out (frozen past its lease): no actor step, no report this round
-            self.t, self.done_round = self.T_c, self.round
-            return []
-        return self._advance()
-
-    # ---- the distributed critic step -------------------------------------------------------
-    def _maybe_start(self) -> list[Out]:
-        if self.batch is None or self.reward is None or self.t >= 0:
-            return []
-        sc = self.p.scenario
-        b, world = self.batch, self.p.world
-        X = features(self.p.feature_name, world, b.s.numpy(), b.a.numpy())
-        X2 = features(self.p.feature_name, world, b.s2.numpy(), b.a2.numpy())
-        self.XX = torch.stack([X, X2], dim=-1).contiguous()  # (T_c, N, d, 2): features of z and z'
-        self.X0 = self.XX[:, :, None, :, 0]  # x of z as critic_step's TD term reads it: XX[t][:, None, :, 0]
-        self.x_max = X.norm(dim=-1).amax(-1).tolist()  # max_j ||x_j(z_t)||: bounds the TD step's size
-        self.etas = [steps.step_size(t, sc.critic.eta_c, sc.critic.schedule, self.gamma) for t in range(self.T_c)]
-        self.r = self.reward.r.numpy().tolist()
-        if not sc.critic.warm_start:
-            self.W = self.init.W0.clone()
-            self.ws.dist = 0.0
-        self.acc = torch.zeros_like(self.W)
-        self.eta_sum = 0.0
-        self.td_abs = 0.0
-        self.t0 = time.perf_counter()
-        self.t = 0
-        return self._publish_W(self._row(0)) + self._advance()
-
-    def _row(self, t: int) -> list[tuple[int, float]]:
-        sched = self.p.schedule
-        phase = (self.round * self.T_c + t) % sched.period
-        gone = self.missing.get(t)
-        if self.dead:  # hot path: no set is built while nobody is dead or missing
-            gone = self.dead | gone if gone else self.dead
+    def _row(self, t: int) -> Row:
+        """Agent i's row of the mixing matrix A(t): the schedule's Metropolis weights without the isolated, the
+        dead and the neighbours given up on at step t (their weight goes to both diagonals)."""
+        rs = self.r
+        phase = (rs.k * self.T_c + t) % self.period
+        gone = rs.missing.get(t)
+        if rs.dead:  # hot path: no set is built while nobody is dead or missing
+            gone = rs.dead | gone if gone else rs.dead
         missing = frozenset((min(self.i, j), max(self.i, j)) for j in gone if j != self.i) if gone else frozenset()
-        key = (phase, self.isolated, missing)
+        key = (phase, rs.isolated, missing)
         row = self._rows.get(key)
         if row is None:
-            row = self._rows[key] = sched.mixing_row(self.i, phase, self.isolated, missing)
+            row = self._rows[key] = self.p.schedule.mixing_row(self.i, phase, rs.isolated, missing)
             self._nbrs[id(row)] = tuple(j for j, _ in row if j != self.i)
         return row
 
-    def _publish_W(self, row: list[tuple[int, float]]) -> list[Out]:
+    def _advance(self, now: float) -> list[Instruction]:
+        """Every critic step whose W_j(t) are all in, then (after step T_c - 1) the actor step."""
+        rs, c, out = self.r, self.r.critic, []
+        while 0 <= rs.t < self.T_c:
+            t, row = rs.t, self._row(rs.t)
+            got = self.inbox.get((rs.k, t), {})
+            nbrs = self._nbrs[id(row)]
+            if any(j not in got for j in nbrs):
+                break
+            self.inbox.pop((rs.k, t), None)
+            Ws = [self.W if j == self.i else got[j][0].view() for j, _ in row]  # read-only views of message bytes
+            far = max((got[j][1] for j in nbrs), default=0.0)  # the neighbours' distances from W(0)
+            eta = c.etas[t]
+            self.stats["W_mixed"] += len(nbrs)
+            c.acc.add_(self.W, alpha=eta)  # W_i,out accumulates W_i(t), t = 0..T_c-1 (eq. 29)
+            c.eta_sum += eta
+            self.W, delta = self.ws.step(row, Ws, self.W, c.XX[t], c.X0[t], c.r[t], eta, self.gamma, far, c.x_max[t])
+            c.td_abs += abs(delta)
+            rs.t, rs.waiting_since = t + 1, now
+            if rs.t < self.T_c:
+                out += self._publish_W(self._row(rs.t))
+        if rs.t == self.T_c and self.done_round < rs.k:
+            out += self._actor(now)
+        return out
+
+    def _publish_W(self, row: Row) -> list[Instruction]:
+        """W_i(t) on the key of step t's phase: it reaches the neighbours of step t only."""
         if len(row) == 1:
-            return []  # nobody listens at this step
+            return []  # nobody mixes it at this step
         self.stats["W_sent"] += 1
-        self.seq += 1  # as Emitter._out, minus its per-call overhead (hot path)
-        return [Out(self._W_key, pr.w_message(self.keys.run, self.sender, self.round, self.t, self.seq,
-                                              self.W.numpy().tobytes(), self._W_shape))]
+        self.seq += 1
+        rs = self.r
+        phase = (rs.k * self.T_c + rs.t) % self.period
+        return [Publish(self.keys.W(self.i, phase),
+                        pr.w_message(self.keys.run, self.sender, rs.k, rs.t, self.seq, self.W.numpy().tobytes(),
+                                     self._W_shape))]
+
+    def on_tick(self, ev: Tick, now: float) -> list[Instruction]:
+        """The deadline of step t: neighbours whose W_j(t) has not come are mixed out of it."""
+        waiting = self.waiting_for()
+        if not waiting or now - self.r.waiting_since <= self.timeout:
+            return []
+        note = Notice(f"round {self.round} step {self.t}: no W from {sorted(waiting)} within {self.timeout:.1f} s; "
+                      f"mixing without them")
+        return [note] + self.give_up(self.t, waiting, now)
 
     def waiting_for(self) -> set[int]:
         """Neighbours whose W_j(t) the current step still needs."""
-        if self.t < 0 or self.t >= self.T_c:
+        rs = self.r
+        if rs.critic is None or not 0 <= rs.t < self.T_c:
             return set()
-        return self._missing_from(self._row(self.t))
+        have = self.inbox.get((rs.k, rs.t), {})
+        return {j for j in self._nbrs[id(self._row(rs.t))] if j not in have}
 
-    def _missing_from(self, row: list[tuple[int, float]]) -> set[int]:
-        have = self.inbox.get((self.round, self.t), {})
-        return {j for j in self._nbrs[id(row)] if j not in have}
+    def give_up(self, step: int, agents: set[int], now: float) -> list[Instruction]:
+        """Mix step ``step`` without ``agents`` (their weight stays on the diagonal)."""
+        rs = self.r
+        if step != rs.t:
+            return []
+        rs.missing[step] = rs.missing.get(step, frozenset()) | frozenset(agents)
+        self.stats["missed"] += len(agents)
+        rs.waiting_since = now
+        return self._advance(now)
 
-    def _advance(self) -> list[Out]:
-        out: list[Out] = []
-        while 0 <= self.t < self.T_c:
-            t, row = self.t, self._row(self.t)
-            got = self.inbox.get((self.round, t), {})
-            if any(j not in got for j in self._nbrs[id(row)]):
-                break
-            self.inbox.pop((self.round, t), None)
-            # steps.critic_step(row, {j: W_j}, i, XX[t], ...) on preallocated buffers (bitwise the same);
-            # neighbours' W_j(t) are read-only views of the message bytes
-            Ws = [self.W if j == self.i else got[j][0].view() for j, _ in row]
-            far = max((got[j][1] for j in self._nbrs[id(row)]), default=0.0)  # neighbours' distances from W(0)
-            eta = self.etas[t]
-            self.stats["W_mixed"] += len(row) - 1
-            self.acc.add_(self.W, alpha=eta)  # W_i,out accumulates W_i(t), t = 0..T_c-1
-            self.eta_sum += eta
-            self.W, delta = self.ws.step(row, Ws, self.W, self.XX[t], self.X0[t], self.r[t], eta, self.gamma, far,
-                                         self.x_max[t])
-            self.td_abs += abs(delta)
-            self.t = t + 1
-            if self.t < self.T_c:
-                out += self._publish_W(self._row(self.t))
-        if self.t == self.T_c and self.done_round < self.round:
-            out += self._actor()
-        return out
-
-    def _take_resumed(self) -> int:
-        r, self.resumed_from = self.resumed_from, -1
-        return r
-
-    # ---- the decentralized actor step ------------------------------------------------------
-    def _actor(self) -> list[Out]:
-        t1 = time.perf_counter()
-        sc, b, world = self.p.scenario, self.batch, self.p.world
-        bs, ba = b.bs.numpy(), b.ba.numpy()
-        W_out = steps.weighted_output(self.acc, self.eta_sum)
+    # ---- the decentralized actor step, eqs. (29)-(31) -------------------------------------------
+    def _actor(self, now: float) -> list[Instruction]:
+        rs, c, sc, world = self.r, self.r.critic, self.p.scenario, self.p.world
+        bs, ba = rs.batch.bs.numpy(), rs.batch.ba.numpy()
+        W_out = steps.weighted_output(c.acc, c.eta_sum)
         X = features(self.p.feature_name, world, bs, ba)
         Xa = action_features(self.p.feature_name, world, bs)
         valid = torch.from_numpy(world.valid(bs))
         g = steps.actor_gradient(self.i, self.theta, W_out, X, Xa, valid, torch.from_numpy(ba), self.init,
                                  sc.actor.estimator)
-        if self.round >= sc.actor.warmup:  # warm-up rounds evaluate the initial policy only
+        if rs.k >= sc.actor.warmup:  # warm-up rounds evaluate the initial policy only
             self.theta = steps.actor_step(self.theta, self.theta0, g, sc.actor.eta_a, self.init.radius)
-        self.done_round = self.round
-        t2 = time.perf_counter()
-        return [self._out(self.keys.report(self.i), pr.Report, round=self.round, td_error=self.td_abs / self.T_c,
-                          critic_s=t1 - self.t0, actor_s=t2 - t1, missed=self.stats["missed"],
-                          W_mixed=self.stats["W_mixed"], resumed_from=self._take_resumed(),
-                          rejected=dict(self.rejected),
-                          theta_digest=digest(self.theta), W_digest=digest(self.W))]
+        self.done_round = rs.k
+        resumed, self.resumed_from = self.resumed_from, -1
+        return [Checkpoint(self.checkpoint()),  # the round is done: checkpoint, then report
+                self._publish(self.keys.report(self.i), pr.Report, round=rs.k, td_error=c.td_abs / self.T_c,
+                              critic_s=max(now - c.started, 0.0), missed=self.stats["missed"],
+                              W_mixed=self.stats["W_mixed"], resumed_from=resumed, rejected=dict(self.rejected),
+                              theta_digest=digest(self.theta), W_digest=digest(self.W))]

@@ -3,22 +3,22 @@ from __future__ import annotations
 
 import logging
 import os
-import time
 from pathlib import Path
 
+from agent.core import AgentCore
 from dnpg.errors import UserError
-from dnpg.net.process import _lease_ms, _profiler, load_run, setup_logging
+from dnpg.net.node import Node
+from dnpg.net.process import lease_ms, load_run, setup_logging
 from dnpg.net.security import client_auth
+from dnpg.store.checkpoint import Checkpoints
 from dnpg.wire import protocol as pr
+from dnpg.wire.machine import Checkpoint
 
 log = logging.getLogger("dnpg")
 
 
 def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None = None,
                secret: Path | None = None) -> int:
-    from agent.core import AgentCore
-    from dnpg.net.node import Node
-    from dnpg.store.checkpoint import Checkpoints
     problem, run = load_run(run_dir, run)
     auth = client_auth(secret)  # a missing or unreadable secret file: one line, exit 2, before anything else
     if not 1 <= agent_id <= problem.n:
@@ -30,45 +30,16 @@ def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None
     if state is not None:
         core.restore(state)
         log.info("resumed from checkpoint of round %d; rejoining at the next round boundary", core.round)
-    timeout = problem.scenario.runtime.step_timeout_s
     # a Resend republishes the last period + 1 W_i(t): the one a stuck neighbour waits for is among them
     w_keep = min(problem.schedule.period, problem.scenario.critic.T_c) + 1
-    node = Node(core, "agent", agent_id, connect, run, lease_ms=_lease_ms(problem), extra_json5=auth, replay=True,
-                w_keep=w_keep)
-    since = {"step": (core.round, core.t), "at": time.monotonic()}
-
-    def handle_outs(outs: list) -> list:
-        if any(isinstance(o.msg, pr.Report) for o in outs):  # the round is done: checkpoint, then report
-            ckpt.write(core.checkpoint())
-        return outs
-
-    def handle(msg) -> list:
-        return handle_outs(core.handle(msg))
-
-    def tick() -> list:
-        now, step = time.monotonic(), (core.round, core.t)
-        if step != since["step"]:
-            since.update(step=step, at=now)
-            return []
-        waiting = core.waiting_for()
-        if waiting and now - since["at"] > timeout:
-            log.warning("round %d step %d: no W from %s within %.1f s; mixing without them",
-                        core.round, core.t, sorted(waiting), timeout)
-            since["at"] = now
-            return handle_outs(core.give_up(core.t, waiting))
-        return []
-
+    node = Node(core, connect, run, max_bytes=pr.message_cap(problem), lease_ms=lease_ms(problem),
+                extra_json5=auth, on={Checkpoint: lambda ins: ckpt.write(ins.state)}, replay=True, w_keep=w_keep)
     try:
-        node.announce()
-        prof = _profiler()
-        node.loop_inline(handle, tick, interval=0.1)  # tick only checks the step deadline (seconds)
-        if prof is not None:
-            prof.disable()
-            prof.dump_stats(f"{os.environ['DNPG_PROFILE']}.agent-{agent_id}")
+        done = node.serve()
         cpu = os.times()
         log.info("stopped (%s) after round %d; W sent %d, received %d, mixed %d; cpu user %.2f s sys %.2f s",
-                 node.stopped_by, core.round, core.stats["W_sent"], core.stats["W_received"], core.stats["W_mixed"],
-                 cpu.user, cpu.system)
+                 done.reason if done else "signal", core.round, core.stats["W_sent"], core.stats["W_received"],
+                 core.stats["W_mixed"], cpu.user, cpu.system)
     finally:
         node.close()
     return 0

@@ -1,6 +1,11 @@
-"""The agent's steps of Algorithm 1, named after the paper, each citing its equation.
+"""The agent's steps of Algorithm 1, named after the paper, each citing its equation (numbers as the paper's
+LaTeX source numbers them).
 
-Pure functions of torch float64 tensors: the agent core (both modes) calls exactly these.
+The distributed critic step, eqs. (28a)-(28c), is :class:`CriticStep`: td_semigradient, consensus_mix and the
+projection on preallocated buffers (the hot path). Its specification -- the same three steps written plainly, as
+the paper writes them -- is ``tests/reference.py``, and ``tests/test_hotpath.py`` holds the two to the same bits.
+The rest are pure functions of torch float64 tensors: W_i,out (eq. 29), the actor's gradient estimate (eq. 30)
+and its projected ascent step (eq. 31). The agent core (both modes) calls exactly these.
 """
 from __future__ import annotations
 
@@ -11,40 +16,11 @@ import torch
 from dnpg.model import networks as nw
 
 
-def td_semigradient(W: torch.Tensor, xx: torch.Tensor, r: float, gamma: float,
-                    init: nw.Init) -> tuple[torch.Tensor, float]:
-    """g_i(t) = delta_i(t) grad_W Q_i(z; W_i(t)) with the agent's OWN reward (eq. theTDlearningindistributedneuralTDalgorithm1).
-
-    delta_i = Q_i(z; W_i) - (1-gamma) r_i(z) - gamma Q_i(z'; W_i). ``xx`` (N, d, 2) stacks the
-    features of z and z'. grad_W Q_i(z) has rows (mN)^-p b_r 1{W_r^T x > 0} x_block(r), so g is
-    returned factored as ``coef`` (N, m) with g = coef (outer) x: one outer product, applied later.
-    """
-    pre = torch.bmm(W, xx)  # (N, m, 2): W_r^T x and W_r^T x'
-    q, q2 = (init.sb.unsqueeze(-1) * pre.clamp_min(0.0)).sum((0, 1)).tolist()
-    delta = q - (1.0 - gamma) * r - gamma * q2
-    return init.sb * (pre[:, :, 0] > 0) * delta, delta
-
-
-def consensus_mix(row: list[tuple[int, float]], Ws: dict[int, torch.Tensor]) -> torch.Tensor:
-    """sum_{j in N_i(t)} a_ij(t) W_j(t), summed in the order of ``row`` (sorted j) (eq. theTDlearningindistributedneuralTDalgorithm)."""
-    (j0, a0), rest = row[0], row[1:]
-    out = torch.mul(Ws[j0], a0)
-    for j, a in rest:
-        out.add_(Ws[j], alpha=a)
-    return out
-
-
-def critic_step(row: list[tuple[int, float]], Ws: dict[int, torch.Tensor], own: int, xx: torch.Tensor,
-                r: float, eta: float, gamma: float, init: nw.Init) -> tuple[torch.Tensor, float]:
-    """W_i(t+1) = Proj_{S_B^W}( sum_j a_ij W_j(t) - eta_{c,t} g_i(t) ) (eqs. theTDlearning... and theproject...)."""
-    coef, delta = td_semigradient(Ws[own], xx, r, gamma, init)
-    mixed = consensus_mix(row, Ws).addcmul_(coef.unsqueeze(-1), xx[:, None, :, 0], value=-eta)
-    return nw.project_blocks(mixed, init), delta
-
-
-class CriticWorkspace:
-    """``critic_step`` with preallocated buffers: the same torch operations on the same layouts in the same order
-    (so bitwise the same W_i(t+1) and delta_i), minus the allocations and Python overhead of the hot loop.
+class CriticStep:
+    """W_i(t+1) = Proj_{S_B^W}( sum_j a_ij(t) W_j(t) - eta_{c,t} g_i(t) ), g_i(t) = delta_i(t) grad_W Q_i(z; W_i(t))
+    (eqs. 28a-28c), on preallocated buffers: the torch operations of the reference (tests/reference.py) on the same
+    layouts in the same order -- so bitwise the same W_i(t+1) and delta_i -- without the allocations and Python
+    overhead of the hot loop.
 
     ``step`` returns W_i(t+1) in one of two alternating mix buffers (never the one holding ``own``), or a new
     tensor when a block had to be projected; the caller keeps it until the next step.
@@ -73,16 +49,17 @@ class CriticWorkspace:
     def step(self, row: list[tuple[int, float]], Ws: list[torch.Tensor], own: torch.Tensor, xx: torch.Tensor,
              x0: torch.Tensor, r: float, eta: float, gamma: float, far: float = math.inf,
              x_max: float = math.inf) -> tuple[torch.Tensor, float]:
-        """critic_step(row, {j: W_j}, i, xx, ...) with ``Ws`` the W_j in ``row`` order (``own`` = W_i among them),
-        ``x0`` = ``xx[:, None, :, 0]``, ``far`` >= the neighbours' max_j ||W_k,j - W(0)_j|| and
-        ``x_max`` >= max_j ||x_j|| (their defaults always run the projection test)."""
-        # td_semigradient
+        """One critic step of agent i: ``row`` its (j, a_ij(t)) in sorted j order, ``Ws`` the W_j(t) in ``row`` order
+        (``own`` = W_i(t) among them), ``xx`` (N, d, 2) the features of z and z', ``x0`` = ``xx[:, None, :, 0]``,
+        ``r`` its own reward r_i(z), ``far`` >= the neighbours' max_j ||W_k,j - W(0)_j|| and ``x_max`` >=
+        max_j ||x_j|| (their defaults always run the projection test). Returns (W_i(t+1), delta_i(t))."""
+        # td_semigradient (eq. 28a): delta_i = Q_i(z) - (1-gamma) r_i(z) - gamma Q_i(z'), g_i = coef (outer) x
         pre = torch.bmm(own, xx, out=self.pre)
         relu = torch.clamp_min(pre, 0.0, out=self.relu).mul_(self.sb3)
         q, q2 = torch.sum(relu, (0, 1), out=self.q).tolist()
         delta = q - (1.0 - gamma) * r - gamma * q2
         torch.mul(self.init.sb, torch.gt(self.pre0, 0, out=self.mask), out=self.coef).mul_(delta)
-        # consensus_mix, in row order, then the TD step
+        # consensus_mix (eq. 28b), in row order, then the TD step -eta_{c,t} g_i(t)
         out = self.mix[1] if own is self.mix[0] else self.mix[0]
         torch.mul(Ws[0], row[0][1], out=out)
         for k in range(1, len(row)):
@@ -92,7 +69,7 @@ class CriticWorkspace:
         if bound <= self.radius * (1.0 - self.SLACK):
             self.dist = bound
             return out, delta
-        # project_blocks: max over blocks of the squared distance decides (sqrt is monotone and correctly rounded)
+        # the projection (eq. 28c): max over blocks of the squared distance decides (sqrt is monotone, correctly rounded)
         self.tests += 1
         diff = torch.sub(out, self.init.W0, out=self.diff)
         norm2 = torch.sum(torch.square(diff, out=self.sq), (1, 2), out=self.norm2)
@@ -112,13 +89,13 @@ def step_size(t: int, eta: float, schedule: str, gamma: float) -> float:
 
 
 def weighted_output(acc: torch.Tensor, eta_sum: float) -> torch.Tensor:
-    """W_i,out = sum_t eta_{c,t} W_i(t) / sum_t eta_{c,t}, t = 0..T_c-1 (eq. theQiout)."""
+    """W_i,out = sum_t eta_{c,t} W_i(t) / sum_t eta_{c,t}, t = 0..T_c-1 (eq. 29)."""
     return acc / eta_sum
 
 
 def actor_gradient(i: int, theta: torch.Tensor, W_out: torch.Tensor, X: torch.Tensor, Xa: torch.Tensor,
                    valid: torch.Tensor, a: torch.Tensor, init: nw.Init, estimator: str) -> torch.Tensor:
-    """(1/|B|) sum_b Q_i,out(z_b) grad log pi_i(a_i,b | s_b) (eq. thesetimationofJpiTheta).
+    """(1/|B|) sum_b Q_i,out(z_b) grad log pi_i(a_i,b | s_b) (eq. 30).
 
     X (B, N, d): features of z_b; Xa (B, N, A, d): every robot's features for every local action;
     valid (B, N, A); a (B, N). estimator "baseline" subtracts E_{a'~pi_i} Q_i(s, a', a_-i)
@@ -140,5 +117,5 @@ def actor_gradient(i: int, theta: torch.Tensor, W_out: torch.Tensor, X: torch.Te
 
 def actor_step(theta: torch.Tensor, theta0: torch.Tensor, grad: torch.Tensor, eta_a: float,
                radius: float) -> torch.Tensor:
-    """theta_i(k+1) = Proj_{S_i,B^theta}(theta_i(k) + eta_a grad) (eq. theupdateofpolicyparameter)."""
+    """theta_i(k+1) = Proj_{S_i,B^theta}(theta_i(k) + eta_a grad) (eq. 31)."""
     return nw.project_ball(theta + eta_a * grad, theta0, radius)

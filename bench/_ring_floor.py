@@ -3,7 +3,7 @@
 The raw ring averages bare vectors. This variant does, per step and neighbour, what every dnpg agent
 must do with a W_j(t) whatever its protocol: decode it with dnpg's codec (msgpack, the W model's field
 checks, isfinite), check it against its key (run, sender), measure its distance from W(0) (the range
-check of S_B^W), and, once both neighbours are in, the critic step of ``agent.steps.CriticWorkspace``
+check of S_B^W), and, once both neighbours are in, the critic step of ``agent.steps.CriticStep``
 (the TD semi-gradient, the mix in row order, the bound or the projection) and the encoding of
 W_i(t+1). It leaves out the agent's protocol state machine (rounds, inbox, deadlines, W_out, stats):
 ``bench/consensus.py`` reports dnpg against this floor and the floor against the raw ring, which
@@ -23,6 +23,7 @@ import torch
 from agent import steps
 from dnpg.model.networks import ball_distance
 from dnpg.wire import protocol as pr
+from dnpg.wire import routes
 from dnpg.model.config import load_scenario
 from dnpg.model.features import features
 from dnpg.model.problem import Problem
@@ -49,12 +50,12 @@ class FloorRing:
         if self.p.n != n:
             raise ValueError(f"{scenario}: {self.p.n} agents, the ring has {n}")
         self.i = i
-        self.keys, self.sender = pr.Keys(run_id), f"agent/{i + 1}"
+        self.keys, self.sender = routes.Keys(run_id), f"agent/{i + 1}"
         self.cap = pr.message_cap(self.p)
         init = self.p.init
         self.W0 = init.W0.numpy().reshape(n, -1)
         self.buf_np = np.empty_like(self.W0)
-        self.ws = steps.CriticWorkspace(init)
+        self.ws = steps.CriticStep(init)
         self.W = init.W0.clone()
         self.shape = list(self.W.shape)
         world = self.p.world
@@ -69,7 +70,7 @@ class FloorRing:
         self.rejected = 0
 
     def key(self, j: int) -> str:
-        return self.keys.W(j + 1)
+        return self.keys.W(j + 1, 0)  # a ring: one phase
 
     def message(self, t: int) -> bytes:
         """W_i(t), encoded as the agent encodes it."""
@@ -84,7 +85,7 @@ class FloorRing:
             return self.ring.keep(step, j, (W, dist))
         try:
             msg = pr.decode(data, self.cap)
-            pr.check(self.keys, key, msg)
+            routes.check(self.keys, key, msg)
         except pr.ProtocolError:
             self.rejected += 1
             return

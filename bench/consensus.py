@@ -8,7 +8,7 @@ vectors) with the payload of dnpg's W_i at that N; (2) a real ``dnpg run`` with 
 the ring topology and T_c critic steps per round (J is evaluated only at the start and the end);
 (3) the raw ring again; (4) the *floor* ring (bench/_ring_floor.py): the raw ring's processes doing,
 per step, the work no dnpg agent can skip -- decode and check both W_j(t) with dnpg's codec, their range
-check, the critic step of agent.steps.CriticWorkspace, the encoding of W_i(t+1) -- and nothing of the
+check, the critic step of agent.steps.CriticStep, the encoding of W_i(t+1) -- and nothing of the
 agent's protocol state machine; with ``--floor-parts`` (5, 6) the floor with only its codec, only its
 critic step; with ``--no-auth-too`` (7) the same ``dnpg run --no-auth`` (what authentication and access
 control cost). floor / raw is what the stack (torch, msgpack, the checks) costs; dnpg / floor is what

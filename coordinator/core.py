@@ -6,32 +6,47 @@ metrics.jsonl is complete when Eval(k+1) (J of theta(k+1)) and the reports of ro
 agents are in. After round K-1 it starts the final round K (agents publish theta(K), the
 envserver evaluates it, nobody trains) and then publishes Stop.
 
-Liveness comes from outside (the shell watches Zenoh liveliness tokens): ``agent_down`` /
-``agent_up``. A restarted agent rejoins at the next round boundary. Isolation is a plan over
-rounds (``topology.isolate``, ``[[faults]]`` isolate/heal, live ``Control`` requests) applied at
-round boundaries. ``tick`` re-requests a stalled round (``Resend``) so that nothing lost while a
-process or the router was down is waited for forever.
+Liveness comes from Token and Link events (the shell watches Zenoh liveliness tokens and its router link;
+``dnpg sim`` announces every process at once): round 0 starts once the envserver and every agent are
+announced (``runtime.start_timeout_s``), ``coordinator.liveness`` decides who died (``agent_down``) and who
+came back (``agent_up``, rejoining at the next round boundary). Isolation is a plan over rounds
+(``topology.isolate``, ``[[faults]]`` isolate/heal, live ``Control`` requests) applied at round boundaries.
+On Tick it re-requests a stalled round (``Resend``), so that nothing lost while a process or the router was
+down is waited for forever, and gives up (Finished, exit 4) when no row came for ``runtime.round_timeout_s``.
+
+Every event's instructions end the same way (``_conclude``): new metrics rows (Rows), at a round boundary or
+a fault event a Checkpoint and the Status, the messages, and once row K-1 and J(theta(K)) are in,
+Finished (what summary.json is made of) before the Stop it publishes.
 """
 from __future__ import annotations
 
 import math
 import statistics
 
-from dnpg.wire import protocol as pr
-from dnpg.wire.machine import Emitter, Out
-from dnpg.model.problem import Problem
 from coordinator.isolation import IsolationPlan
+from coordinator.liveness import Liveness
+from dnpg.model.problem import Problem
+from dnpg.wire import protocol as pr
+from dnpg.wire.machine import (Checkpoint, CoreBase, Finished, Instruction, Link, Notice, Publish, Rows, Status,
+                               Tick, Token)
+from dnpg.wire.routes import agent_of, subscriptions
+
+EXIT_PEER_LOST = 3   # not every process announced itself within runtime.start_timeout_s
+EXIT_STALLED = 4     # no round completed within runtime.round_timeout_s
 
 
-class CoordCore(Emitter):
+class CoordCore(CoreBase):
     def __init__(self, problem: Problem, run: str):
         super().__init__(run, "coord")
         self.p = problem
-        sc = problem.scenario
+        self.sc = sc = problem.scenario
         self.K = sc.train.rounds
         self.n = problem.n
         self.resend_s = sc.runtime.resend_s
-        self.alive: set[int] = set(range(1, problem.n + 1))  # the shell replaces this from liveliness tokens
+        self.alive: set[int] = set(range(1, problem.n + 1))  # set from the tokens present when round 0 starts
+        self.liveness = Liveness(problem.n)
+        self.first_seen: float | None = None  # the first event (the start timeout runs from it)
+        self.last_row_at = 0.0  # the last time a row was written (the stall timeout runs from it)
         self.plan = IsolationPlan(sc.topology.isolate, sc.faults)
         self.round = -1
         self.round_live: dict[int, list[int]] = {}
@@ -41,7 +56,6 @@ class CoordCore(Emitter):
         self.max_stall = 0.0
         self.reports: dict[int, dict[int, pr.Report]] = {}
         self.evals: dict[int, pr.Eval] = {}
-        self.rows: list[dict] = []  # drained by the shell (written to metrics.jsonl)
         self.written = -1
         self.t_start: float | None = None
         self.t_progress = 0.0
@@ -54,18 +68,31 @@ class CoordCore(Emitter):
         self.J_initial: float | None = None
         self.J_final: float | None = None
         self.last_J: float | None = None
-        self.rejected: dict[str, int] = {}  # misfit messages (the shell shares its counter here)
         self.J_half_width = {"initial": 0.0, "final": 0.0}  # 95% Monte Carlo half-widths (0: exact J)
+        self.marked: tuple | None = None  # (round, events) at the last checkpoint
+        self.on_message.update({"report": self.on_report, "eval": self.on_eval, "control": self.on_control})
+        self.checks.update({"report": self.check_report, "eval": self.check_eval})
+        self.on_event.update({Tick: self.on_tick, Token: self.on_token, Link: self.on_link})
 
     def subscriptions(self) -> list[str]:
-        return [self.keys.report("*"), self.keys.eval, self.keys.control("request")]
+        return subscriptions(self.keys, "coord")
+
+    def handle(self, event, now: float) -> list[Instruction]:
+        if self.first_seen is None:
+            self.first_seen = now
+        return self._conclude(super().handle(event, now), now)
 
     # ---- rounds ------------------------------------------------------------------------------
-    def start(self, now: float) -> list[Out]:
-        self.t_start = now
+    def _start(self, now: float) -> list[Instruction]:
+        """Round 0, once the envserver and every agent are announced (or, resumed, the round it was in)."""
+        self.t_start = self.last_row_at = now
+        self.alive = {i for i in range(1, self.n + 1) if self.liveness.present(f"agent/{i}")}
         return self._start_round(0, now)
 
-    def _start_round(self, k: int, now: float) -> list[Out]:
+    def _announced(self) -> list[str]:
+        return [w for w in ["env/0", *(f"agent/{i}" for i in range(1, self.n + 1))] if not self.liveness.present(w)]
+
+    def _start_round(self, k: int, now: float) -> list[Instruction]:
         self.round = k
         self._progress(now)
         live = sorted(self.alive)
@@ -82,80 +109,114 @@ class CoordCore(Emitter):
         self.round_live[k], self.round_iso[k], self.round_t[k] = live, iso, [now, math.nan]
         return [self._round_msg(k)]
 
-    def _round_msg(self, k: int) -> Out:
-        return self._out(self.keys.round, pr.RoundStart, round=k, live=self.round_live[k],
+    def _round_msg(self, k: int) -> Publish:
+        return self._publish(self.keys.round, pr.RoundStart, round=k, live=self.round_live[k],
                          isolated=self.round_iso[k], final=k >= self.K)
 
     def _complete(self, k: int) -> bool:
         return k in self.round_live and set(self.round_live[k]) <= self.reports.get(k, {}).keys()
 
-    def _maybe_next(self, now: float) -> list[Out]:
+    def _maybe_next(self, now: float) -> list[Instruction]:
         if self.round < self.K and self.pending_start is None and self._complete(self.round):
             t = self.round_t[self.round]
             t[1] = now
             return self._start_round(self.round + 1, now)
         return []
 
-    def _fits(self, msg: pr.Header) -> str | None:
-        """None if a Report / Eval fits the round protocol (sender, round window, no duplicate), else why not."""
-        if isinstance(msg, pr.Report):
-            i = int(msg.sender.split("/")[1])
-            if not 1 <= i <= self.n:
-                return "sender"
-            if msg.round != self.round:
-                return "window"  # round k+1 starts only once every Report(k) is in
-            if i in self.reports.get(msg.round, {}):
-                return "duplicate"
-        elif isinstance(msg, pr.Eval):
-            if not self.round - 1 <= msg.round <= self.round:
-                return "window"  # Eval(k) follows RoundStart(k); it may trail the reports of round k
-            if msg.round in self.evals or msg.round <= self.written:
-                return "duplicate"  # Eval(k+1) completes row k: anything at or below a written row is old
-            if len(msg.forward_prob) not in (0, self.p.n):
-                return "shape"
-        return None
+    # ---- reports, evaluations, control requests ---------------------------------------------------
+    def check_report(self, msg: pr.Report) -> str | None:
+        i = agent_of(msg.sender)
+        if not 1 <= i <= self.n:
+            return "sender"
+        if msg.round != self.round:
+            return "window"  # round k+1 starts only once every Report(k) is in
+        return "duplicate" if i in self.reports.get(msg.round, {}) else None
 
-    def handle(self, msg: pr.Header, now: float) -> list[Out]:
-        out: list[Out] = []
-        reason = self._fits(msg)
-        if reason is not None:
-            return self._reject(reason)
-        if isinstance(msg, pr.Report):
-            i = int(msg.sender.split("/")[1])
-            self.reports.setdefault(msg.round, {})[i] = msg
-            self.last_digests[i] = {"theta": msg.theta_digest, "W": msg.W_digest}
-            self.agent_stats[i] = {"W_mixed": msg.W_mixed, "missed": msg.missed}
-            if msg.resumed_from >= 0:
-                self._event(msg.round, now, "resumed", agents=[i], checkpoint_round=msg.resumed_from)
-            self._progress(now)
-            out += self._maybe_next(now)
-        elif isinstance(msg, pr.Eval):
-            self.evals[msg.round] = msg
-            if msg.round == 0:
-                self.J_initial = msg.J
-                self.J_half_width["initial"] = msg.J_half_width
-            if msg.J is not None:
-                self.last_J = msg.J
-            self._progress(now)
-        elif isinstance(msg, pr.Control):
-            return self._control(msg, now)
-        else:
-            return []
-        self._rows(now)
-        if self.written == self.K - 1 and self.K in self.evals and not self.finished:
+    def check_eval(self, msg: pr.Eval) -> str | None:
+        if not self.round - 1 <= msg.round <= self.round:
+            return "window"  # Eval(k) follows RoundStart(k); it may trail the reports of round k
+        if msg.round in self.evals or msg.round <= self.written:
+            return "duplicate"  # Eval(k+1) completes row k: anything at or below a written row is old
+        return "shape" if len(msg.forward_prob) not in (0, self.p.n) else None
+
+    def on_report(self, msg: pr.Report, now: float) -> list[Instruction]:
+        i = agent_of(msg.sender)
+        self.reports.setdefault(msg.round, {})[i] = msg
+        self.last_digests[i] = {"theta": msg.theta_digest, "W": msg.W_digest}
+        self.agent_stats[i] = {"W_mixed": msg.W_mixed, "missed": msg.missed}
+        if msg.resumed_from >= 0:
+            self._event(msg.round, now, "resumed", agents=[i], checkpoint_round=msg.resumed_from)
+        self._progress(now)
+        return self._maybe_next(now)
+
+    def on_eval(self, msg: pr.Eval, now: float) -> list[Instruction]:
+        self.evals[msg.round] = msg
+        if msg.round == 0:
+            self.J_initial = msg.J
+            self.J_half_width["initial"] = msg.J_half_width
+        if msg.J is not None:
+            self.last_J = msg.J
+        self._progress(now)
+        return []
+
+    def _conclude(self, out: list[Instruction], now: float) -> list[Instruction]:
+        """Rows, then (at a round boundary or a fault event) Checkpoint and Status, the messages, then Finished + Stop."""
+        rows = self._rows(now)
+        head: list[Instruction] = []
+        if rows:
+            head.append(Rows(rows))
+            self.last_row_at = now
+        mark = (self.round, len(self.events))
+        if self.t_start is not None and (head or mark != self.marked):
+            self.marked = mark
+            head += [Checkpoint(self.checkpoint(now)), Status(self.status())]
+        out = head + out
+        K = self.K
+        if not self.finished and self.written == K - 1 and K in self.evals:  # row K-1 and J(theta(K)) are in
             self.finished = True
-            self.J_final = self.evals[self.K].J
-            self.J_half_width["final"] = self.evals[self.K].J_half_width
-            out.append(self._out(self.keys.stop, pr.Stop, round=self.K, reason="done"))
-        if self.K == 0 and 0 in self.evals and not self.finished:
-            self.finished = True
-            self.J_final = self.J_initial
-            self.J_half_width["final"] = self.J_half_width["initial"]
-            out.append(self._out(self.keys.stop, pr.Stop, round=0, reason="done"))
+            self.J_final, self.J_half_width["final"] = self.evals[K].J, self.evals[K].J_half_width
+            out += [Status(self.status()), Finished("done", 0, self.result(now)),
+                    self._publish(self.keys.stop, pr.Stop, round=K, reason="done")]
         return out
 
-    # ---- liveness (from the shell's liveliness tokens) ------------------------------------------
-    def agent_down(self, i: int, now: float) -> list[Out]:
+    def result(self, now: float) -> dict:
+        """What summary.json is made of (dnpg.store.summary.build_summary)."""
+        return {"rounds": self.K, "J_initial": self.J_initial, "J_final": self.J_final,
+                "J_half_width": dict(self.J_half_width), "wall_s": now - (self.t_start or now),
+                "digests": dict(self.last_digests),
+                "extra": {"rejected": dict(self.rejected), "faults": self.events,
+                          "agent_stats": {str(i): d for i, d in sorted(self.agent_stats.items())}}}
+
+    def status(self) -> dict:
+        """What ``dnpg status`` shows (RUN_DIR/status.json; the shell adds the wall-clock time)."""
+        return {"run": self.keys.run, "round": self.round, "rows": self.written + 1, "rounds": self.K,
+                "finished": self.finished, "last_J": self.last_J, "alive": sorted(self.alive),
+                "live": self.round_live.get(self.round, []), "isolated": self.round_iso.get(self.round, []),
+                "resends": sum(1 for e in self.events if e["event"] == "resend"), "max_stall_s": self.max_stall,
+                "events": self.events[-20:]}
+
+    # ---- liveness: tokens and the router link (coordinator.liveness), checked on every event ----------
+    def on_token(self, ev: Token, now: float) -> list[Instruction]:
+        self.liveness.token(ev.name, ev.present, now)
+        return self._reconcile(now)
+
+    def on_link(self, ev: Link, now: float) -> list[Instruction]:
+        self.liveness.link(ev.up, now)
+        return self._reconcile(now)
+
+    def _reconcile(self, now: float) -> list[Instruction]:
+        if self.t_start is None:  # not started: round 0 waits for every process's token
+            return [] if self._announced() else self._start(now)
+        up, down = self.liveness.changes(self.alive, now)
+        out: list[Instruction] = []
+        for i in up:
+            out += self.agent_up(i, now)
+        for i in down:
+            out += [Notice(f"agent {i} is gone (liveliness token deleted) in round {self.round}")]
+            out += self.agent_down(i, now)
+        return out
+
+    def agent_down(self, i: int, now: float) -> list[Instruction]:
         if i not in self.alive:
             return []
         self.alive.discard(i)
@@ -165,10 +226,10 @@ class CoordCore(Emitter):
         if live is None or i not in live or i in self.reports.get(k, {}) or self.finished:
             return []
         self.round_live[k] = [j for j in live if j != i]
-        out = [self._out(self.keys.live, pr.Live, round=k, live=self.round_live[k])]
+        out = [self._publish(self.keys.live, pr.Live, round=k, live=self.round_live[k])]
         return out + self._maybe_next(now)
 
-    def agent_up(self, i: int, now: float) -> list[Out]:
+    def agent_up(self, i: int, now: float) -> list[Instruction]:
         if i in self.alive:
             return []
         self.alive.add(i)
@@ -181,7 +242,20 @@ class CoordCore(Emitter):
         """The run moved (a round started, a report or an evaluation came in): stall detection starts over."""
         self.t_progress, self.resends_in_round = now, 0
 
-    def tick(self, now: float) -> list[Out]:
+    def on_tick(self, ev: Tick, now: float) -> list[Instruction]:
+        """Deadlines: the start timeout, the stall timeout, re-requests of a stalled round; and liveness."""
+        if self.t_start is None:
+            missing = self._announced()
+            if missing and now - self.first_seen > self.sc.runtime.start_timeout_s:
+                return [Finished(f"not announced within {self.sc.runtime.start_timeout_s:.0f} s: {', '.join(missing)}",
+                                 EXIT_PEER_LOST)]
+            return self._reconcile(now)
+        if now - self.last_row_at > self.sc.runtime.round_timeout_s:
+            return [Finished(f"round {self.round} stalled: nothing completed within "
+                             f"{self.sc.runtime.round_timeout_s:.0f} s", EXIT_STALLED)]
+        return self._reconcile(now) + self._resend(now)
+
+    def _resend(self, now: float) -> list[Instruction]:
         """No progress for ``resend_s``: publish the round again and ask everyone to resend theirs."""
         # a loaded machine has slow rounds, not lost messages: wait for 4 typical rounds at least
         # (the first round has no typical time: each re-request of a round doubles the wait for the next one)
@@ -193,43 +267,45 @@ class CoordCore(Emitter):
         self.resends_in_round += 1
         k = self.round
         self._event(k, now, "resend")
-        return [self._round_msg(k), self._out(self.keys.live, pr.Live, round=k, live=self.round_live[k]),
-                self._out(self.keys.resend, pr.Resend, round=k)]
+        return [self._round_msg(k), self._publish(self.keys.live, pr.Live, round=k, live=self.round_live[k]),
+                self._publish(self.keys.resend, pr.Resend, round=k)]
 
-    # ---- isolation requests (dnpg isolate / heal) -----------------------------------------------
-    def _control(self, msg: pr.Control, now: float) -> list[Out]:
+    # ---- live control (dnpg isolate / heal / stop) ------------------------------------------------
+    def on_control(self, msg: pr.Control, now: float) -> list[Instruction]:
         first = max(self.round + 1, msg.first if msg.first is not None else 0)
         if msg.action == "stop":  # finish early: the current round is the last one trained
             if not self.finished and self.round < self.K:
                 self.K = max(self.round + 1, 1)
                 self._event(self.round, now, "stop requested", rounds=self.K)
-            return [self._out(self.keys.ack, pr.Ack, round=max(self.round, 0), request=msg.request, ok=True,
+            return [self._publish(self.keys.ack, pr.Ack, round=max(self.round, 0), request=msg.request, ok=True,
                               first=self.K)]
         bad = [i for i in msg.agents if not 1 <= i <= self.n]
         if bad or not msg.agents:
             detail = f"unknown agent id {bad[0]} (agents are 1..{self.n})" if bad else "no agents"
-            return [self._out(self.keys.ack, pr.Ack, round=max(self.round, 0), request=msg.request, ok=False,
+            return [self._publish(self.keys.ack, pr.Ack, round=max(self.round, 0), request=msg.request, ok=False,
                               detail=detail)]
         if msg.action == "isolate":
             if msg.last is not None and msg.last <= first:
-                return [self._out(self.keys.ack, pr.Ack, round=max(self.round, 0), request=msg.request, ok=False,
+                return [self._publish(self.keys.ack, pr.Ack, round=max(self.round, 0), request=msg.request, ok=False,
                                   detail=f"round range {first}:{msg.last} is empty (the next round is {self.round + 1})")]
             self.plan.isolate(msg.agents, first, msg.last)
         else:
             self.plan.heal(msg.agents, first)
         self._event(first, now, f"{msg.action} requested", agents=sorted(msg.agents), until=msg.last)
-        return [self._out(self.keys.ack, pr.Ack, round=max(self.round, 0), request=msg.request, ok=True, first=first)]
+        return [self._publish(self.keys.ack, pr.Ack, round=max(self.round, 0), request=msg.request, ok=True, first=first)]
 
     # ---- rows, events, checkpoint ---------------------------------------------------------------
     def _event(self, k: int, now: float, event: str, **fields) -> None:
         self.events.append({"round": k, "event": event, **fields, "at_s": round(now - (self.t_start or 0.0), 3)})
 
-    def _rows(self, now: float) -> None:
+    def _rows(self, now: float) -> list[dict]:
+        """Every metrics row that is complete now: row k once Eval(k+1) and round k's reports are in."""
+        rows: list[dict] = []
         while True:
             k = self.written + 1
             reps, ev = self.reports.get(k, {}), self.evals.get(k + 1)
             if k >= self.K or ev is None or not self._complete(k):
-                return
+                return rows
             t0, t1 = self.round_t.get(k, [now, now])
             dur = (t1 if t1 == t1 else now) - t0
             recent = self.durations[-20:]
@@ -237,12 +313,13 @@ class CoordCore(Emitter):
             self.durations.append(dur)
             self.max_stall = max(self.max_stall, stall)
             td = [r.td_error for r in reps.values()]
-            self.rows.append({
+            rows.append({
                 "round": k, "wall_s": now - (now if self.t_start is None else self.t_start), "J": ev.J,
                 "J_half_width": ev.J_half_width, "grad_norm": ev.grad_norm, "consensus_error": ev.consensus_error,
                 "td_error": sum(td) / len(td) if td else math.nan,
                 "critic_s": max((r.critic_s for r in reps.values()), default=0.0),
                 "rejected": _sum_counts(r.rejected for r in reps.values()),
+                "rejected_by_agent": {str(i): r.rejected for i, r in sorted(reps.items()) if r.rejected},
                 "forward_prob": ev.forward_prob, "live": list(self.round_live.get(k, [])),
                 "isolated": list(self.round_iso.get(k, [])), "round_s": dur, "stall_s": stall,
                 "resumed": {str(i): r.resumed_from for i, r in sorted(reps.items()) if r.resumed_from >= 0},
@@ -253,10 +330,6 @@ class CoordCore(Emitter):
             for d in (self.round_live, self.round_iso, self.round_t):
                 for old in [r for r in d if r < k - 1]:
                     del d[old]
-
-    def drain_rows(self) -> list[dict]:
-        rows, self.rows = self.rows, []
-        return rows
 
     def checkpoint(self, now: float) -> dict:
         return {"round": self.round, "written": self.written, "elapsed": now - (self.t_start or now),
@@ -286,12 +359,13 @@ class CoordCore(Emitter):
         for b in state["reports"]:
             r = pr.decode(b)
             if r.round > written:
-                self.reports.setdefault(r.round, {})[int(r.sender.split("/")[1])] = r
+                self.reports.setdefault(r.round, {})[agent_of(r.sender)] = r
         for b in state["evals"]:
             e = pr.decode(b)
             if e.round > written:
                 self.evals[e.round] = e
         self.t_progress = -math.inf  # re-request the round at once (tick)
+        self.last_row_at = now
         self._event(max(self.round, 0), now, "coordinator restarted")
 
 

@@ -3,7 +3,8 @@
   Theta_i(k) from every agent -> Eval(k): J(theta(k)) (exact, or Monte Carlo), ||grad J||,
                                  consensus error of the W_i entering round k
   ... and RoundStart(k) (not final) -> Batch(k) to all, Reward_i(k) to agent i only,
-                                 drawn from stream(seed, "env", k) so any process can redo them.
+                                 drawn from stream(seed, "env", k) so any process can redo them;
+                                 then Checkpoint (the shell adds what it published, for a Resend).
 """
 from __future__ import annotations
 
@@ -12,7 +13,8 @@ import torch
 
 from dnpg.model.networks import in_critic_ball
 from dnpg.wire import protocol as pr
-from dnpg.wire.machine import Emitter, Out
+from dnpg.wire.machine import Checkpoint, CoreBase, Instruction, Publish
+from dnpg.wire.routes import agent_of, subscriptions
 from dnpg.model.problem import Problem
 from dnpg.model.rng import stream
 from dnpg.model.exact import ExactEvaluator
@@ -20,7 +22,7 @@ from envserver.sampler import monte_carlo_J
 from envserver.sampler import PolicySampler, actor_batch, restart_chain
 
 
-class EnvCore(Emitter):
+class EnvCore(CoreBase):
     def __init__(self, problem: Problem, run: str, mc_episodes: int | None = None):
         super().__init__(run, "env")
         self.p = problem
@@ -35,12 +37,13 @@ class EnvCore(Emitter):
         self.last_round: dict[int, int] = {}
         self.evaluated: set[int] = set()
         self.sampled: set[int] = set()
-        self.rejected: dict[str, int] = {}  # misfit messages (the shell shares its counter here)
         self._W0 = problem.init.W0.numpy()
         self._theta0 = [problem.init.theta0(i).numpy() for i in range(1, problem.n + 1)]
+        self.on_message.update({"theta": self.on_theta, "round": self.on_round, "live": self.on_live})
+        self.checks.update({"theta": self.check_theta, "round": self.check_round, "live": self.check_live})
 
     def subscriptions(self) -> list[str]:
-        return [self.keys.round, self.keys.stop, self.keys.live, self.keys.theta("*")]
+        return subscriptions(self.keys, "env")
 
     # ---- checkpoint (after every sampled round; a restarted envserver resumes from it) ----------
     def checkpoint(self) -> dict:
@@ -58,56 +61,57 @@ class EnvCore(Emitter):
         self.evaluated, self.sampled = set(state["evaluated"]), set(state["sampled"])
 
 
-    def _fits(self, msg: pr.Header) -> str | None:
-        """None if a Theta / RoundStart fits this run (shapes, agent ids, rounds, parameter balls), else why not."""
-        init, n = self.p.init, self.p.n
-        last = max(self.starts, default=-1)
-        if isinstance(msg, pr.Theta):
-            if msg.theta.shape != list(init.W0.shape[1:]) or msg.W.shape != list(init.W0.shape) \
-                    or msg.theta.dtype != "<f8" or msg.W.dtype != "<f8":
-                return "shape"
-            i = int(msg.sender.split("/")[1])
-            if not 1 <= i <= n:
-                return "sender"
-            if msg.round > max(last, max(self.evaluated, default=-1)) + 1:
-                return "window"  # theta_i(k) follows RoundStart(k), which may still be on its way here
-            if self._done(msg.round) or i in self.thetas.get(msg.round, {}):
-                return "duplicate"
-            theta = np.frombuffer(msg.theta.data, "<f8") - self._theta0[i - 1].ravel()
-            with np.errstate(over="ignore"):  # 1e300**2 = inf: out of the ball, as it should be
-                far = not float(np.dot(theta, theta)) <= (init.radius * (1 + 1e-9)) ** 2
-            if far or not in_critic_ball(msg.W.data, self._W0, init.radius):
-                return "range"  # theta_i and W_i are projected onto their balls
-        elif isinstance(msg, pr.RoundStart):
-            if msg.round in self.starts:
-                return "duplicate"
-            if msg.round < last or msg.round > self.p.scenario.train.rounds:
-                return "window"  # a later round than the next is fine: a restarted envserver joins the current one
-            if len(set(msg.live)) != len(msg.live) or not all(1 <= j <= n for j in msg.live + msg.isolated):
-                return "range"
-        elif isinstance(msg, pr.Live):
-            if len(set(msg.live)) != len(msg.live) or not all(1 <= j <= n for j in msg.live):
-                return "range"
+    # ---- what fits: pure checks, one per message kind (shapes, agent ids, rounds, parameter balls) ---------
+    def check_theta(self, msg: pr.Theta) -> str | None:
+        init = self.p.init
+        if msg.theta.shape != list(init.W0.shape[1:]) or msg.W.shape != list(init.W0.shape) \
+                or msg.theta.dtype != "<f8" or msg.W.dtype != "<f8":
+            return "shape"
+        i = agent_of(msg.sender)
+        if not 1 <= i <= self.p.n:
+            return "sender"
+        if msg.round > max(max(self.starts, default=-1), max(self.evaluated, default=-1)) + 1:
+            return "window"  # theta_i(k) follows RoundStart(k), which may still be on its way here
+        if self._done(msg.round) or i in self.thetas.get(msg.round, {}):
+            return "duplicate"
+        theta = np.frombuffer(msg.theta.data, "<f8") - self._theta0[i - 1].ravel()
+        with np.errstate(over="ignore"):  # 1e300**2 = inf: out of the ball, as it should be
+            far = not float(np.dot(theta, theta)) <= (init.radius * (1 + 1e-9)) ** 2
+        if far or not in_critic_ball(msg.W.data, self._W0, init.radius):
+            return "range"  # theta_i and W_i are projected onto their balls
         return None
 
-    def handle(self, msg: pr.Header) -> list[Out]:
-        if not isinstance(msg, (pr.Theta, pr.RoundStart, pr.Live)):
-            return []
-        reason = self._fits(msg)
-        if reason is not None:
-            return self._reject(reason)
-        if isinstance(msg, pr.Theta):
-            i = int(msg.sender.split("/")[1])
-            if msg.round >= self.last_round.get(i, -1):  # a dead agent's robot keeps this policy
-                self.last[i], self.last_round[i] = (msg.theta.torch(), msg.W.torch()), msg.round
-            self.thetas.setdefault(msg.round, {})[i] = msg
-        elif isinstance(msg, pr.RoundStart):
-            self.starts[msg.round] = msg
-            self.live[msg.round] = frozenset(msg.live)
-            for k in [k for k in self.starts if k < msg.round - 2]:  # keep the window small
-                del self.starts[k]
-                self.live.pop(k, None)
-        elif msg.round in self.live:
+    def check_round(self, msg: pr.RoundStart) -> str | None:
+        if msg.round in self.starts:
+            return "duplicate"
+        if msg.round < max(self.starts, default=-1) or msg.round > self.p.scenario.train.rounds:
+            return "window"  # a later round than the next is fine: a restarted envserver joins the current one
+        return None if self._agent_set(msg.live, msg.isolated) else "range"
+
+    def check_live(self, msg: pr.Live) -> str | None:
+        return None if self._agent_set(msg.live) else "range"
+
+    def _agent_set(self, ids: list[int], more: list[int] = ()) -> bool:
+        return len(set(ids)) == len(ids) and all(1 <= j <= self.p.n for j in [*ids, *more])
+
+    # ---- events ------------------------------------------------------------------------------
+    def on_theta(self, msg: pr.Theta, now: float) -> list[Instruction]:
+        i = agent_of(msg.sender)
+        if msg.round >= self.last_round.get(i, -1):  # a dead agent's robot keeps this policy
+            self.last[i], self.last_round[i] = (msg.theta.torch(), msg.W.torch()), msg.round
+        self.thetas.setdefault(msg.round, {})[i] = msg
+        return self._progress()
+
+    def on_round(self, msg: pr.RoundStart, now: float) -> list[Instruction]:
+        self.starts[msg.round] = msg
+        self.live[msg.round] = frozenset(msg.live)
+        for k in [k for k in self.starts if k < msg.round - 2]:  # keep the window small
+            del self.starts[k]
+            self.live.pop(k, None)
+        return self._progress()
+
+    def on_live(self, msg: pr.Live, now: float) -> list[Instruction]:
+        if msg.round in self.live:
             self.live[msg.round] = self.live[msg.round] & frozenset(msg.live)
         return self._progress()
 
@@ -115,8 +119,8 @@ class EnvCore(Emitter):
         start = self.starts.get(k)
         return k in self.evaluated and (k in self.sampled or (start is not None and start.final))
 
-    def _progress(self) -> list[Out]:
-        out: list[Out] = []
+    def _progress(self) -> list[Instruction]:
+        out: list[Instruction] = []
         n = self.p.n
         for k in sorted(set(self.thetas) | set(self.live)):
             got = self.thetas.get(k, {})
@@ -137,13 +141,13 @@ class EnvCore(Emitter):
                 out += self.sample_round(k, thetas, table)
                 self.sampled.add(k)
             self.thetas.pop(k, None)
-        return out
+        return out + [Checkpoint(self.checkpoint())] if out else out
 
-    def evaluate(self, k: int, thetas: torch.Tensor, Ws: torch.Tensor) -> tuple[Out, torch.Tensor | None]:
+    def evaluate(self, k: int, thetas: torch.Tensor, Ws: torch.Tensor) -> tuple[Publish, torch.Tensor | None]:
         cons = float(((Ws - Ws.mean(0)) ** 2).flatten(1).sum(1).mean().sqrt())
         sc = self.p.scenario
         if k % sc.train.eval_every and not self.starts[k].final:  # not an evaluation round: no J
-            return self._out(self.keys.eval, pr.Eval, round=k, J=None, consensus_error=cons), None
+            return self._publish(self.keys.eval, pr.Eval, round=k, J=None, consensus_error=cons), None
         if self.evaluator is not None:
             if k % sc.train.grad_every == 0 or self.starts[k].final:
                 J, grad, pi = self.evaluator.J_and_grad(thetas)
@@ -151,15 +155,15 @@ class EnvCore(Emitter):
             else:
                 (J, pi), grad_norm = self.evaluator.J_and_policies(thetas), None
             fwd = (1.0 - pi[:, self.p.world.start_index, 0]).tolist()
-            msg = self._out(self.keys.eval, pr.Eval, round=k, J=J, grad_norm=grad_norm,
+            msg = self._publish(self.keys.eval, pr.Eval, round=k, J=J, grad_norm=grad_norm,
                             consensus_error=cons, forward_prob=fwd)
             return msg, pi
         mc = monte_carlo_J(self.p.world, self.p.feature_name, self.p.init, thetas,
                            stream(sc.train.seed, "env", "mc", k), episodes=self.mc_episodes)
-        return self._out(self.keys.eval, pr.Eval, round=k, J=mc.J, J_half_width=mc.half_width,
+        return self._publish(self.keys.eval, pr.Eval, round=k, J=mc.J, J_half_width=mc.half_width,
                          consensus_error=cons), None
 
-    def sample_round(self, k: int, thetas: torch.Tensor, table: torch.Tensor | None) -> list[Out]:
+    def sample_round(self, k: int, thetas: torch.Tensor, table: torch.Tensor | None) -> list[Publish]:
         sc, world = self.p.scenario, self.p.world
         if table is None and self.evaluator is not None:
             table = self.evaluator.local_policies(thetas).detach()
@@ -168,8 +172,8 @@ class EnvCore(Emitter):
         cb = restart_chain(world, pol, sc.critic.T_c, rng)
         bs, ba = actor_batch(world, pol, sc.actor.batch, rng)
         T = pr.Tensor.of
-        out = [self._out(self.keys.batch, pr.Batch, round=k, s=T(cb.s), a=T(cb.a), s2=T(cb.s2), a2=T(cb.a2),
+        out = [self._publish(self.keys.batch, pr.Batch, round=k, s=T(cb.s), a=T(cb.a), s2=T(cb.s2), a2=T(cb.a2),
                          bs=T(bs), ba=T(ba))]
         for i in range(1, self.p.n + 1):  # private: r_i goes to agent i's key only
-            out.append(self._out(self.keys.reward(i), pr.Reward, round=k, agent=i, r=T(cb.r[:, i - 1])))
+            out.append(self._publish(self.keys.reward(i), pr.Reward, round=k, agent=i, r=T(cb.r[:, i - 1])))
         return out

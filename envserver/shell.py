@@ -4,41 +4,34 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from dnpg.net.process import _lease_ms, load_run, setup_logging
+from dnpg.net.node import Node
+from dnpg.net.process import lease_ms, load_run, setup_logging
 from dnpg.net.security import client_auth
+from dnpg.store.checkpoint import Checkpoints
 from dnpg.wire import protocol as pr
+from dnpg.wire.machine import Checkpoint
+from envserver.core import EnvCore
 
 log = logging.getLogger("dnpg")
 
 
 def envserver_main(run_dir: Path, connect: list[str], run: str | None = None, secret: Path | None = None) -> int:
-    from dnpg.store.checkpoint import Checkpoints
-    from dnpg.net.node import Node
-    from envserver.core import EnvCore
     problem, run = load_run(run_dir, run)
     auth = client_auth(secret)
     setup_logging("envserver", 0)
     core = EnvCore(problem, run)
     ckpt = Checkpoints(run_dir, run, "envserver")
-    node = Node(core, "env", 0, connect, run, lease_ms=_lease_ms(problem), extra_json5=auth, replay=True)
+    # the checkpoint holds what was published (after it was put): a restarted envserver can answer a Resend
+    node = Node(core, connect, run, max_bytes=pr.message_cap(problem), lease_ms=lease_ms(problem), extra_json5=auth,
+                on={Checkpoint: lambda ins: ckpt.write({"core": ins.state, "replay": node.replay})}, replay=True)
     state = ckpt.load()
     if state is not None:
         core.restore(state["core"])
         node.replay = [(k, key, bytes(p)) for k, key, p in state["replay"]]
         log.info("resumed from checkpoint (rounds evaluated up to %d)", max(core.evaluated, default=-1))
-
-    def handle(msg) -> list:
-        outs = core.handle(msg)
-        if any(isinstance(o.msg, (pr.Batch, pr.Eval)) for o in outs):
-            node.publish(outs)  # published first (the replay buffer then holds them), then checkpointed
-            ckpt.write({"core": core.checkpoint(), "replay": node.replay})
-            return []
-        return outs
-
     try:
-        node.announce()
-        node.loop(handle)
-        log.info("stopped (%s)", node.stopped_by)
+        done = node.serve()
+        log.info("stopped (%s)", done.reason if done else "signal")
     finally:
         node.close()
     return 0

@@ -3,7 +3,7 @@
 usage: python tests/inject.py ROUTER_ENDPOINT RUN_ID [SECRET_FILE]
 (SECRET_FILE: the test channel's credentials, RUN_DIR/secrets/tester.secret of a run started with
 DNPG_TEST_CHANNEL=1; without one the router must be open, dnpg run --no-auth.)
-Every message goes to a key agent 1 listens on (agent/2/W, env/reward/1) and is malformed in
+Every message goes to a key agent 1 listens on (agent/2/W/0, env/reward/1) and is malformed in
 exactly one way; none may change the run.
 """
 import json
@@ -14,13 +14,14 @@ import numpy as np
 import zenoh
 
 from dnpg.wire import protocol as pr
+from dnpg.wire import routes
 from dnpg.net.security import client_auth
 from dnpg.net.transport import client_config, open_session
 
 endpoint, run = sys.argv[1], sys.argv[2]
-keys = pr.Keys(run)
+keys = routes.Keys(run)
 W = np.zeros((6, 16, 14))
-good = pr.WMsg(run=run, sender="agent/2", round=0, step=0, W=pr.Tensor.of(W)).model_dump()
+good = pr.WSchema(run=run, sender="agent/2", round=0, step=0, W=pr.Tensor.of(W)).model_dump()
 
 
 def variant(**changes):
@@ -39,7 +40,7 @@ def variant(**changes):
 cases = {
     "msgpack": [b"\xc1\xc1not msgpack", b""],
     "version": [variant(v=2), variant(v="1")],
-    "schema": [variant(kind="nope"), variant(step=None), variant(extra_field=1), msgpack.packb([1, 2, 3])],
+    "schema": [variant(kind="nope"), variant(round=None), variant(extra_field=1), msgpack.packb([1, 2, 3])],
     "shape": [variant(**{"W.data": b"\x00" * 24}), variant(**{"W.shape": [6, 16, 15]})],
     "nonfinite": [variant(**{"W.data": np.full(W.size, np.nan).tobytes()}),
                   variant(**{"W.data": np.full(W.size, np.inf).tobytes()})],
@@ -49,7 +50,7 @@ cases = {
 sent = {k: 0 for k in cases}
 s = open_session(client_config([endpoint], **client_auth(sys.argv[3] if len(sys.argv) > 3 else None)))
 try:
-    pub = s.declare_publisher(keys.W(2), congestion_control=zenoh.CongestionControl.BLOCK)
+    pub = s.declare_publisher(keys.W(2, 0), congestion_control=zenoh.CongestionControl.BLOCK)
     for reason, payloads in cases.items():
         for p in payloads:
             pub.put(p)

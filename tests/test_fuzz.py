@@ -26,10 +26,12 @@ import pytest
 from agent.core import AgentCore
 from coordinator.core import CoordCore
 from dnpg.wire import protocol as pr
+from dnpg.wire import routes
 from dnpg.wire.bus import key_matches
+from dnpg.wire.machine import Publish, Rejected
 from dnpg.model.config import load_scenario
 from dnpg.model.problem import Problem
-from dnpg.run.serial import run_serial
+from dnpg.run.serial import announce, run_serial
 from envserver.core import EnvCore
 from tests import mutate
 from tests.e2e import ROOT, dnpg, kill_all, metrics_rows, start, wait_for
@@ -42,7 +44,7 @@ KINDS = ("round", "stop", "theta", "batch", "reward", "W", "report", "eval")
 def fuzzed_serial(problem: Problem, per_type: int | None, seed: int = 0):
     """A serial run over the codec; with ``per_type``, every delivery is surrounded by hostile payloads.
     Returns (coordinator core, {kind: Counter(outcome)}, legit message counts by kind)."""
-    keys = pr.Keys(RUN)
+    keys = routes.Keys(RUN)
     cap = pr.message_cap(problem)
     coord, env = CoordCore(problem, RUN), EnvCore(problem, RUN)
     agents = [AgentCore(problem, i, RUN) for i in range(1, problem.n + 1)]
@@ -57,34 +59,37 @@ def fuzzed_serial(problem: Problem, per_type: int | None, seed: int = 0):
     t0 = time.perf_counter()
 
     def handle(core, msg):
-        return core.handle(msg, time.perf_counter() - t0) if core is coord else core.handle(msg)
+        return core.handle(msg, time.perf_counter() - t0)
+
+    def enqueue(instructions) -> None:
+        queue.extend((o.key, pr.encode(o.msg)) for o in instructions if type(o) is Publish)
 
     def deliver(key: str, payload: bytes) -> None:
         msg = pr.decode(payload, cap)
-        pr.check(keys, key, msg)
+        routes.check(keys, key, msg)
         legit[msg.kind] += 1
         for e, c in subs:
             if key_matches(e, key):
-                for o in handle(c, msg):
-                    queue.append((o.key, pr.encode(o.msg)))
+                enqueue(handle(c, msg))
 
     def hostile(key: str, payload: bytes, kind: str, receivers: list) -> None:
         """One hostile payload: it must be rejected by the codec / check or by every core it reaches."""
         try:
             msg = pr.decode(payload, cap)
-            pr.check(keys, key, msg)
+            routes.check(keys, key, msg)
         except pr.ProtocolError as e:
             outcomes[kind][e.reason] += 1
             return
-        fitting = [c for c in receivers if _fits(c, msg) is None]
+        fitting = [c for c in receivers if c.fits(msg) is None]
         if fitting:  # valid from its legitimate sender for at least one receiver: indistinguishable, not delivered
             outcomes[kind]["valid (not delivered)"] += 1
             return
         for c in receivers:
             before = sum(c.rejected.values())
-            assert handle(c, msg) == [], (kind, msg)
+            out = handle(c, msg)
+            assert [type(o) for o in out] == [Rejected], (kind, msg, out)
             assert sum(c.rejected.values()) == before + 1, (kind, msg)
-        outcomes[kind][_fits(receivers[0], msg)] += 1
+        outcomes[kind][receivers[0].fits(msg)] += 1
 
     def flood(key: str, payload: bytes, replay: bool) -> None:
         receivers = [c for e, c in subs if key_matches(e, key)]
@@ -97,8 +102,7 @@ def fuzzed_serial(problem: Problem, per_type: int | None, seed: int = 0):
         for m in mutate.mutants(payload, rng, n, cap):
             hostile(key, m, kind, receivers)
 
-    for o in coord.start(0.0):
-        queue.append((o.key, pr.encode(o.msg)))
+    enqueue(announce(coord, 0.0))
     if per_type is not None:
         _, _, budget["counts"] = fuzzed_serial(problem, None)
     while queue:  # to the end: the final Stop too
@@ -108,15 +112,8 @@ def fuzzed_serial(problem: Problem, per_type: int | None, seed: int = 0):
         deliver(key, payload)
         if per_type is not None:
             flood(key, payload, replay=True)
-        coord.drain_rows()
     assert coord.finished, "the run stalled"
     return coord, outcomes, legit
-
-
-def _fits(core, msg) -> str | None:
-    if isinstance(msg, pr.Stop):
-        return None  # Stop from the coordinator on clock/stop: always valid
-    return core._fits(msg)
 
 
 @pytest.fixture(scope="module")
@@ -149,11 +146,11 @@ def test_cores_survive_10000_mutants_per_message_type(problem, tmp_path):
 def test_every_reason_reaches_the_metrics_counter(problem):
     """A rejection inside a core is counted in the shared counter the shell reports (rejected in metrics)."""
     core = AgentCore(problem, 1, RUN)
-    core.rejected = Counter()
-    keys = pr.Keys(RUN)
+    keys = routes.Keys(RUN)
     W = pr.WMsg(run=RUN, sender="agent/2", round=0, step=0, W=pr.Tensor.of(np.full(tuple(core.W.shape), 1e6)))
-    pr.check(keys, keys.W(2), W)
-    assert core.handle(W) == [] and core.rejected == {"range": 1}
+    routes.check(keys, keys.W(2, 0), W)
+    out = core.handle(W, 0.0)
+    assert [type(o) for o in out] == [Rejected] and out[0].reason == "range" and core.rejected == {"range": 1}
 
 
 # ---- live ----------------------------------------------------------------------------------
@@ -161,7 +158,7 @@ def templates(run_dir, run: str) -> dict:
     """One well-formed message of each type for this run, encoded (the injector mutates them)."""
     problem = Problem(load_scenario(run_dir / "config.toml"))
     sc, n, init = problem.scenario, problem.n, problem.init
-    keys, T = pr.Keys(run), pr.Tensor.of
+    keys, T = routes.Keys(run), pr.Tensor.of
     zi = lambda *shape: np.zeros(shape, dtype=np.int64)  # noqa: E731
     c, b = sc.critic.T_c, sc.actor.batch
     msgs = {
@@ -171,8 +168,8 @@ def templates(run_dir, run: str) -> dict:
         keys.batch: pr.Batch(run=run, sender="env", round=1, s=T(zi(c, n)), a=T(zi(c, n)), s2=T(zi(c, n)),
                              a2=T(zi(c, n)), bs=T(zi(b, n)), ba=T(zi(b, n))),
         keys.reward(1): pr.Reward(run=run, sender="env", round=1, agent=1, r=T(np.full(c, -0.5))),
-        keys.W(2): pr.WMsg(run=run, sender="agent/2", round=1, step=0, W=T(init.W0)),
-        keys.report(1): pr.Report(run=run, sender="agent/1", round=1, td_error=0.1, critic_s=0.1, actor_s=0.1,
+        keys.W(2, 1): pr.WMsg(run=run, sender="agent/2", round=1, step=0, W=T(init.W0)),
+        keys.report(1): pr.Report(run=run, sender="agent/1", round=1, td_error=0.1, critic_s=0.1,
                                   theta_digest="0" * 64, W_digest="0" * 64),
         keys.eval: pr.Eval(run=run, sender="env", round=1, J=-0.1, consensus_error=0.0, forward_prob=[0.5] * n),
     }

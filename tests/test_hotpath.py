@@ -5,6 +5,7 @@ import numpy as np
 import torch
 
 from agent import steps
+from tests import reference as ref
 from dnpg.model import networks as nw
 from dnpg.wire import protocol as pr
 from dnpg.model.config import load_scenario
@@ -12,10 +13,10 @@ from dnpg.model.problem import Problem
 
 
 def test_critic_workspace_is_bitwise_critic_step():
-    """CriticWorkspace.step == steps.critic_step bit for bit (W_i(t+1) and delta), inside and outside the
+    """CriticStep.step == ref.critic_step bit for bit (W_i(t+1) and delta), inside and outside the
     projection radius, ring and matching rows, over chained steps that reuse its buffers."""
     init = Problem(load_scenario("scenarios/path-3-2-1.toml")).init
-    ws = steps.CriticWorkspace(init)
+    ws = steps.CriticStep(init)
     g = torch.Generator().manual_seed(0)
     randn = lambda *shape: torch.randn(shape, generator=g, dtype=torch.float64)  # noqa: E731
     projected = kept = 0
@@ -27,7 +28,7 @@ def test_critic_workspace_is_bitwise_critic_step():
             row = [(1, 1 / 3), (2, 1 / 3), (6, 1 / 3)] if it % 2 else [(1, 0.5), (2, 0.5)]
             xx = randn(6, init.W0.shape[2], 2).contiguous()
             r, eta = float(randn(1)), (1.0, 0.01, 50.0)[it % 3]
-            want, d_want = steps.critic_step(row, Ws, 1, xx, r, eta, 0.9, init)
+            want, d_want = ref.critic_step(row, Ws, 1, xx, r, eta, 0.9, init)
             got, d_got = ws.step(row, [Ws[j] for j, _ in row], W, xx, xx[:, None, :, 0], r, eta, 0.9)
             assert d_got == d_want
             assert got.numpy().tobytes() == want.numpy().tobytes()
@@ -39,23 +40,13 @@ def test_critic_workspace_is_bitwise_critic_step():
     assert projected > 50 and kept > 50  # both branches of the projection were exercised
 
 
-def test_trusted_W_message_equals_model_construct():
-    """pr.w_message builds what WMsg.model_construct builds (fields, fields set, bytes on the wire)."""
-    data = np.arange(6.0).tobytes()
-    a = pr.w_message("run-x", "agent/3", 4, 5, 6, data, [2, 3])
-    b = pr.WMsg.model_construct(run="run-x", sender="agent/3", round=4, step=5, seq=6,
-                                W=pr.Tensor.model_construct(dtype="<f8", shape=[2, 3], data=data))
-    assert a == b and pr.encode(a) == pr.encode(b) and a.model_fields_set == b.model_fields_set
-    assert pr.decode(pr.encode(a)) == a
-    assert torch.equal(a.W.view(), b.W.torch())
-
 
 def test_projection_bound_skips_only_tests_that_cannot_project():
-    """With the neighbours' distances and max ||x_j|| given, CriticWorkspace.step skips the projection test
+    """With the neighbours' distances and max ||x_j|| given, CriticStep.step skips the projection test
     whenever the bound proves it unnecessary, and still returns critic_step's bits, on a chain of steps that
     drifts from the initialisation to the sphere and gets projected there."""
     init = Problem(load_scenario("scenarios/path-3-2-1.toml")).init
-    ws = steps.CriticWorkspace(init)
+    ws = steps.CriticStep(init)
     g = torch.Generator().manual_seed(1)
     randn = lambda *shape: torch.randn(shape, generator=g, dtype=torch.float64)  # noqa: E731
     dist = lambda W: float((W - init.W0).square().sum((1, 2)).sqrt().max())  # noqa: E731
@@ -69,7 +60,7 @@ def test_projection_bound_skips_only_tests_that_cannot_project():
             xx = randn(6, init.W0.shape[2], 2)
             xx = (xx / xx.norm(dim=1, keepdim=True)).contiguous()  # unit-norm x_j
             r, eta = float(randn(1)), (5.0 if it < n // 2 else 500.0)
-            want, d_want = steps.critic_step(row, {1: W, 2: nb}, 1, xx, r, eta, 0.9, init)
+            want, d_want = ref.critic_step(row, {1: W, 2: nb}, 1, xx, r, eta, 0.9, init)
             got, d_got = ws.step(row, [W, nb], W, xx, xx[:, None, :, 0], r, eta, 0.9, dist(nb), 1.0)
             assert d_got == d_want and got.numpy().tobytes() == want.numpy().tobytes()
             assert ws.dist >= dist(got) * (1 - 1e-12)  # the bound holds

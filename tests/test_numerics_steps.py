@@ -3,7 +3,6 @@ independent computation: the defining formula of the paper, autograd, a dense so
 """
 from __future__ import annotations
 
-import inspect
 import math
 
 import numpy as np
@@ -15,24 +14,21 @@ from dnpg.model import networks as nw
 from dnpg.model.features import action_features, features
 from dnpg.model.rng import stream
 from envserver.sampler import PolicySampler, actor_batch, restart_chain, visitation_states
+from tests import reference as ref
 from tests.numerics_common import M8, ev11, ev321, moving_thetas, randn, random_valid_actions  # noqa: F401 (fixtures)
 
 
 # ------------------------------------------------------------------ agent steps
 
 def _td(W, x, x2, r, gamma, init):
-    """(g, delta) of steps.td_semigradient with g as the full (N, m, d) gradient, for either calling convention:
-    (W, x, x2, ...) -> (g, delta), or stacked xx (N, d, 2) -> (coef (N, m), delta) with g = coef (outer) x."""
-    if "xx" in inspect.signature(steps.td_semigradient).parameters:
-        coef, delta = steps.td_semigradient(W, torch.stack([x, x2], -1).contiguous(), r, gamma, init)
-        return coef.unsqueeze(-1) * x.unsqueeze(1), delta
-    return steps.td_semigradient(W, x, x2, r, gamma, init)
+    """(g, delta) of ref.td_semigradient with g as the full (N, m, d) gradient (it returns g factored as
+    coef (N, m) with g = coef (outer) x)."""
+    coef, delta = ref.td_semigradient(W, torch.stack([x, x2], -1).contiguous(), r, gamma, init)
+    return coef.unsqueeze(-1) * x.unsqueeze(1), delta
 
 
 def _critic_step(row, Ws, own, x, x2, r, eta, gamma, init):
-    if "xx" in inspect.signature(steps.critic_step).parameters:
-        return steps.critic_step(row, Ws, own, torch.stack([x, x2], -1).contiguous(), r, eta, gamma, init)
-    return steps.critic_step(row, Ws, own, x, x2, r, eta, gamma, init)
+    return ref.critic_step(row, Ws, own, torch.stack([x, x2], -1).contiguous(), r, eta, gamma, init)
 
 
 def test_td_semigradient_is_delta_times_grad_Q(problem):
@@ -68,17 +64,17 @@ def test_consensus_mix_preserves_consensus_and_is_linear():
             [(1, 0.25), (2, 0.125), (3, 0.125), (4, 0.25), (5, 0.125), (6, 0.125)]]
     for row in rows:
         Ws = {j: W.clone() for j, _ in row}
-        assert float((steps.consensus_mix(row, Ws) - W).abs().max()) <= 1e-15
+        assert float((ref.consensus_mix(row, Ws) - W).abs().max()) <= 1e-15
         for j in Ws:
             assert torch.equal(Ws[j], W)
     row = rows[3]
     A = {j: randn(rng, 6, 4, 5) for j, _ in row}
     B = {j: randn(rng, 6, 4, 5) for j, _ in row}
     a, b = 0.7, -1.9
-    lhs = steps.consensus_mix(row, {j: a * A[j] + b * B[j] for j in A})
-    torch.testing.assert_close(lhs, a * steps.consensus_mix(row, A) + b * steps.consensus_mix(row, B),
+    lhs = ref.consensus_mix(row, {j: a * A[j] + b * B[j] for j in A})
+    torch.testing.assert_close(lhs, a * ref.consensus_mix(row, A) + b * ref.consensus_mix(row, B),
                                rtol=1e-12, atol=1e-14)
-    torch.testing.assert_close(steps.consensus_mix(row, A), sum(w_ * A[j] for j, w_ in row), rtol=1e-14, atol=1e-15)
+    torch.testing.assert_close(ref.consensus_mix(row, A), sum(w_ * A[j] for j, w_ in row), rtol=1e-14, atol=1e-15)
 
 
 @pytest.fixture(scope="module")

@@ -10,12 +10,22 @@ import torch
 
 from agent.core import AgentCore
 from dnpg.wire import protocol as pr
+from dnpg.wire import routes
 from dnpg.wire.bus import key_matches
+from dnpg.wire.machine import Checkpoint, Publish, Rejected
 from dnpg.model.config import load_scenario
 from dnpg.model.problem import Problem
 from dnpg.run.serial import run_serial
 
 RUN = "t-run"
+
+
+def published(out) -> list[Publish]:
+    return [o for o in out if type(o) is Publish]
+
+
+def rejected(out) -> list[str]:
+    return [o.reason for o in out if type(o) is Rejected]
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +38,22 @@ def test_roundtrip_is_exact():
     W = torch.randn(6, 16, 14, dtype=torch.float64) * 1e-300
     m = pr.WMsg(run=RUN, sender="agent/3", round=7, step=2, seq=9, W=pr.Tensor.of(W))
     back = pr.decode(pr.encode(m))
-    assert back == m and torch.equal(back.W.torch(), W)
+    assert back == pr.w_message(RUN, "agent/3", 7, 2, 9, W.numpy().tobytes(), [6, 16, 14])
+    assert torch.equal(back.W.torch(), W) and pr.encode(back) == pr.encode(m)
+
+
+def test_W_record_and_schema_agree_on_the_wire():
+    """A W message encodes to the bytes its pydantic schema (WSchema) would, field for field, and decodes back to
+    the record; the hand check accepts exactly what the schema accepts on a W that is valid but unusual."""
+    data = np.arange(6.0).tobytes()
+    rec = pr.w_message("run-x", "agent/3", 4, 5, 6, data, [2, 3])
+    model = pr.WSchema(run="run-x", sender="agent/3", round=4, step=5, seq=6,
+                       W=pr.Tensor(dtype="<f8", shape=[2, 3], data=data))
+    assert pr.encode(rec) == msgpack.packb(model.model_dump(), use_bin_type=True)
+    assert pr.decode(pr.encode(model)) == rec
+    ints = pr.WSchema(run="r", sender="agent/1", round=0, W=pr.Tensor(dtype="<i8", shape=[1], data=bytes(8)))
+    got = pr.decode(msgpack.packb(ints.model_dump(), use_bin_type=True))  # the schema allows <i8; the agent rejects it
+    assert type(got) is pr.WMsg and got.W.dtype == "<i8"
 
 
 @pytest.mark.parametrize("payload,reason", [
@@ -52,17 +77,20 @@ def test_malformed_payloads_rejected_with_reason(payload, reason):
 
 def test_sender_must_match_key():
     """A message is accepted only on the key its sender owns, and only for this run."""
-    keys = pr.Keys(RUN)
-    m = pr.WMsg(run=RUN, sender="agent/2", round=0, W=pr.Tensor.of(np.zeros(1)))
-    pr.check(keys, keys.W(2), m)
-    for key in (keys.W(1), keys.batch, keys.round):
+    keys = routes.Keys(RUN)
+    m = pr.WMsg(run=RUN, sender="agent/2", round=0, step=0, W=pr.Tensor.of(np.zeros(1)))
+    routes.check(keys, keys.W(2, 0), m)
+    routes.check(keys, keys.W(2, 1), m)  # the phase in the key is the receiver's business (core: "phase")
+    for key in (keys.W(1, 0), keys.batch, keys.round, keys.W("02", 0), f"{keys.root}/agent/2/W"):
         with pytest.raises(pr.ProtocolError, match="sender"):
-            pr.check(keys, key, m)
+            routes.check(keys, key, m)
     with pytest.raises(pr.ProtocolError, match="run"):
-        pr.check(pr.Keys("other"), pr.Keys("other").W(2), m)
+        routes.check(routes.Keys("other"), routes.Keys("other").W(2, 0), m)
     r = pr.Reward(run=RUN, sender="env", round=0, agent=2, r=pr.Tensor.of(np.zeros(3)))
     with pytest.raises(pr.ProtocolError):
-        pr.check(keys, keys.reward(1), r)  # agent 2's reward on agent 1's key
+        routes.check(keys, keys.reward(1), r)  # agent 2's reward on agent 1's key
+    with pytest.raises(pr.ProtocolError, match="kind"):
+        routes.check(keys, keys.theta(2), m)  # agent 2's key, but the theta key carries theta messages only
 
 
 def test_key_expressions():
@@ -75,35 +103,49 @@ def test_agent_core_emits_exact_messages(problem):
     """Agent 1's core: RoundStart -> theta; batch+reward -> W(0) to its step-0 partner; W_2(t) -> W(t+1)...
     -> report after T_c steps, with no message to anyone at a step where it has no neighbour."""
     core = AgentCore(problem, 1, RUN)
-    out = core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, 7))))
+    out = core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, 7))), 0.0)
     assert [(o.key, type(o.msg).__name__) for o in out] == [(core.keys.theta(1), "Theta")]
     z = np.zeros((3, 6), dtype=np.int64)
     batch = pr.Batch(run=RUN, sender="env", round=0, s=pr.Tensor.of(z), a=pr.Tensor.of(z), s2=pr.Tensor.of(z),
                      a2=pr.Tensor.of(z), bs=pr.Tensor.of(z), ba=pr.Tensor.of(z))
-    assert core.handle(batch) == []
-    out = core.handle(pr.Reward(run=RUN, sender="env", round=0, agent=1, r=pr.Tensor.of(-0.5 * np.ones(3))))
-    assert [(o.key, o.msg.step) for o in out] == [(core.keys.W(1), 0)]  # step 0: matching {1-2}
+    assert core.handle(batch, 0.1) == []
+    out = core.handle(pr.Reward(run=RUN, sender="env", round=0, agent=1, r=pr.Tensor.of(-0.5 * np.ones(3))), 0.2)
+    assert [(o.key, o.msg.step) for o in out] == [(core.keys.W(1, 0), 0)]  # step 0: matching {1-2}, phase 0
     assert core.waiting_for() == {2}
     W2 = pr.Tensor.of(problem.init.W0)
-    out = core.handle(pr.WMsg(run=RUN, sender="agent/2", round=0, step=0, W=W2))
-    assert [(o.key, o.msg.step) for o in out] == [(core.keys.W(1), 1)]  # step 1: matching {6-1}
+    out = core.handle(pr.WMsg(run=RUN, sender="agent/2", round=0, step=0, W=W2), 0.3)
+    assert [(o.key, o.msg.step) for o in out] == [(core.keys.W(1, 1), 1)]  # step 1: matching {6-1}, phase 1
     assert core.waiting_for() == {6}
-    out = core.handle(pr.WMsg(run=RUN, sender="agent/6", round=0, step=1, W=W2))
-    assert [(o.key, o.msg.step) for o in out] == [(core.keys.W(1), 2)]
-    out = core.handle(pr.WMsg(run=RUN, sender="agent/2", round=0, step=2, W=W2))
-    assert [type(o.msg).__name__ for o in out] == ["Report"] and out[0].msg.round == 0
+    out = core.handle(pr.WMsg(run=RUN, sender="agent/6", round=0, step=1, W=W2), 0.4)
+    assert [(o.key, o.msg.step) for o in out] == [(core.keys.W(1, 0), 2)]
+    out = core.handle(pr.WMsg(run=RUN, sender="agent/2", round=0, step=2, W=W2), 0.6)
+    assert [type(o) for o in out] == [Checkpoint, Publish]  # checkpoint the round, then report it
+    assert out[0].state["round"] == 0 and out[1].key == core.keys.report(1)
+    assert out[1].msg.round == 0 and out[1].msg.critic_s == pytest.approx(0.6 - 0.2)
+
+
+def test_agent_subscribes_to_its_neighbours_of_each_phase_only(problem):
+    """Agent 1 on the alternating matchings: agent 2's W on the key of phase 0, agent 6's on phase 1's; every other
+    key it reads is the clock, the batch and its own reward."""
+    core, k = AgentCore(problem, 1, RUN), routes.Keys(RUN)
+    assert sorted(core.subscriptions()) == sorted([k.round, k.live, k.resend, k.stop, k.batch, k.reward(1),
+                                                   k.W(2, 0), k.W(6, 1)])
 
 
 def test_give_up_mixes_without_missing_neighbour(problem):
     """After a deadline the agent mixes without the silent neighbour (its weight stays on the diagonal)."""
+    from dnpg.wire.machine import Notice, Tick
     core = AgentCore(problem, 1, RUN)
-    core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, 7))))
+    timeout = problem.scenario.runtime.step_timeout_s
+    core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, 7))), 0.0)
     z = np.zeros((3, 6), dtype=np.int64)
     T = pr.Tensor.of
-    core.handle(pr.Batch(run=RUN, sender="env", round=0, s=T(z), a=T(z), s2=T(z), a2=T(z), bs=T(z), ba=T(z)))
-    core.handle(pr.Reward(run=RUN, sender="env", round=0, agent=1, r=T(-0.5 * np.ones(3))))
-    out = core.give_up(0, {2})
-    assert core.t == 1 and core.stats["missed"] == 1 and out[0].msg.step == 1
+    core.handle(pr.Batch(run=RUN, sender="env", round=0, s=T(z), a=T(z), s2=T(z), a2=T(z), bs=T(z), ba=T(z)), 1.0)
+    core.handle(pr.Reward(run=RUN, sender="env", round=0, agent=1, r=T(-0.5 * np.ones(3))), 1.0)
+    assert core.handle(Tick(), 1.0 + timeout) == []  # not yet: the deadline is step 0's start + timeout
+    out = core.handle(Tick(), 1.0 + timeout + 0.01)
+    assert type(out[0]) is Notice and "no W from [2]" in out[0].text
+    assert core.t == 1 and core.stats["missed"] == 1 and out[1].msg.step == 1
 
 
 def test_serial_wire_codec_gives_same_bits(tmp_path):
@@ -117,17 +159,20 @@ def test_serial_wire_codec_gives_same_bits(tmp_path):
 def test_agent_core_rejects_misfits(problem):
     """A well-formed message that does not fit the run (shape, round window, node range) is counted, never used."""
     core = AgentCore(problem, 1, RUN)
-    core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, 7))))
+    core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, 7))), 0.0)
     T = pr.Tensor.of
-    assert core.handle(pr.WMsg(run=RUN, sender="agent/2", round=0, step=0, W=T(np.zeros((2, 2))))) == []
-    assert core.handle(pr.WMsg(run=RUN, sender="agent/2", round=5, step=0, W=T(problem.init.W0))) == []
-    assert core.handle(pr.WMsg(run=RUN, sender="agent/2", round=0, step=99, W=T(problem.init.W0))) == []
+    W = lambda **kw: pr.WMsg(run=RUN, sender=kw.pop("sender", "agent/2"), **kw)  # noqa: E731
+    assert rejected(core.handle(W(round=0, step=0, W=T(np.zeros((2, 2)))), 0)) == ["shape"]
+    assert rejected(core.handle(W(round=5, step=0, W=T(problem.init.W0)), 0)) == ["window"]
+    assert rejected(core.handle(W(round=0, step=99, W=T(problem.init.W0)), 0)) == ["window"]
+    assert rejected(core.handle(W(round=0, step=1, W=T(problem.init.W0)), 0)) == ["phase"]  # 2 mixes with 1 at step 0
+    assert rejected(core.handle(W(sender="agent/4", round=0, step=0, W=T(problem.init.W0)), 0)) == ["sender"]
     bad = np.full((3, 6), 7, dtype=np.int64)  # node 7 does not exist
-    assert core.handle(pr.Batch(run=RUN, sender="env", round=0, s=T(bad), a=T(bad), s2=T(bad), a2=T(bad),
-                                bs=T(bad), ba=T(bad))) == []
-    assert core.handle(pr.Reward(run=RUN, sender="env", round=0, agent=1, r=T(np.zeros(4)))) == []
-    assert core.rejected == {"shape": 2, "window": 2, "range": 1}
-    assert core.inbox == {} and core.batch is None and core.reward is None
+    assert rejected(core.handle(pr.Batch(run=RUN, sender="env", round=0, s=T(bad), a=T(bad), s2=T(bad), a2=T(bad),
+                                         bs=T(bad), ba=T(bad)), 0)) == ["range"]
+    assert rejected(core.handle(pr.Reward(run=RUN, sender="env", round=0, agent=1, r=T(np.zeros(4))), 0)) == ["shape"]
+    assert core.rejected == {"shape": 2, "window": 2, "range": 1, "phase": 1, "sender": 1}
+    assert core.inbox == {} and core.r.batch is None and core.r.reward is None
 
 
 def test_agent_core_rejects_a_batch_with_a_robot_where_it_cannot_be():
@@ -135,12 +180,12 @@ def test_agent_core_rejects_a_batch_with_a_robot_where_it_cannot_be():
     features do not exist under onehot-centered), counted and dropped."""
     p = Problem(load_scenario("scenarios/path-3-2-1.toml", ["critic.T_c=3", "actor.batch=3"]))
     core = AgentCore(p, 1, RUN)
-    core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, 7))))
+    core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, 7))), 0.0)
     w, T = p.world, pr.Tensor.of
     far = np.repeat(w.start[None], 3, 0)
     far[:, 0] = p.scenario.env.nodes.index("c2")
     assert not w.reachable_mask[0, far[0, 0]]
     zero = np.zeros_like(far)  # "stay" is valid everywhere
-    assert core.handle(pr.Batch(run=RUN, sender="env", round=0, s=T(far), a=T(zero), s2=T(far), a2=T(zero),
-                                bs=T(far), ba=T(zero))) == []
-    assert core.rejected == {"range": 1} and core.batch is None
+    assert rejected(core.handle(pr.Batch(run=RUN, sender="env", round=0, s=T(far), a=T(zero), s2=T(far), a2=T(zero),
+                                         bs=T(far), ba=T(zero)), 0.0)) == ["range"]
+    assert core.rejected == {"range": 1} and core.r.batch is None

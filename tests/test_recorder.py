@@ -46,7 +46,7 @@ def records(run_dir: Path, expr: str = "**"):
 
 
 def W_by_step(run_dir: Path) -> dict:
-    return {(key, r.doc["round"], r.doc["step"]): r for key, r in records(run_dir, "agent/*/W")}
+    return {(key, r.doc["round"], r.doc["step"]): r for key, r in records(run_dir, "agent/*/W/*")}
 
 
 def test_serial_log_counts_and_mode(runs):
@@ -88,7 +88,7 @@ def test_isolated_agents_publish_no_W(runs):
     from dnpg.model.problem import Problem
     problem = Problem(load_scenario(runs["iso"] / "config.toml"))
     sched, iso = problem.schedule, frozenset(ISOLATE)
-    expected = {(f"agent/{i}/W", k, t) for k in range(ROUNDS) for t in range(T_C)
+    expected = {(f"agent/{i}/W/{(k * T_C + t) % sched.period}", k, t) for k in range(ROUNDS) for t in range(T_C)
                 for i in range(1, N + 1) if i not in iso and sched.graph_at(k * T_C + t, iso).degree(i) > 0}
     W = W_by_step(runs["iso"])
     assert set(W) == expected and len(expected) == 2 * ROUNDS * T_C  # 3-4 at even steps, 1-6 at odd steps
@@ -127,17 +127,21 @@ def test_cli_info_echo_stats(runs):
     rd = str(runs["run"])
     info = dnpg("logs", "info", rd).stdout
     assert "(mode 0600)" in info and "Messages:   " in info
-    line = next(l for l in info.splitlines() if l.split()[:1] == ["agent/1/W"])
-    assert line.split()[1:3] == ["dnpg.W", str(ROUNDS * T_C)] and "raw-f64le" in line
-    echo = dnpg("logs", "echo", rd, "agent/1/W", "--once", "-l", "3").stdout
+    per_phase = [l.split() for l in info.splitlines() if l.split()[:1] in (["agent/1/W/0"], ["agent/1/W/1"])]
+    assert [l[1] for l in per_phase] == ["dnpg.W", "dnpg.W"] and "raw-f64le" in info  # matchings: two phases
+    logged = [r for key, r in records(runs["run"], "agent/1/W/*")]  # every step once, plus what a Resend repeated
+    assert sum(int(l[2]) for l in per_phase) == len(logged) >= ROUNDS * T_C
+    assert len({(r.doc["round"], r.doc["step"]) for r in logged}) == ROUNDS * T_C
+    echo = dnpg("logs", "echo", rd, "agent/1/W/*", "--once", "-l", "3").stdout
     assert echo.count("---") == 1 and "sender: agent/1" in echo and "'...'" in echo and "sha256:" in echo
-    norms = dnpg("logs", "echo", rd, "agent/*/W", "--round", "1:1", "--agent", "3", "--field", "W.norm").stdout
+    norms = dnpg("logs", "echo", rd, "agent/*/W/*", "--round", "1:1", "--agent", "3", "--field", "W.norm").stdout
     vals = [l for l in norms.splitlines() if l != "---"]
     assert len(vals) == T_C and all(float(v) > 0 for v in vals)
     st = dnpg("logs", "stats", rd).stdout
     rows = {l.split()[0]: l.split() for l in st.splitlines() if l.startswith("  agent/")}
-    assert rows["agent/3/W"][1] == str(ROUNDS * T_C) and rows["agent/3/W"][-2:] == ["0", "0"]  # rejected, missing
-    assert rows["agent/3"][1] == str(ROUNDS * T_C + ROUNDS + ROUNDS + 1)  # W, reports, theta of rounds 0..K
+    W3 = len(records(runs["run"], "agent/3/W/*"))  # ROUNDS * T_C, plus any a Resend repeated
+    assert rows["agent/3/W/*"][1] == str(W3) and rows["agent/3/W/*"][-2:] == ["0", "0"]  # rejected, missing
+    assert int(rows["agent/3"][1]) >= W3 + ROUNDS + ROUNDS + 1  # W, reports, theta of rounds 0..K
 
 
 def test_cli_stats_isolated_and_errors(runs, tmp_path, capsys, monkeypatch):
@@ -161,8 +165,8 @@ def test_cli_stats_isolated_and_errors(runs, tmp_path, capsys, monkeypatch):
     for args, fragment in [(("logs", "info", str(tmp_path / "nope")), "not a run directory"),
                            (("logs", "info", str(tmp_path / "empty")), "not a run directory"),
                            (("logs", "stats", str(runs["sim"] / "logs")), "not a run directory"),
-                           (("logs", "echo", str(runs["run"]), "agent/1/W", "--round", "5:2"), "range is empty"),
-                           (("logs", "echo", str(runs["run"]), "agent/9/W"), "no key"),
+                           (("logs", "echo", str(runs["run"]), "agent/1/W/*", "--round", "5:2"), "range is empty"),
+                           (("logs", "echo", str(runs["run"]), "agent/9/W/*"), "no key"),
                            (("run", "x.toml", "--out", str(tmp_path / "o"), "--record", "some"), "--record")]:
         rc, out, err = call(*args)
         assert rc == 2 and fragment in err and len(err.strip().splitlines()) == 1, (args, err)
@@ -201,13 +205,14 @@ def test_sigint_finishes_the_log(tmp_path):
 
 def test_every_message_kind_is_logged_with_its_schema(tmp_path):
     """The recorder knows every kind the protocol has (a Resend or Live once crashed it: no schema)."""
-    from dnpg.wire import protocol as pr
     from dnpg.msglog.logs import Log
+    from dnpg.wire import protocol as pr
+    from dnpg.wire import routes
     from dnpg.msglog.recorder import McapLog, message_schema
-    keys = pr.Keys("kinds")
+    keys = routes.Keys("kinds")
     msgs = [(keys.live, pr.Live(run="kinds", sender="coord", round=0, live=[1, 2])),
             (keys.resend, pr.Resend(run="kinds", sender="coord", round=0)),
-            (keys.control("request"), pr.Control(run="kinds", sender="cli", round=0, action="isolate", agents=[2],
+            (keys.request, pr.Control(run="kinds", sender="cli", round=0, action="isolate", agents=[2],
                                                   request="r1")),
             (keys.ack, pr.Ack(run="kinds", sender="coord", round=0, request="r1", ok=True))]
     assert {m.kind for _, m in msgs} | {"round", "stop", "theta", "batch", "reward", "W", "report", "eval"} \

@@ -10,9 +10,12 @@ import torch
 from agent.core import AgentCore
 from coordinator.core import CoordCore
 from coordinator.isolation import IsolationPlan
-from dnpg.wire import protocol as pr
 from dnpg.model.config import load_scenario
 from dnpg.model.problem import Problem
+from dnpg.run.serial import announce
+from dnpg.wire import protocol as pr
+from dnpg.wire import routes
+from dnpg.wire.machine import Checkpoint, Finished, Link, Publish, Tick, Token
 from envserver.core import EnvCore
 
 RUN = "t"
@@ -24,69 +27,119 @@ def problem():
 
 
 def report(i: int, k: int, **kw) -> pr.Report:
-    return pr.Report(run=RUN, sender=f"agent/{i}", round=k, td_error=0.0, critic_s=0.0, actor_s=0.0,
+    return pr.Report(run=RUN, sender=f"agent/{i}", round=k, td_error=0.0, critic_s=0.0,
                      theta_digest="0" * 64, W_digest="1" * 64, **kw)
 
 
+def pubs(outs) -> list[Publish]:
+    return [o for o in outs if type(o) is Publish]
+
+
 def kinds(outs):
-    return [type(o.msg).__name__ for o in outs]
+    """The kinds of the messages among a core's instructions."""
+    return [type(o.msg).__name__ for o in pubs(outs)]
+
+
+def started(problem) -> tuple[CoordCore, Publish]:
+    """A coordinator to which every process has announced itself: round 0 is out."""
+    c = CoordCore(problem, RUN)
+    (start,) = pubs(announce(c, 0.0))
+    return c, start
 
 
 def test_coordinator_drops_a_dead_agent_mid_round_and_rejoins_it_at_the_boundary(problem):
-    c = CoordCore(problem, RUN)
-    (start,) = c.start(0.0)
+    c, start = started(problem)
     assert start.msg.live == [1, 2, 3, 4, 5, 6]
     for i in (1, 2, 4, 5, 6):
-        assert c.handle(report(i, 0), 0.1) == []  # agent 3 has not reported: round 0 is still open
+        assert kinds(c.handle(report(i, 0), 0.1)) == []  # agent 3 has not reported: round 0 is still open
     out = c.agent_down(3, 0.2)
     assert kinds(out) == ["Live", "RoundStart"]
     assert out[0].msg.live == [1, 2, 4, 5, 6] and out[1].msg.round == 1 and out[1].msg.live == [1, 2, 4, 5, 6]
-    assert c.agent_up(3, 0.3) == []  # rejoins at the next boundary, not in round 1
+    assert kinds(c.agent_up(3, 0.3)) == []  # rejoins at the next boundary, not in round 1
     for i in (1, 2, 4, 5, 6):
         out = c.handle(report(i, 1), 0.4)
-    assert kinds(out) == ["RoundStart"] and out[0].msg.live == [1, 2, 3, 4, 5, 6]
+    assert kinds(out) == ["RoundStart"] and pubs(out)[0].msg.live == [1, 2, 3, 4, 5, 6]
     assert [e["event"] for e in c.events] == ["dead", "rejoins"]
 
 
 def test_coordinator_report_already_in_keeps_the_agent_in_its_round(problem):
-    c = CoordCore(problem, RUN)
-    c.start(0.0)
+    c, _ = started(problem)
     c.handle(report(3, 0), 0.1)
-    assert c.agent_down(3, 0.2) == []  # it finished round 0 before dying
+    assert kinds(c.agent_down(3, 0.2)) == []  # it finished round 0 before dying
     assert c.round_live[0] == [1, 2, 3, 4, 5, 6]
 
 
 def test_coordinator_waits_for_a_live_agent(problem):
-    c = CoordCore(problem, RUN)
-    c.start(0.0)
+    c, _ = started(problem)
     for i in range(1, 7):
         c.agent_down(i, 0.1)
     assert c.round == 1 and c.pending_start == 1  # nobody to train: round 1 waits
     out = c.agent_up(4, 0.5)
-    assert kinds(out) == ["RoundStart"] and out[0].msg.live == [4]
+    assert kinds(out) == ["RoundStart"] and pubs(out)[0].msg.live == [4]
 
 
 def test_coordinator_resends_a_stalled_round_only_after_resend_s(problem):
-    c = CoordCore(problem, RUN)
-    c.start(0.0)
-    assert c.tick(c.resend_s - 0.01) == []
-    out = c.tick(c.resend_s + 0.01)
+    c, _ = started(problem)
+    tick = lambda t: c.handle(Tick(), t)  # noqa: E731
+    assert kinds(tick(c.resend_s - 0.01)) == []
+    out = pubs(tick(c.resend_s + 0.01))
     assert kinds(out) == ["RoundStart", "Live", "Resend"] and out[2].msg.round == 0
-    assert c.tick(c.resend_s + 0.02) == []  # not again at once
+    assert kinds(tick(c.resend_s + 0.02)) == []  # not again at once
     # a long first round is not a lost one: each re-request doubles the wait for the next
     t1 = c.resend_s + 0.01
-    assert c.tick(t1 + 2 * c.resend_s - 0.01) == []
+    assert kinds(tick(t1 + 2 * c.resend_s - 0.01)) == []
     t2 = t1 + 2 * c.resend_s + 0.01
-    assert kinds(c.tick(t2)) == ["RoundStart", "Live", "Resend"]
-    assert c.tick(t2 + 4 * c.resend_s - 0.01) == []
-    assert kinds(c.tick(t2 + 4 * c.resend_s + 0.01)) == ["RoundStart", "Live", "Resend"]
+    assert kinds(tick(t2)) == ["RoundStart", "Live", "Resend"]
+    assert kinds(tick(t2 + 4 * c.resend_s - 0.01)) == []
+    assert kinds(tick(t2 + 4 * c.resend_s + 0.01)) == ["RoundStart", "Live", "Resend"]
+
+
+def test_coordinator_starts_once_everyone_is_announced_and_gives_up_after_the_timeouts(problem):
+    """Round 0 waits for the envserver's and every agent's token; missing ones past runtime.start_timeout_s end the
+    coordinator (exit 3, naming them); a round with no row for runtime.round_timeout_s ends it with exit 4."""
+    rt = problem.scenario.runtime
+    c = CoordCore(problem, RUN)
+    c.handle(Link(True), 0.0)
+    for name in ["env/0", "agent/1", "agent/2", "agent/3", "agent/4", "agent/5"]:
+        assert kinds(c.handle(Token(name, True), 0.1)) == []
+    assert c.handle(Tick(), rt.start_timeout_s - 0.1) == []
+    assert kinds(c.handle(Token("agent/6", True), 0.2)) == ["RoundStart"]
+    late = CoordCore(problem, RUN)
+    late.handle(Token("env/0", True), 0.0)
+    (fin,) = late.handle(Tick(), rt.start_timeout_s + 0.1)
+    assert type(fin) is Finished and fin.code == 3 and "agent/1" in fin.reason and "env/0" not in fin.reason
+    out = c.handle(Tick(), 0.2 + rt.round_timeout_s + 0.1)
+    assert [type(o) for o in out] == [Finished] and out[0].code == 4 and "stalled" in out[0].reason
+
+
+def test_coordinator_liveness_from_tokens_and_the_router_link(problem):
+    """A token gone while the link is up: dead after DOWN_AFTER_S. Every token gone with the link (router restart):
+    nothing concluded; back within the grace period: still alive; not back: dead."""
+    from coordinator.liveness import DOWN_AFTER_S, REJOIN_GRACE_S
+    c, _ = started(problem)
+    assert kinds(c.handle(Token("agent/3", False), 1.0)) == []
+    assert kinds(c.handle(Tick(), 1.0 + DOWN_AFTER_S - 0.01)) == []
+    assert kinds(c.handle(Tick(), 1.0 + DOWN_AFTER_S + 0.01)) == ["Live"] and 3 not in c.alive
+    c.handle(Link(False), 2.0)
+    for i in (1, 2, 4, 5, 6):
+        c.handle(Token(f"agent/{i}", False), 2.0)
+    c.handle(Tick(), 9.0)
+    assert c.alive == {1, 2, 4, 5, 6}  # link down: nothing concluded
+    c.handle(Link(True), 10.0)
+    for i in (1, 2, 4, 5):
+        c.handle(Token(f"agent/{i}", True), 10.5)
+    assert c.alive == {1, 2, 4, 5, 6}
+    c.handle(Tick(), 10.0 + REJOIN_GRACE_S + 0.01)
+    assert c.alive == {1, 2, 4, 5}  # agent 6 never came back
+    c.handle(Token("agent/3", True), 12.0)
+    assert c.alive == {1, 2, 3, 4, 5}
 
 
 def test_coordinator_isolate_heal_and_bad_requests(problem):
-    c = CoordCore(problem, RUN)
-    c.start(0.0)
-    ctl = lambda action, agents, first=None, last=None: c.handle(
-        pr.Control(run=RUN, sender="cli", round=0, action=action, agents=agents, first=first, last=last, request="r"), 0.1)
+    c, _ = started(problem)
+    ctl = lambda action, agents, first=None, last=None: pubs(c.handle(  # noqa: E731
+        pr.Control(run=RUN, sender="cli", round=0, action=action, agents=agents, first=first, last=last, request="r"),
+        0.1))
     (ack,) = ctl("isolate", [2, 5])
     assert ack.msg.ok and ack.msg.first == 1
     (bad,) = ctl("isolate", [9])
@@ -94,28 +147,28 @@ def test_coordinator_isolate_heal_and_bad_requests(problem):
     (empty,) = ctl("isolate", [1], 0, 1)
     assert not empty.msg.ok and "empty" in empty.msg.detail
     for i in range(1, 7):
-        out = c.handle(report(i, 0), 0.2)
+        out = pubs(c.handle(report(i, 0), 0.2))
     assert out[-1].msg.isolated == [2, 5]
     (ack,) = ctl("heal", [5])
     for i in range(1, 7):
-        out = c.handle(report(i, 1), 0.3)
+        out = pubs(c.handle(report(i, 1), 0.3))
     assert out[-1].msg.round == 2 and out[-1].msg.isolated == [2]
     (ack,) = ctl("stop", [])
     assert ack.msg.ok and c.K == 3
 
 
 def test_coordinator_checkpoint_restore_keeps_pending_reports(problem):
-    c = CoordCore(problem, RUN)
-    c.start(0.0)
+    c, _ = started(problem)
     c.handle(report(1, 0), 0.1)
     state = c.checkpoint(0.2)
     d = CoordCore(problem, RUN)
     d.restore(state, 10.0, written=-1)
     assert d.round == 0 and set(d.reports[0]) == {1}
-    assert kinds(d.tick(10.0)) == ["RoundStart", "Live", "Resend"]  # re-requests at once
+    assert kinds(d.handle(Tick(), 10.0)) == ["RoundStart", "Live", "Resend"]  # re-requests at once
     for i in range(2, 7):
         out = d.handle(report(i, 0), 10.1)
-    assert kinds(out) == ["RoundStart"] and out[0].msg.round == 1
+    assert kinds(out) == ["RoundStart"] and pubs(out)[0].msg.round == 1
+    assert type(out[0]).__name__ == "Checkpoint"  # a round boundary: checkpoint (and status) before the messages
 
 
 def test_isolation_plan_intervals():
@@ -132,8 +185,8 @@ def test_isolation_plan_intervals():
 
 def test_agent_with_a_dead_neighbour_mixes_doubly_stochastic(problem):
     a = AgentCore(problem, 1, RUN)
-    a.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=[1, 3, 4, 5, 6]))
-    sched, T_c = problem.schedule, problem.scenario.critic.T_c
+    a.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=[1, 3, 4, 5, 6]), 0.0)
+    sched = problem.schedule
     for t in range(sched.period):
         row = a._row(t)
         assert 2 not in [j for j, _ in row]
@@ -144,7 +197,7 @@ def test_agent_with_a_dead_neighbour_mixes_doubly_stochastic(problem):
 
 def test_agent_sits_out_a_round_it_is_not_live_in(problem):
     a = AgentCore(problem, 2, RUN)
-    assert a.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=[1, 3, 4, 5, 6])) == []
+    assert a.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=[1, 3, 4, 5, 6]), 0.0) == []
     assert a.waiting_for() == set()
 
 
@@ -157,9 +210,9 @@ def test_agent_restored_from_checkpoint_continues_from_it(problem):
     b = AgentCore(problem, 4, RUN)
     b.restore(a.checkpoint())
     assert torch.equal(b.theta, a.theta) and torch.equal(b.W, a.W) and b.round == 7
-    assert b.handle(pr.RoundStart(run=RUN, sender="coord", round=5, live=[1, 2, 3, 4, 5, 6])) == []  # older: ignored
-    (theta,) = b.handle(pr.RoundStart(run=RUN, sender="coord", round=9, live=[1, 2, 3, 4, 5, 6]))
-    assert torch.equal(theta.msg.theta.torch(), a.theta) and b._take_resumed() == 7
+    assert kinds(b.handle(pr.RoundStart(run=RUN, sender="coord", round=5, live=[1, 2, 3, 4, 5, 6]), 0.0)) == []  # old
+    (theta,) = b.handle(pr.RoundStart(run=RUN, sender="coord", round=9, live=[1, 2, 3, 4, 5, 6]), 0.0)
+    assert torch.equal(theta.msg.theta.torch(), a.theta) and b.resumed_from == 7
 
 
 def test_envserver_uses_the_last_policy_of_an_agent_that_died(problem):
@@ -168,15 +221,16 @@ def test_envserver_uses_the_last_policy_of_an_agent_that_died(problem):
     start = pr.RoundStart(run=RUN, sender="coord", round=0, live=[1, 2, 3, 4, 5, 6])
     theta = lambda i, k: pr.Theta(run=RUN, sender=f"agent/{i}", round=k, theta=pr.Tensor.of(init.theta0(i)),
                                   W=pr.Tensor.of(init.W0))
-    env.handle(start)
+    env.handle(start, 0.0)
     for i in range(1, 6):
-        assert env.handle(theta(i, 0)) == []  # waits for agent 6
-    out = env.handle(pr.Live(run=RUN, sender="coord", round=0, live=[1, 2, 3, 4, 5]))
-    assert kinds(out)[:2] == ["Eval", "Batch"] and len(out) == 2 + problem.n  # rewards still go to every robot
+        assert env.handle(theta(i, 0), 0.0) == []  # waits for agent 6
+    out = env.handle(pr.Live(run=RUN, sender="coord", round=0, live=[1, 2, 3, 4, 5]), 0.0)
+    assert kinds(out)[:2] == ["Eval", "Batch"] and len(pubs(out)) == 2 + problem.n  # rewards go to every robot
+    assert type(out[-1]) is Checkpoint  # after what it published
     ref = EnvCore(problem, RUN)
-    ref.handle(start)
+    ref.handle(start, 0.0)
     for i in range(1, 7):
-        ref_out = ref.handle(theta(i, 0))
+        ref_out = ref.handle(theta(i, 0), 0.0)
     assert out[0].msg.J == ref_out[0].msg.J  # agent 6's robot ran its last (here: initial) policy
     state = env.checkpoint()
     again = EnvCore(problem, RUN)
@@ -189,7 +243,6 @@ def test_node_resend_republishes_the_rounds_messages_and_only_the_last_W(problem
     W_i(t) stream only the last ``w_keep`` (what a stuck neighbour can be waiting for)."""
     from collections import deque
 
-    from dnpg.wire.machine import Out
     from dnpg.net.node import Node
 
     class FakeShell:
@@ -201,14 +254,14 @@ def test_node_resend_republishes_the_rounds_messages_and_only_the_last_W(problem
 
     node = Node.__new__(Node)  # no session: only the replay logic is under test
     node.shell, node.replay, node.replay_W, node.resent = FakeShell(), [], deque(maxlen=3), 0
-    keys = pr.Keys(RUN)
+    keys = routes.Keys(RUN)
     W = problem.init.W0.numpy().tobytes()
     for k in range(3):
-        node.publish([Out(keys.theta(1), pr.Theta.model_construct(
+        node._run([Publish(keys.theta(1), pr.Theta.model_construct(
             v=pr.VERSION, run=RUN, sender="agent/1", round=k, step=0, seq=k, kind="theta",
             theta=pr.Tensor.of(problem.init.theta0(1)), W=pr.Tensor.of(problem.init.W0)))])
-        node.publish([Out(keys.W(1), pr.w_message(RUN, "agent/1", k, t, 100 * k + t, W, list(problem.init.W0.shape)))
-                      for t in range(50)])
+        node._run([Publish(keys.W(1, t % 2), pr.w_message(RUN, "agent/1", k, t, 100 * k + t, W,
+                                                          list(problem.init.W0.shape))) for t in range(50)])
     node.shell.puts.clear()
     node._resend(pr.Resend.model_construct(v=pr.VERSION, run=RUN, sender="coord/0", round=2, step=0, seq=1,
                                            kind="resend"))

@@ -11,13 +11,12 @@ import os
 import stat
 import subprocess
 import threading
-from pathlib import Path
 
 import pytest
 
 from agent.core import AgentCore
 from coordinator.core import CoordCore
-from dnpg.wire import protocol as pr
+from dnpg.wire import routes
 from dnpg.net import security as sec
 from dnpg.model.config import load_scenario
 from dnpg.model.problem import Problem
@@ -76,19 +75,21 @@ def session(endpoint: str, secrets: sec.RunSecrets, user: str) -> Shell:
 
 def test_another_agents_reward_never_arrives(secured):
     """agent 2 subscribes to agent 1's reward key (exact, * and **) while the envserver publishes there:
-    it receives nothing of it; agent 1, the coordinator and the recorder receive every one."""
+    it receives nothing of it; agent 1 and the recorder receive every one; the coordinator, which reads only
+    reports, evaluations and control requests, receives none even when it asks for everything."""
     endpoint, secrets, _ = secured
-    k = pr.Keys(RUN)
+    k = routes.Keys(RUN)
     names = ["envserver", "agent-1", "agent-2", "coordinator", "recorder"]
     shells = {u: session(endpoint, secrets, u) for u in names}
     try:
         spy = {expr: Inbox() for expr in (k.reward(1), f"{k.root}/env/reward/*", f"{k.root}/env/**", f"{k.root}/**")}
         for expr, box in spy.items():
             shells["agent-2"].subscribe(expr, box)
-        own1, own2, coord, rec = Inbox(), Inbox(), Inbox(), Inbox()
+        own1, own2, coord, coord_r, rec = Inbox(), Inbox(), Inbox(), Inbox(), Inbox()
         shells["agent-1"].subscribe(k.reward(1), own1)
         shells["agent-2"].subscribe(k.reward(2), own2)
         shells["coordinator"].subscribe(f"{k.root}/**", coord)
+        shells["coordinator"].subscribe(k.reward(1), coord_r)
         shells["recorder"].subscribe(f"{k.root}/**", rec)
         env = shells["envserver"]
         n = 0
@@ -98,9 +99,8 @@ def test_another_agents_reward_never_arrives(secured):
             n += 1
             env.put(k.reward(1), b"r1-%d" % n)
             env.put(k.reward(2), b"r2-%d" % n)
-            return any(own1.has(k.reward(1), b"r1-%d" % j) and coord.has(k.reward(1), b"r1-%d" % j)
-                       and rec.has(k.reward(1), b"r1-%d" % j) and own2.has(k.reward(2), b"r2-%d" % j)
-                       for j in range(1, n + 1))
+            return any(own1.has(k.reward(1), b"r1-%d" % j) and rec.has(k.reward(1), b"r1-%d" % j)
+                       and own2.has(k.reward(2), b"r2-%d" % j) for j in range(1, n + 1))
 
         wait_until(delivered, 30, interval=0.05, what="rewards delivered to their owners")
         for i in range(20):  # 20 more while every spy subscription is certainly declared
@@ -111,7 +111,8 @@ def test_another_agents_reward_never_arrives(secured):
         for expr, box in spy.items():
             assert k.reward(1) not in box.keys(), (expr, box.keys())
         assert k.reward(2) in spy[f"{k.root}/**"].keys()  # the spy works: its own reward arrives (local fan-out)
-        assert len(spy[f"{k.root}/**"].keys()) > 0 and rec.has(k.reward(1), b"late-19") and coord.has(k.reward(1), b"late-19")
+        assert len(spy[f"{k.root}/**"].keys()) > 0 and rec.has(k.reward(1), b"late-19")
+        assert coord.keys() == [] and coord_r.keys() == []  # the coordinator never touches a reward
     finally:
         for s in shells.values():
             s.close()
@@ -119,22 +120,22 @@ def test_another_agents_reward_never_arrives(secured):
 
 def test_forged_W_theta_report_and_token_reach_nobody(secured):
     """agent 2 publishes W, theta and report on agent 1's keys and declares agent 1's liveliness token:
-    no trusted reader (coordinator, recorder), no neighbour of agent 1 and not the envserver sees any."""
+    not the recorder (the trusted reader), not agent 1's neighbour, not the envserver, not the coordinator sees any."""
     endpoint, secrets, _ = secured
-    k = pr.Keys(RUN)
+    k = routes.Keys(RUN)
     names = ["agent-2", "agent-3", "envserver", "coordinator", "recorder"]
     shells = {u: session(endpoint, secrets, u) for u in names}
     try:
         coord, rec, env, nb = Inbox(), Inbox(), Inbox(), Inbox()
-        shells["coordinator"].subscribe(f"{k.root}/**", coord)
+        shells["coordinator"].subscribe(k.report("*"), coord)
         shells["recorder"].subscribe(f"{k.root}/**", rec)
         shells["envserver"].subscribe(k.theta("*"), env)
-        shells["agent-3"].subscribe(k.W(1), nb)
+        shells["agent-3"].subscribe(k.W(2, 1), nb)  # 2-3 mix in phase 1 (1-2 in phase 0)
         alive: list[str] = []
         gone: list[str] = []
         shells["coordinator"].watch_liveliness(f"{k.root}/alive/**", alive.append, gone.append)
         spy = shells["agent-2"]
-        forged = [(k.W(1), b"W"), (k.theta(1), b"theta"), (k.report(1), b"report")]
+        forged = [(k.W(1, 0), b"W"), (k.W(1, 1), b"W"), (k.theta(1), b"theta"), (k.report(1), b"report")]
         spy.token(k.alive("agent", 1))
         spy.token(k.alive("agent", 2))  # its own: allowed
         n = 0
@@ -144,10 +145,12 @@ def test_forged_W_theta_report_and_token_reach_nobody(secured):
             n += 1
             for key, body in forged:
                 spy.put(key, body)
-            spy.put(k.W(2), b"W2-%d" % n)
+            spy.put(k.W(2, 1), b"W2-%d" % n)
             spy.put(k.theta(2), b"t2-%d" % n)
-            return any(coord.has(k.W(2), b"W2-%d" % j) and rec.has(k.W(2), b"W2-%d" % j)
-                       and env.has(k.theta(2), b"t2-%d" % j) for j in range(1, n + 1))
+            spy.put(k.report(2), b"r2-%d" % n)
+            return any(nb.has(k.W(2, 1), b"W2-%d" % j) and rec.has(k.W(2, 1), b"W2-%d" % j)
+                       and env.has(k.theta(2), b"t2-%d" % j) and coord.has(k.report(2), b"r2-%d" % j)
+                       for j in range(1, n + 1))
 
         wait_until(own_arrives, 30, interval=0.05, what="agent 2's own W and theta")
         wait_until(lambda: k.alive("agent", 2) in alive, 10, what="agent 2's token")
@@ -161,24 +164,22 @@ def test_forged_W_theta_report_and_token_reach_nobody(secured):
             s.close()
 
 
-def test_trusted_readers_see_every_key(secured, problem):
-    """The coordinator and the recorder receive what every role publishes (batch, reward, eval, round, W, ...)."""
+def test_the_trusted_reader_sees_every_key(secured, problem):
+    """The recorder receives what every role publishes (batch, reward, eval, round, W, ...)."""
     endpoint, secrets, _ = secured
-    k = pr.Keys(RUN)
+    k = routes.Keys(RUN)
     shells = {u: session(endpoint, secrets, u) for u in ("envserver", "agent-1", "coordinator", "recorder")}
     try:
-        coord, rec = Inbox(), Inbox()
-        shells["coordinator"].subscribe(f"{k.root}/**", coord)
+        rec = Inbox()
         shells["recorder"].subscribe(f"{k.root}/**", rec)
         pubs = [("envserver", k.batch), ("envserver", k.eval), ("envserver", k.reward(3)), ("coordinator", k.round),
-                ("agent-1", k.W(1)), ("agent-1", k.theta(1)), ("agent-1", k.report(1))]
+                ("agent-1", k.W(1, 0)), ("agent-1", k.theta(1)), ("agent-1", k.report(1))]
 
         def all_seen() -> bool:
             for user, key in pubs:
                 shells[user].put(key, b"x")
-            return all(key in box.keys() for _, key in pubs for box in (coord, rec)
-                       if not (box is coord and key == k.round))  # the coordinator's own put is local
-        wait_until(all_seen, 20, interval=0.05, what="every key at the trusted readers")
+            return all(key in rec.keys() for _, key in pubs)
+        wait_until(all_seen, 20, interval=0.05, what="every key at the trusted reader")
     finally:
         for s in shells.values():
             s.close()
@@ -224,25 +225,23 @@ def test_secret_files_are_private_and_fresh(problem, tmp_path):
 
 
 def test_acl_matches_what_the_cores_subscribe(problem):
-    """Each role's ACL grants exactly the keys its core subscribes to, plus the Resend its node answers
-    (a drift would stall a run)."""
-    perms = sec.permissions(problem, RUN)
-    resend = pr.Keys(RUN).resend
+    """Each role's ACL grants exactly the keys its core subscribes to (both come from the route table; a drift
+    would stall a run), and the coordinator reads no W and no reward."""
+    perms, k = sec.permissions(problem, RUN), routes.Keys(RUN)
     for i in range(1, problem.n + 1):
-        assert set(perms[f"agent-{i}"]["subscribe"]) == set(AgentCore(problem, i, RUN).subscriptions()) | {resend}
-    assert set(perms["envserver"]["subscribe"]) == set(EnvCore(problem, RUN).subscriptions()) | {resend}
-    root_all = f"{pr.Keys(RUN).root}/**"
-    assert perms["coordinator"]["subscribe"] == [root_all]  # CoordCore: reports and eval, plus the watcher
-    assert set(CoordCore(problem, RUN).subscriptions()) <= {pr.Keys(RUN).report("*"), pr.Keys(RUN).eval,
-                                                             pr.Keys(RUN).control("request")}
-    assert perms["cli"] == {"publish": [pr.Keys(RUN).control("request")], "subscribe": [pr.Keys(RUN).ack],
-                            "token": [], "watch": []}
+        assert set(perms[f"agent-{i}"]["subscribe"]) == set(AgentCore(problem, i, RUN).subscriptions())
+        assert k.resend in perms[f"agent-{i}"]["subscribe"] and k.reward(i) in perms[f"agent-{i}"]["subscribe"]
+    assert set(perms["envserver"]["subscribe"]) == set(EnvCore(problem, RUN).subscriptions())
+    assert set(perms["coordinator"]["subscribe"]) == set(CoordCore(problem, RUN).subscriptions()) \
+        == {k.report("*"), k.eval, k.request}
+    assert perms["coordinator"]["watch"] == [f"{k.alive_prefix}**"]
+    assert perms["cli"] == {"publish": [k.request], "subscribe": [k.ack], "token": [], "watch": []}
     assert perms["recorder"]["publish"] == []
     acl = sec.access_control(perms)
     assert acl["default_permission"] == "deny" and acl["enabled"] is True
     reward_rules = [r for r in acl["rules"] if r["id"].startswith("agent-2:") and "put" in r["messages"]
                     and r["flows"] == ["egress"]]
-    assert [k for r in reward_rules for k in r["key_exprs"] if "/env/reward/" in k] == [pr.Keys(RUN).reward(2)]
+    assert [x for r in reward_rules for x in r["key_exprs"] if "/env/reward/" in x] == [k.reward(2)]
 
 
 def test_agents_are_clients_that_never_listen(secured):

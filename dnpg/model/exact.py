@@ -1,6 +1,6 @@
 """Exact evaluation of J(pi) and grad J, and value iteration for J* (worlds small enough to enumerate).
 
-J(pi) = (1-gamma) E[sum_t gamma^t rbar_t] (eq. thedefinelongtermreturninMARL). The joint
+J(pi) = (1-gamma) E[sum_t gamma^t rbar_t] (eq. 1). The joint
 state graph of a path network is acyclic up to self-loops (every move raises the potential),
 so the Bellman equation V = (1-g) r_pi + g P_pi V is solved exactly level by level, from the
 highest potential down, over the sparse list of valid (state, joint action) pairs — no dense
@@ -9,7 +9,6 @@ differences in the tests).
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np

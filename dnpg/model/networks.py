@@ -52,7 +52,7 @@ def critic_preact(W: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
 
 
 def critic_q(W: torch.Tensor, X: torch.Tensor, init: Init) -> torch.Tensor:
-    """Q_i(z; W_i) = (mN)^-p sum_r b_r ReLU(W_{i,r}^T x_{block(r)})  (eq. two-layerneuralnetworkofQfunction)."""
+    """Q_i(z; W_i) = (mN)^-p sum_r b_r ReLU(W_{i,r}^T x_{block(r)})  (eq. 17)."""
     pre = critic_preact(W, X)
     return (init.sb * pre.clamp_min(0.0)).sum((-1, -2))
 
@@ -65,7 +65,7 @@ def critic_grad(W: torch.Tensor, x: torch.Tensor, init: Init) -> tuple[torch.Ten
 
 
 def project_blocks(W: torch.Tensor, init: Init) -> torch.Tensor:
-    """Proj onto S_B^W: every block j within B/sqrt(N) (L2) of its init (eq. theprojectindistributedneuralTDalgorithm)."""
+    """Proj onto S_B^W: every block j within B/sqrt(N) (L2) of its init (eq. 28c)."""
     diff = W - init.W0
     norm = diff.square().sum((1, 2)).sqrt()
     outside = norm > init.radius
@@ -77,13 +77,13 @@ def project_blocks(W: torch.Tensor, init: Init) -> torch.Tensor:
 
 # ---- actor ----------------------------------------------------------------------------------
 def actor_logits(theta: torch.Tensor, Xa: torch.Tensor, b_i: torch.Tensor, scale: float) -> torch.Tensor:
-    """f_i(s, a'; theta_i) for every a': Xa (..., A, d) -> (..., A)  (eq. thetwolayerneuralnetworkinAC)."""
+    """f_i(s, a'; theta_i) for every a': Xa (..., A, d) -> (..., A)  (eq. 18)."""
     pre = torch.einsum("rd,...ad->...ar", theta, Xa)
     return scale * (b_i * pre.clamp_min(0.0)).sum(-1)
 
 
 def masked_log_softmax(f: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """log pi_i(a'|s): softmax of f over the valid local actions only (eq. theparameterizedpolicy)."""
+    """log pi_i(a'|s): softmax of f over the valid local actions only (eq. 19)."""
     return torch.log_softmax(f.masked_fill(~valid, -torch.inf), dim=-1).masked_fill(~valid, -torch.inf)
 
 
@@ -94,14 +94,14 @@ def policy(theta: torch.Tensor, Xa: torch.Tensor, valid: torch.Tensor, b_i: torc
 
 
 def psi(theta: torch.Tensor, Xa: torch.Tensor, b_i: torch.Tensor, scale: float) -> torch.Tensor:
-    """psi_{i,r}(s, a') = (mN)^-p b_r 1{theta_r^T x > 0} x: (..., A, d) -> (..., A, m, d) (eq. thefeaturemapofpsi)."""
+    """psi_{i,r}(s, a') = (mN)^-p b_r 1{theta_r^T x > 0} x: (..., A, d) -> (..., A, m, d) (eq. 20)."""
     pre = torch.einsum("rd,...ad->...ar", theta, Xa)
     return (scale * b_i * (pre > 0))[..., None] * Xa[..., None, :]
 
 
 def grad_log_pi(theta: torch.Tensor, Xa: torch.Tensor, valid: torch.Tensor, a: torch.Tensor,
                 b_i: torch.Tensor, scale: float) -> torch.Tensor:
-    """grad log pi_i(a|s) = psi_i(s, a) - E_{a'~pi_i}[psi_i(s, a')] (eq. theresultofnablalogpii): (B, m, d)."""
+    """grad log pi_i(a|s) = psi_i(s, a) - E_{a'~pi_i}[psi_i(s, a')] (eq. 25): (B, m, d)."""
     ps = psi(theta, Xa, b_i, scale)  # (B, A, m, d)
     pi = policy(theta, Xa, valid, b_i, scale)  # (B, A)
     taken = ps[torch.arange(ps.shape[0]), a]
@@ -109,7 +109,7 @@ def grad_log_pi(theta: torch.Tensor, Xa: torch.Tensor, valid: torch.Tensor, a: t
 
 
 def project_ball(theta: torch.Tensor, theta0: torch.Tensor, radius: float) -> torch.Tensor:
-    """Proj onto S_{i,B}^theta = {||theta_i - theta_i(0)|| <= B/sqrt(N)} (eq. theupdateofpolicyparameter)."""
+    """Proj onto S_{i,B}^theta = {||theta_i - theta_i(0)|| <= B/sqrt(N)} (eq. 31)."""
     diff = theta - theta0
     norm = float(diff.norm())
     return theta0 + diff * (radius / norm) if norm > radius else theta.clone()

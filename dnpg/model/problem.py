@@ -53,3 +53,8 @@ def agent_neighbours(problem: Problem, i: int) -> list[int]:
         return []
     return sorted({j for g in problem.schedule.graphs for j in g.neighbours(i)} - cut)
 
+
+def agent_phase_neighbours(problem: Problem, i: int) -> list[tuple[int, int]]:
+    """(phase p, agent j) for every j whose W agent i mixes in phase p of the schedule: what it subscribes to."""
+    nbrs = set(agent_neighbours(problem, i))
+    return [(p, j) for p, g in enumerate(problem.schedule.graphs) for j in sorted(set(g.neighbours(i)) & nbrs)]

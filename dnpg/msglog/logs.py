@@ -4,7 +4,7 @@
   one line per key: type, count, bytes on the wire, encoding.
 * ``echo RUN_DIR KEYEXPR`` (like ``ros2 topic echo``): one YAML document per message, ``---``
   between them. KEYEXPR is a Zenoh key expression (``*``, ``**``), absolute (``dnpg/v1/<run>/...``)
-  or relative to the run (``agent/*/W``); ``KEYEXPR#rejected``: only the rejected messages. Arrays are cut at ``-l N`` entries (``--full``: all);
+  or relative to the run (``agent/*/W/*``); ``KEYEXPR#rejected``: only the rejected messages. Arrays are cut at ``-l N`` entries (``--full``: all);
   a stored parameter vector is shown as ``data`` (flat, C order). ``--once``, ``--round A:B``
   (inclusive; ``A``, ``A:``, ``:B``), ``--agent I`` (sent by agent I or addressed to it: its
   reward), ``--field a.b`` (only that field).
@@ -258,7 +258,7 @@ def info(run_dir: Path = typer.Argument(..., help="run directory (or a .mcap fil
 
 @logs_app.command("echo")
 def echo(run_dir: Path = typer.Argument(..., help="run directory (or a .mcap file)"),
-         keyexpr: str = typer.Argument(..., help="key expression, absolute or relative to the run: agent/*/W, clock/**"),
+         keyexpr: str = typer.Argument(..., help="key expression, absolute or relative to the run: agent/*/W/*, clock/**"),
          length: int = typer.Option(10, "-l", "--length", min=0, help="show at most N entries of every array"),
          full: bool = typer.Option(False, "--full", help="show whole arrays"),
          once: bool = typer.Option(False, "--once", help="only the first matching message"),

@@ -15,6 +15,8 @@ from collections import deque
 from pathlib import Path
 
 from dnpg.wire import protocol as pr
+
+from dnpg.wire import routes
 from dnpg.msglog.recorder import DRAIN_S, LOG_NAME, STOP_MAX_S, STOP_QUIET_S, SWITCH_INTERVAL_S, McapLog, _ntp_ns, \
     check_record_options
 
@@ -52,7 +54,7 @@ def recorder_main(run_dir: Path, connect: list[str], run: str | None = None, rec
     # this client fills and (CongestionControl.BLOCK) holds back the run's own messages. Short GIL slices.
     # (Not niced either: a starved recorder slows the router the same way; measured in bench/recording.py.)
     sys.setswitchinterval(SWITCH_INTERVAL_S)
-    keys = pr.Keys(run)
+    keys = routes.Keys(run)
     mlog = McapLog(out or Path(run_dir) / LOG_NAME, run=run, mode="distributed", record=record, every=every,
                    rounds=problem.scenario.train.rounds, compression=COMPRESSION,
                    publish_time="zenoh sample timestamp (router HLC at ingress unless the publisher stamps "

@@ -66,6 +66,8 @@ import numpy as np
 
 from dnpg.wire import protocol as pr
 
+from dnpg.wire import routes
+
 
 LOG_NAME = "messages.mcap"
 RECORD_MODES = ("sample", "all", "off")
@@ -166,7 +168,7 @@ class McapLog:
             raise UserError("the message log needs the mcap package (pip install mcap); or pass --record off") from None
         self.path = Path(path)
         self.partial = self.path.with_name(self.path.name + ".partial")
-        self.keys = pr.Keys(run)
+        self.keys = routes.Keys(run)
         self.record, self.every, self.rounds = record, every, rounds
         fd = os.open(self.partial, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         os.fchmod(fd, 0o600)  # also when the file existed with another mode
@@ -297,7 +299,7 @@ class McapLog:
         """Decode, check and log one payload as received; returns the message (None if rejected)."""
         try:
             msg = pr.decode(payload)
-            pr.check(self.keys, key, msg)
+            routes.check(self.keys, key, msg)
         except pr.ProtocolError as e:
             self.add_rejected(key, payload, e, log_ns, pub_ns)
             return None

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from dnpg.msglog.reader import Log, human_bytes, natural
+from dnpg.wire import routes
 
 
 def _pct(lat: list[float]) -> tuple[str, str, str]:
@@ -52,11 +53,15 @@ def stats_text(lg: Log) -> str:
     reasons: Counter = Counter()
     rounds: dict[int, tuple[frozenset, bool]] = {}
     seen_W: dict[int, set] = defaultdict(set)
+    keys = routes.Keys(lg.run)
     for r in lg.records(vectors=False):
         rel = lg.rel(r.key)
         parts = rel.split("/")
+        if len(parts) == 4 and parts[0] == "agent" and parts[2] == "W":  # one row for W_i of every phase
+            rel = f"agent/{parts[1]}/W/*"
         if r.kind == "rejected":
-            sender = _owner(parts)
+            want = routes.expected(keys, r.key)  # rejected messages are counted for the key's publisher
+            sender = want[1] if want else "(unknown key)"
         else:
             sender = r.doc.get("sender", "?")
         lat_ms = (r.log_ns - r.pub_ns) / 1e6
@@ -107,7 +112,7 @@ def stats_text(lg: Log) -> str:
 
     def key_missing(rel: str):
         p = rel.split("/")
-        return len(missing.get(int(p[1]), [])) if len(p) == 3 and p[0] == "agent" and p[2] == "W" else None
+        return len(missing.get(int(p[1]), [])) if p[:1] == ["agent"] and p[2:] == ["W", "*"] else None
 
     def sender_missing(name: str):
         p = name.split("/")
@@ -125,14 +130,3 @@ def stats_text(lg: Log) -> str:
             shown = ", ".join(f"r{k}/t{t}" for k, t in gaps[i][:8])
             lines.append(f"missing W of agent {i}: {len(gaps[i])} steps: {shown}{', ...' if len(gaps[i]) > 8 else ''}")
     return "\n".join(lines)
-
-
-def _owner(parts: list[str]) -> str:
-    """Who may publish on this key (rejected messages are counted for the key's owner)."""
-    if parts[:1] == ["clock"]:
-        return "coord"
-    if parts[:1] == ["env"]:
-        return "env"
-    if parts[:1] == ["agent"] and len(parts) == 3:
-        return f"agent/{parts[1]}"
-    return "(unknown key)"

@@ -1,33 +1,32 @@
-"""The thin Zenoh shell around a sans-IO core: one OS process per role.
+"""The shell of every role: one core behind one Zenoh session, and the one loop that runs it.
 
-Zenoh callbacks only enqueue (key, bytes); the main thread decodes, validates against the
-key, hands the message to the core and publishes what the core returns. A message that
-fails decoding or validation is rejected: counted per reason, logged, dropped — the process
-keeps running and the core never sees it. SIGINT/SIGTERM, a Stop message or the core's
-own end close the session (a process with callback subscribers must close it to exit).
+Zenoh delivers each sample on one of its own threads. The node decodes and checks it there (``dnpg.wire.protocol``,
+``dnpg.wire.routes.check``), hands the message -- or, if it was malformed, a ``Malformed`` event -- to the core under
+a lock, and carries out the core's instructions at once: no queue, no hand-over to another thread on the critical
+path. The main thread only ticks the core (deadlines, re-requests) and watches for SIGINT/SIGTERM.
 
-With ``replay=True`` the node remembers what it published for the last two rounds and publishes
-it again when the coordinator asks (``Resend``: a process restarted, or the router came back and
-puts made while it was down were lost); receivers drop duplicates. Of the W_i(t) stream it keeps
-only the last ``w_keep`` messages: a neighbour stuck at step t waits for a W_i(t) that is among
-them (i cannot run more than one schedule period past a step it shares with a waiting neighbour),
-so a Resend costs a handful of messages, not a round's T_c vectors.
+Instructions (``dnpg.wire.machine``): Publish is encoded and put here, and kept for a Resend; Rejected is logged
+(the first 20 of a reason, then every 1000th); Checkpoint, Rows, Status and Finished go to the role's handlers
+(``on``), and after a Finished the loop ends. A Resend from the coordinator is answered here, never by a core:
+every message published for rounds >= k - 1 is put again, of the W_i(t) stream only the last ``w_keep`` -- what a
+stuck neighbour can be waiting for -- not a round's T_c vectors.
 """
 from __future__ import annotations
 
 import logging
-import queue
 import sys
 import threading
 import time
-from collections import Counter, deque
+from collections import deque
 from typing import Callable
 
 import torch
 
-from dnpg.wire import protocol as pr
 from dnpg.errors import UserError
 from dnpg.net.transport import Shell, client_config
+from dnpg.wire import protocol as pr
+from dnpg.wire import routes
+from dnpg.wire.machine import Core, Finished, Instruction, Link, Malformed, Notice, Publish, Rejected, Tick, Token
 
 log = logging.getLogger("dnpg.node")
 
@@ -43,82 +42,92 @@ def join(cfg, who: str, connect: list[str], user: str | None) -> Shell:
                         f"or no router there") from None
 
 
-class RejectCounter(Counter):
-    """Rejections by reason; every increment is logged (the first 20 of a reason, then every 1000th).
-    Cores write their misfits (shape, window, range, duplicate, ...) into the same object."""
-
-    def __setitem__(self, reason: str, count: int) -> None:
-        super().__setitem__(reason, count)
-        if count <= 20 or count % 1000 == 0:
-            log.warning("rejected message: %s%s (%d so far)", reason, self.__dict__.get("detail", ""), count)
-        self.__dict__["detail"] = ""
-
-    def add(self, reason: str, detail: str) -> None:
-        self.__dict__["detail"] = f" ({detail})"
-        self[reason] += 1
-
-
 class Node:
-    def __init__(self, core, role: str, ident: int | str, connect: list[str], run: str,
-                 lease_ms: int | None = None, extra_json5: dict | None = None, replay: bool = False,
-                 w_keep: int = 2):
+    def __init__(self, core: Core, connect: list[str], run: str, *, max_bytes: int = pr.MAX_MESSAGE_BYTES,
+                 lease_ms: int | None = None, extra_json5: dict | None = None,
+                 on: dict[type, Callable] | None = None, replay: bool = False, w_keep: int = 2,
+                 watch_tokens: bool = False, tick_s: float = 0.1):
         torch.set_num_threads(1)
         # Zenoh delivers on its own threads, which need the GIL to hand a sample over: a short switch
-        # interval (default 5 ms) keeps that hand-over from waiting behind the main thread's compute.
+        # interval (default 5 ms) keeps that hand-over from waiting behind another thread's compute.
         sys.setswitchinterval(0.0002)
-        self.core, self.role, self.ident = core, role, ident
-        self.keys = pr.Keys(run)
-        self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
-        self.rejected: Counter[str] = RejectCounter()
-        if hasattr(core, "rejected"):  # the core counts misfits (shape, window, range) in the same counter
-            core.rejected = self.rejected
-        self.accepted = 0
-        # payload cap before decoding: the largest message this problem can need, with headroom
-        self.max_bytes = pr.message_cap(core.p) if hasattr(core, "p") else pr.MAX_MESSAGE_BYTES
-        self.stopped_by: str | None = None
+        self.core, self.keys, self.max_bytes = core, routes.Keys(run), max_bytes
+        self.on = on or {}
+        self.tick_s, self.t0 = tick_s, time.monotonic()
         self.lock = threading.Lock()
-        self.inline_handler: Callable[[pr.Header], list] | None = None
-        self.stop_received = threading.Event()
+        self.serving = self.served = False
+        self.pending: list = []  # samples (key, payload) and events that came before serve()
+        self.finished: Finished | None = None
+        self.done = threading.Event()
         self.replay: list[tuple[int, str, bytes]] | None = [] if replay else None  # (round, key, payload), no W
         self.replay_W: deque[tuple[int, str, bytes]] = deque(maxlen=max(1, w_keep))  # the last W_i(t) messages
         self.resent = 0
-        self.shell = join(client_config(connect, lease_ms=lease_ms, **(extra_json5 or {})), f"{role} {ident}",
-                          connect, (extra_json5 or {}).get("transport/auth/usrpwd/user"))
-        exprs = core.subscriptions()
-        extra = [k for k in (self.keys.stop, self.keys.resend if replay else None) if k and k not in exprs]
-        for expr in exprs + extra:  # every process hears Stop once
+        self.link_up: bool | None = None
+        user = (extra_json5 or {}).get("transport/auth/usrpwd/user")
+        self.shell = join(client_config(connect, lease_ms=lease_ms, **(extra_json5 or {})),
+                          f"{core.role} {core.ident}", connect, user)
+        for expr in core.subscriptions():
             self.shell.subscribe(expr, self._on_sample)
+        if watch_tokens:
+            prefix = self.keys.alive_prefix
+            self.shell.watch_liveliness(f"{prefix}**", lambda k: self._event(Token(k.removeprefix(prefix), True)),
+                                        lambda k: self._event(Token(k.removeprefix(prefix), False)))
 
-    def announce(self) -> None:
-        """Declare the liveliness token once every subscriber is in place."""
-        self.shell.token(self.keys.alive(self.role, self.ident))
+    def now(self) -> float:
+        return time.monotonic() - self.t0
 
-    def _on_sample(self, sample) -> None:  # Zenoh thread
+    # ---- delivery (Zenoh threads) ------------------------------------------------------------
+    def _on_sample(self, sample) -> None:
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
         with self.lock:
-            if self.inline_handler is None:  # not looping inline (yet): the main thread handles it
-                self.inbox.put((key, payload))
-                return
-            self._deliver(key, payload)
+            if self.serving:
+                self._deliver(key, payload)
+            elif not self.served:
+                self.pending.append((key, payload))
 
     def _deliver(self, key: str, payload: bytes) -> None:
-        """Inline mode, under the lock: validate, hand to the core, publish its answer at once."""
-        msg = self._validate(key, payload)
-        if msg is None:
+        """Under the lock: decode, check, hand to the core, carry out what it says."""
+        try:
+            msg = pr.decode(payload, self.max_bytes)
+            routes.check(self.keys, key, msg)
+        except pr.ProtocolError as e:
+            self._run(self.core.handle(Malformed(key, e.reason, str(e)), self.now()))
             return
-        outs = self.inline_handler(msg)
-        self.publish(outs)
-        if isinstance(msg, pr.Stop):
-            self.stopped_by = "stop"
-            self.stop_received.set()
-
-    def publish(self, outs) -> None:
-        for o in outs:
-            payload = pr.encode(o.msg)
-            self.shell.put(o.key, payload)
+        if msg.kind == "resend":  # answered here, never by a core
             if self.replay is not None:
-                self._remember(o.msg.round, o.key, payload, o.msg.kind == "W")
+                self._resend(msg)
+            return
+        self._run(self.core.handle(msg, self.now()))
 
+    def _event(self, ev) -> None:
+        with self.lock:
+            if self.serving:
+                self._run(self.core.handle(ev, self.now()))
+            elif not self.served:
+                self.pending.append(ev)
+
+    def _run(self, instructions: list[Instruction]) -> None:
+        for ins in instructions:
+            if type(ins) is Publish:
+                payload = pr.encode(ins.msg)
+                self.shell.put(ins.key, payload)
+                if self.replay is not None:
+                    self._remember(ins.msg.round, ins.key, payload, ins.msg.kind == "W")
+            elif type(ins) is Rejected:
+                n = self.core.rejected.get(ins.reason, 0)
+                if n <= 20 or n % 1000 == 0:
+                    log.warning("rejected message: %s (%s) (%d so far)", ins.reason, ins.detail, n)
+            elif type(ins) is Notice:
+                log.warning("%s", ins.text)
+            else:
+                handler = self.on.get(type(ins))
+                if handler is not None:
+                    handler(ins)
+                if type(ins) is Finished:
+                    self.finished = ins
+                    self.done.set()
+
+    # ---- resend ----------------------------------------------------------------------------
     def _remember(self, k: int, key: str, payload: bytes, is_W: bool) -> None:
         if is_W:
             self.replay_W.append((k, key, payload))
@@ -134,67 +143,37 @@ class Node:
         self.resent += len(entries)
         log.info("resend for round %d: published %d messages again", msg.round, len(entries))
 
-    def receive(self, timeout: float) -> pr.Header | None:
-        """Next valid message within ``timeout`` s (None if none); rejections are counted."""
-        deadline = time.monotonic() + timeout
-        while True:
-            left = deadline - time.monotonic()
-            try:
-                key, payload = self.inbox.get(timeout=max(left, 0.0)) if left > 0 else self.inbox.get_nowait()
-            except queue.Empty:
-                return None
-            msg = self._validate(key, payload)
-            if msg is not None:
-                return msg
-
-    def _validate(self, key: str, payload: bytes) -> pr.Header | None:
-        try:
-            msg = pr.decode(payload, self.max_bytes)
-            pr.check(self.keys, key, msg)
-        except pr.ProtocolError as e:
-            self.rejected.add(e.reason, f"on {key}: {e}")
-            return None
-        self.accepted += 1
-        if isinstance(msg, pr.Resend):  # handled here, never by the core
-            if self.replay is not None:
-                self._resend(msg)
-            return None
-        return msg
-
-    def loop_inline(self, handle: Callable[[pr.Header], list], tick: Callable[[], list] | None = None,
-                    interval: float = 0.02) -> None:
-        """Like ``loop``, but messages are handled on the Zenoh thread that delivers them (one thread
-        hop less per message on the critical path); the main thread only runs ``tick`` under the lock."""
+    # ---- the loop ----------------------------------------------------------------------------
+    def serve(self, first: list[Instruction] = ()) -> Finished | None:
+        """Declare the liveliness token, carry out ``first``, then deliver and tick until Finished (returned) or a
+        signal (None)."""
+        self.shell.token(self.keys.alive(self.core.role, self.core.ident))
         with self.lock:
-            self.inline_handler = handle
-            while not self.inbox.empty() and not self.stop_received.is_set():
-                self._deliver(*self.inbox.get_nowait())
-        while not self.shell.stop.is_set() and not self.stop_received.wait(interval):
-            if tick is not None:
-                with self.lock:
-                    self.publish(tick())
+            self.serving = True
+            self._run(list(first))
+            for item in self.pending:
+                if self.finished:
+                    break
+                if isinstance(item, tuple):
+                    self._deliver(*item)
+                else:
+                    self._run(self.core.handle(item, self.now()))
+            self.pending.clear()
+        while not self.finished and not self.shell.stop.is_set():
+            self.done.wait(self.tick_s)
+            up = bool(list(self.shell.session.info.routers_zid()))
+            with self.lock:
+                if self.finished:
+                    break
+                if up != self.link_up:
+                    self.link_up = up
+                    self._run(self.core.handle(Link(up), self.now()))
+                self._run(self.core.handle(Tick(), self.now()))
         with self.lock:
-            self.inline_handler = None
-        if self.shell.stop.is_set() and self.stopped_by is None:
-            self.stopped_by = "signal"
-
-    def loop(self, handle: Callable[[pr.Header], list], tick: Callable[[], list] | None = None,
-             done: Callable[[], bool] = lambda: False, interval: float = 0.05) -> None:
-        """Deliver messages to ``handle`` until Stop, a signal or ``done()``; ``tick`` runs between."""
-        while not self.shell.stop.is_set() and not done():
-            msg = self.receive(interval)
-            if msg is not None:
-                if isinstance(msg, pr.Stop):
-                    self.stopped_by = "stop"
-                    self.publish(handle(msg))
-                    return
-                self.publish(handle(msg))
-            if tick is not None:
-                self.publish(tick())
-        if self.shell.stop.is_set():
-            self.stopped_by = "signal"
+            self.serving, self.served = False, True  # late samples are dropped from here on
+        return self.finished
 
     def close(self) -> None:
-        if sum(self.rejected.values()):
-            log.info("rejected messages by reason: %s", dict(self.rejected))
+        if sum(self.core.rejected.values()):
+            log.info("rejected messages by reason: %s", dict(self.core.rejected))
         self.shell.close()

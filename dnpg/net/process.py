@@ -1,24 +1,21 @@
 """What every role's process main does first: read the run directory, set up logging, pin torch threads.
 
-The mains themselves are in each role's ``shell.py`` (``dnpg agent``, ``dnpg envserver``, ``dnpg coordinator``). Each reads the resolved scenario from RUN_DIR/config.toml and the run id from RUN_DIR/run.json
-(written by ``dnpg run``; on other hosts copy the run directory's config.toml and run.json),
-connects to the router as a Zenoh client, runs its core through a :class:`~dnpg.node.Node`
-and always closes its session.
+The mains themselves are in each role's ``shell.py`` (``dnpg agent``, ``dnpg envserver``, ``dnpg coordinator``).
+Each reads the resolved scenario from RUN_DIR/config.toml and the run id from RUN_DIR/run.json (written by
+``dnpg run`` or ``dnpg prepare``; on other hosts copy the run directory's config.toml and run.json), connects to
+the router as a Zenoh client, runs its core through a :class:`~dnpg.net.node.Node` and always closes its session.
 """
 from __future__ import annotations
 
 import json
 import logging
-import os
 import sys
-import time
 from pathlib import Path
 
-from dnpg.model.config import load_scenario
 from dnpg.errors import UserError
+from dnpg.model.config import load_scenario
 from dnpg.model.problem import Problem
 
-log = logging.getLogger("dnpg")
 
 def setup_logging(role: str, ident) -> None:
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
@@ -41,15 +38,6 @@ def load_run(run_dir: Path, run: str | None) -> tuple[Problem, str]:
     return problem, run
 
 
-def _profiler():
-    """DNPG_PROFILE=PATH: profile the main loop with cProfile into PATH.<role>-<id> (development aid)."""
-    if not os.environ.get("DNPG_PROFILE"):
-        return None
-    import cProfile
-    prof = cProfile.Profile()
-    prof.enable()
-    return prof
-
-
-def _lease_ms(problem: Problem) -> int:
+def lease_ms(problem: Problem) -> int:
+    """Zenoh's lease: a frozen (SIGSTOP) process counts as dead after this long."""
     return int(problem.scenario.runtime.lease_s * 1000)

@@ -9,12 +9,13 @@ is written, then renamed into place), and the router gets the ``user:password`` 
 * ``egress``  = what the router forwards to a client (puts on keys it subscribed, token
   declarations it watches).
 
-agent i: publishes agent/<i>/{theta,W,report} and its token alive/agent/<i>; subscribes to and
-receives clock/round, clock/stop, env/batch, env/reward/<i> (its own only) and agent/<j>/W of its
-neighbours (over every graph of the schedule). envserver: publishes env/{batch,eval,reward/*};
-reads clock/* and agent/*/theta. coordinator: publishes clock/* and control/ack; reads everything
-(trusted) and watches every token. recorder: reads everything, publishes nothing. cli (``dnpg isolate /
-heal / stop``): publishes control/request, receives control/ack. A denied subscription is
+Who may publish and read what comes from the route table (``dnpg.wire.routes``): agent i publishes
+agent/<i>/{theta,W/<p>,report} and its token alive/agent/<i>; it reads the clock (clock/{round,live,resend,stop}),
+env/batch, its own env/reward/<i> only, and agent/<j>/W/<p> of each neighbour j in phase p of the schedule.
+The envserver publishes env/{batch,eval,reward/*} and reads the clock and agent/*/theta. The coordinator
+publishes clock/* and control/ack, reads agent/*/report, env/eval and control/request (never W or a reward)
+and watches every token. The recorder reads everything and publishes nothing. cli (``dnpg isolate / heal /
+stop``): publishes control/request, receives control/ack. A denied subscription is
 refused at the router (a wildcard that is wider than the allowed keys is not "included" in them:
 Zenoh's ACL matches a rule only when its key expression includes the message's), and a put is
 delivered to a client only on a key that client may receive, so ``env/reward/1`` never reaches
@@ -111,29 +112,24 @@ def client_auth(secret: str | Path | None) -> dict:
 
 # ---- the access-control list ------------------------------------------------------------------
 def permissions(problem, run: str, test_channel: bool = False) -> dict[str, dict[str, list[str]]]:
-    """user -> {"publish", "subscribe", "token", "watch"}: the key expressions each may use."""
-    from dnpg.model.problem import agent_neighbours  # the same neighbour set the agent subscribes to
-    from dnpg.wire import protocol as pr
-    k = pr.Keys(run)
-    root = k.root
-    public = [k.round, k.stop, k.batch]
+    """user -> {"publish", "subscribe", "token", "watch"}: the key expressions each may use, from the route table
+    (dnpg.wire.routes: the same table every role's subscriptions come from)."""
+    from dnpg.model.problem import agent_phase_neighbours
+    from dnpg.wire import routes as rt
+    k = rt.Keys(run)
     perms: dict[str, dict[str, list[str]]] = {}
+
+    def entry(role: str, ident: int = 0, neighbours=()) -> dict[str, list[str]]:
+        return {"publish": rt.publications(k, role, ident), "subscribe": rt.subscriptions(k, role, ident, neighbours),
+                "token": [k.alive(role, ident)] if role != "cli" else [],
+                "watch": [f"{k.alive_prefix}**"] if role in rt.TOKEN_WATCHERS else []}
+
     for i in range(1, problem.n + 1):
-        perms[user_name("agent", i)] = {
-            "publish": [k.theta(i), k.W(i), k.report(i)],
-            "subscribe": public + [k.live, k.resend, k.reward(i)] + [k.W(j) for j in agent_neighbours(problem, i)],
-            "token": [k.alive("agent", i)], "watch": []}
-    perms["envserver"] = {"publish": [k.batch, k.eval, k.reward("*")],
-                          "subscribe": [k.round, k.stop, k.live, k.resend, k.theta("*")],
-                          "token": [k.alive("env", 0)], "watch": []}
-    perms["coordinator"] = {"publish": [k.round, k.stop, k.live, k.resend, k.ack], "subscribe": [f"{root}/**"],
-                            "token": [k.alive("coord", 0)], "watch": [f"{root}/alive/**"]}
-    perms["recorder"] = {"publish": [], "subscribe": [f"{root}/**"],
-                         "token": [k.alive("recorder", 0)], "watch": []}
-    # dnpg isolate / heal / stop: a Control request to the coordinator and its Ack, nothing else
-    perms["cli"] = {"publish": [k.control("request")], "subscribe": [k.ack], "token": [], "watch": []}
+        perms[user_name("agent", i)] = entry("agent", i, agent_phase_neighbours(problem, i))
+    for role, user in (("env", "envserver"), ("coord", "coordinator"), ("recorder", "recorder"), ("cli", "cli")):
+        perms[user] = entry(role)
     if test_channel:
-        perms[TEST_USER] = {"publish": [f"{root}/**"], "subscribe": [], "token": [], "watch": []}
+        perms[TEST_USER] = {"publish": [k.all], "subscribe": [], "token": [], "watch": []}
     return perms
 
 

@@ -117,8 +117,9 @@ def send_control(h: RunHandle, action: str, agents: list[int], first: int | None
                  timeout: float = 10.0) -> dict:
     """Publish a Control request to the coordinator and wait for its Ack."""
     from dnpg.wire import protocol as pr
+    from dnpg.wire import routes
     from dnpg.net.transport import Shell, client_config
-    keys, req = pr.Keys(h.info["run"]), uuid.uuid4().hex[:16]
+    keys, req = routes.Keys(h.info["run"]), uuid.uuid4().hex[:16]
     got: dict = {}
     done = threading.Event()
 
@@ -145,7 +146,7 @@ def send_control(h: RunHandle, action: str, agents: list[int], first: int | None
                          request=req)
         deadline = time.monotonic() + timeout
         while not done.is_set() and time.monotonic() < deadline:  # re-sent until acknowledged (the coordinator dedupes)
-            shell.put(keys.control("request"), pr.encode(msg))
+            shell.put(keys.request, pr.encode(msg))
             done.wait(0.5)
     finally:
         shell.close()

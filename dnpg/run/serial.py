@@ -17,6 +17,8 @@ from agent.core import AgentCore
 from coordinator.core import CoordCore
 from dnpg.store.summary import build_summary
 from dnpg.wire import protocol as pr
+from dnpg.wire import routes
+from dnpg.wire.machine import Finished, Link, Publish, Rows, Token
 from dnpg.wire.bus import Bus
 from dnpg.model.problem import Problem
 from dnpg.run.progress import Progress
@@ -29,59 +31,72 @@ def run_serial(problem: Problem, out: str | Path, run: str | None = None, progre
                wire: bool = False, record: str = "off", record_every: int = 10) -> dict:
     """Run to the end and write the run directory. ``wire``: encode/decode every message with the
     real codec (slower; the result is the same bits, asserted by the tests). ``record`` (sample | all |
-    off) and ``record_every``: the message log RUN_DIR/messages.mcap (dnpg.recorder)."""
+    off) and ``record_every``: the message log RUN_DIR/messages.mcap (dnpg.msglog.recorder)."""
     torch.set_num_threads(1)
     run = run or f"sim-{uuid.uuid4().hex[:8]}"
     rd = RunDir(out).create(problem.scenario)
     bus = Bus()
     t0 = time.perf_counter()
+    clock = lambda: time.perf_counter() - t0  # noqa: E731  (the caller's time every core gets)
     coord = CoordCore(problem, run)
     env = EnvCore(problem, run)
     agents = [AgentCore(problem, i, run) for i in range(1, problem.n + 1)]
     bar = Progress(problem.scenario.train.rounds, f"sim {problem.scenario.name}", enabled=progress)
-    keys = pr.Keys(run)
-    # message log (dnpg.recorder): a bus tap sees every delivered message, as the recorder process does on Zenoh
+    keys = routes.Keys(run)
+    # message log (dnpg.msglog.recorder): a bus tap sees every delivered message, as the recorder process does
     mlog = open_serial_log(rd.path, run, record, record_every, problem.scenario.train.rounds)
     if mlog is not None:
         bus.taps.append(BusTap(mlog))
+    result: dict = {}
 
-    def connect(core, with_clock: bool = False):
+    def execute(instructions) -> None:
+        """What the Zenoh shells do, in one process: messages onto the bus, rows into metrics.jsonl; checkpoints
+        and status files are for processes that can die, rejections were counted by the cores."""
+        for ins in instructions:
+            if type(ins) is Publish:
+                bus.publish(ins.key, pr.encode(ins.msg) if wire else ins.msg)
+            elif type(ins) is Rows:
+                rd.append_rows(ins.rows)
+                r = ins.rows[-1]
+                bar.update(r["round"] + 1, J=f"{r['J']:.5f}" if r["J"] is not None else "-")
+            elif type(ins) is Finished and ins.result:  # the coordinator's: row K-1 and J(theta(K)) are in
+                result.update(ins.result)
+
+    def connect(core) -> None:
         def handler(key: str, payload) -> None:
             msg = pr.decode(payload) if wire else payload
-            pr.check(keys, key, msg)
-            outs = core.handle(msg, time.perf_counter() - t0) if with_clock else core.handle(msg)
-            for o in outs:
-                bus.publish(o.key, pr.encode(o.msg) if wire else o.msg)
+            routes.check(keys, key, msg)
+            execute(core.handle(msg, clock()))
         for expr in core.subscriptions():
             bus.subscribe(expr, handler)
 
-    connect(coord, with_clock=True)  # reports (agents -> coord), evaluations (env -> coord)
+    connect(coord)                 # reports (agents -> coord), evaluations (env -> coord)
     connect(env)                   # round clock (coord -> env), theta_i(k) (agents -> env)
-    for a in agents:              # round clock, batch, own reward (env -> agent i), neighbours' W_j(t)
+    for a in agents:               # round clock, batch, own reward (env -> agent i), neighbours' W_j(t)
         connect(a)
-    for o in coord.start(0.0):
-        bus.publish(o.key, pr.encode(o.msg) if wire else o.msg)
-    while bus.queue and not coord.finished:
-        bus.run(until=lambda: bool(coord.rows) or coord.finished)
-        rows = coord.drain_rows()
-        rd.append_rows(rows)
-        if rows:
-            r = rows[-1]
-            bar.update(r["round"] + 1, J=f"{r['J']:.5f}" if r["J"] is not None else "-")
+    execute(announce(coord, clock()))
+    bus.run(until=lambda: bool(result))
     bar.close()
     if mlog is not None:  # message log: what is still queued (the final Stop) is logged, then the file is finished
         for key, payload in bus.queue:
             BusTap(mlog)(key, payload)
         mlog.close()
-    if not coord.finished:
+    if not result:
         raise RuntimeError("serial run stalled: the bus ran dry before the last round")
-    wall = time.perf_counter() - t0
-    summary = build_summary(problem, mode="serial", run=run, rounds=problem.scenario.train.rounds,
-                            J_initial=coord.J_initial, J_final=coord.J_final, wall_s=wall,
-                            digests=coord.last_digests or _digests(agents), extra={"messages": bus.count},
-                            J_half_width=coord.J_half_width)
+    result["wall_s"] = time.perf_counter() - t0
+    result["digests"] = result["digests"] or _digests(agents)
+    result["extra"] = {**result["extra"], "messages": bus.count}
+    summary = build_summary(problem, mode="serial", run=run, **result)
     rd.write_json("summary.json", summary)
     return summary
+
+
+def announce(coord: CoordCore, now: float) -> list:
+    """Every process is there at once (what their liveliness tokens tell the distributed coordinator): round 0."""
+    out = coord.handle(Link(True), now)
+    for name in ["env/0", *(f"agent/{i}" for i in range(1, coord.n + 1))]:
+        out += coord.handle(Token(name, True), now)
+    return out
 
 
 def _digests(agents: list[AgentCore]) -> dict:

@@ -1,34 +1,169 @@
-"""What every sans-IO core emits: ``Out(key, message)``, numbered by a per-sender sequence."""
+"""The interface of every sans-IO core: events in, instructions out (dask's worker state machine is the model).
+
+A core does no I/O and reads no clock. ``core.handle(event, now)`` takes one event with the caller's time (seconds
+on a monotonic clock) and returns the instructions the shell carries out, in order:
+
+=====================================  ==========================================================================
+``Publish(key, msg)``                  put ``msg`` on ``key``
+``Checkpoint(state)``                  persist ``state`` now; a restarted process resumes from the last one
+``Rejected(reason, detail)``           a received message was dropped (already counted by the core): log it
+``Rows(rows)``                         append these rows to metrics.jsonl (the coordinator)
+``Status(status)``                     the run's live status, for ``dnpg status`` (the coordinator)
+``Notice(text)``                       something worth a line in the process's log (a deadline passed, ...)
+``Finished(reason, code, result)``     done: carry out the instructions after it, then stop with exit ``code``
+=====================================  ==========================================================================
+
+Events are the protocol messages (``dnpg.wire.protocol``, already checked against their key) and:
+
+* ``Tick()``: time passes (deadlines, re-requests); shells tick every fraction of a second, serial mode never;
+* ``Malformed(key, reason, detail)``: a payload the shell could not decode or check, for the core to count;
+* ``Token(name, present)``: a liveliness token (``agent/3``, ``env/0``) came or went;
+* ``Link(up)``: the router link went down or came back.
+
+``dnpg sim`` (``dnpg.run.serial``) and the Zenoh shell (``dnpg.net.node``) feed the same cores the same events.
+"""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol, Union
 
 from dnpg.wire import protocol as pr
+from dnpg.wire.routes import Keys, sender_name
 
 
-@dataclass(frozen=True)
-class Out:
+# ---- instructions ------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class Publish:
     key: str
     msg: pr.Header
 
 
-class Emitter:
-    """Builds this sender's messages: run id, sender and the next sequence number filled in.
+@dataclass(frozen=True, slots=True)
+class Checkpoint:
+    state: dict
 
-    Messages a core builds are trusted and not re-validated here (``model_construct``); every
-    receiving Zenoh shell (and serial mode with ``wire=True``) decodes and validates them.
+
+@dataclass(frozen=True, slots=True)
+class Rejected:
+    reason: str
+    detail: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class Rows:
+    rows: list[dict]
+
+
+@dataclass(frozen=True, slots=True)
+class Status:
+    status: dict
+
+
+@dataclass(frozen=True, slots=True)
+class Notice:
+    text: str
+
+
+@dataclass(frozen=True, slots=True)
+class Finished:
+    reason: str                 # "done", "stop", "stalled", "not announced", ...
+    code: int = 0               # the process's exit code
+    result: dict = field(default_factory=dict)  # the coordinator: what summary.json is made of
+
+
+Instruction = Union[Publish, Checkpoint, Rejected, Rows, Status, Notice, Finished]
+
+
+# ---- events besides the protocol messages --------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class Tick:
+    pass
+
+
+@dataclass(frozen=True, slots=True)
+class Malformed:
+    key: str
+    reason: str
+    detail: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class Token:
+    name: str        # "<role>/<id>" below alive/
+    present: bool
+
+
+@dataclass(frozen=True, slots=True)
+class Link:
+    up: bool
+
+
+Event = Union[pr.Header, Tick, Malformed, Token, Link]
+
+
+class Core(Protocol):
+    role: str
+    ident: int
+    rejected: dict[str, int]
+
+    def subscriptions(self) -> list[str]: ...
+
+    def handle(self, event: Event, now: float) -> list[Instruction]: ...
+
+
+class CoreBase:
+    """What the three cores share: run id, sender and sequence numbers of their messages, the rejection counter,
+    and dispatch per message kind: a message must pass ``self.checks[kind]`` (a pure test of whether it fits this
+    run and the core's state: None, or the rejection reason) before ``self.on_message[kind]`` applies it; another
+    event goes to ``self.on_event[type]``. A kind or type without a handler is ignored (the route table never
+    delivers it).
+
+    Messages a core builds are trusted and not re-validated here (``model_construct``); every receiving shell (and
+    serial mode with ``wire=True``) decodes and checks them.
     """
 
-    def __init__(self, run: str, sender: str):
-        self.keys = pr.Keys(run)
-        self.sender = sender
+    role: str
+    ident: int
+
+    def __init__(self, run: str, role: str, ident: int = 0):
+        self.role, self.ident = role, ident
+        self.keys = Keys(run)
+        self.sender = sender_name(role, ident)
         self.seq = 0
+        self.rejected: dict[str, int] = {}
+        self.on_message: dict[str, Callable[[Any, float], list]] = {}
+        self.checks: dict[str, Callable[[Any], str | None]] = {}
+        self.on_event: dict[type, Callable[[Any, float], list]] = {Malformed: self._on_malformed}
+        self.on_message["stop"] = self._on_stop  # the coordinator's Stop ends every process that reads it
 
-    def _reject(self, reason: str) -> list[Out]:
-        """Count a message that decoded fine but does not fit this core (``self.rejected``: the shell's counter)."""
+    def handle(self, event: Event, now: float) -> list[Instruction]:
+        kind = getattr(event, "kind", None)
+        if kind is None:
+            h = self.on_event.get(type(event))
+            return h(event, now) if h is not None else []
+        h = self.on_message.get(kind)
+        if h is None:
+            return []
+        reason = self.fits(event)
+        if reason is not None:
+            return self._reject(reason, f"{kind} from {event.sender}, round {event.round} step {event.step}")
+        return h(event, now)
+
+    def fits(self, msg: pr.Header) -> str | None:
+        """None if ``msg`` fits this run and the core's state, else why not (no state changes)."""
+        check = self.checks.get(msg.kind)
+        return None if check is None else check(msg)
+
+    def _on_stop(self, msg: pr.Stop, now: float) -> list[Instruction]:
+        return [Finished("stop")]
+
+    def _on_malformed(self, ev: Malformed, now: float) -> list[Instruction]:
+        return self._reject(ev.reason, f"on {ev.key}: {ev.detail}")
+
+    def _reject(self, reason: str, detail: str = "") -> list[Instruction]:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
-        return []
+        return [Rejected(reason, detail)]
 
-    def _out(self, key: str, cls: type[pr.Header], **fields) -> Out:
+    def _publish(self, key: str, cls: type[pr.Header], **fields) -> Publish:
         self.seq += 1
-        return Out(key, cls.model_construct(run=self.keys.run, sender=self.sender, seq=self.seq, **fields))
+        return Publish(key, cls.model_construct(run=self.keys.run, sender=self.sender, seq=self.seq, **fields))

@@ -1,14 +1,18 @@
-"""The wire protocol: every message model, the msgpack codec and every key expression.
+"""The wire protocol: every message model and the msgpack codec (the keys they travel on: ``dnpg.wire.routes``).
 
-Key space ``dnpg/v1/<run>/...``; every message carries protocol version, kind, run id,
-sender, round, step and sequence number. Tensors travel as raw little-endian bytes inside
-the msgpack map. Anything malformed raises ProtocolError with a short reason that the
-receiving shell counts and logs; it never reaches a core.
+Every message carries protocol version, kind, run id, sender, round, step and sequence number. Tensors travel as
+raw little-endian bytes inside the msgpack map. Anything malformed raises ProtocolError with a short reason that
+the receiving shell hands to its core as a ``Malformed`` event; it never reaches a core as a message.
+
+Every kind is a strict pydantic model, except on the hot path: a W message (T_c per neighbour and round) is a
+plain slotted record, :class:`WMsg`, checked by hand by :func:`decode` exactly as its schema :class:`WSchema` would
+(``tests/test_protocol.py`` and ``tests/test_fuzz.py`` hold the two to the same verdicts).
 """
 from __future__ import annotations
 
 import math
 import warnings
+from dataclasses import dataclass
 from typing import Annotated, Literal, Union, get_args
 
 import msgpack
@@ -69,16 +73,6 @@ with warnings.catch_warnings():  # torch warns once per process about read-only 
     warnings.simplefilter("ignore", UserWarning)
     torch.from_numpy(np.frombuffer(bytes(8), "<f8"))
 
-
-def _trusted(cls: type[BaseModel], fields: dict, given: frozenset[str]) -> BaseModel:
-    """``cls.model_construct(**{f: fields[f] for f in given})`` for a complete field dict in the model's field
-    order (defaults filled in by the caller), without its per-call overhead (hot path)."""
-    m = object.__new__(cls)
-    object.__setattr__(m, "__dict__", fields)
-    object.__setattr__(m, "__pydantic_fields_set__", set(given))
-    object.__setattr__(m, "__pydantic_extra__", None)
-    object.__setattr__(m, "__pydantic_private__", None)
-    return m
 
 
 # ---- messages ---------------------------------------------------------------------------------
@@ -164,18 +158,42 @@ class Reward(Header):
     r: Tensor
 
 
-class WMsg(Header):
-    """agent i -> neighbours: W_i(t) of round k (step = t)."""
+class WSchema(Header):
+    """agent i -> neighbours: W_i(t) of round k (step = t). The schema of :class:`WMsg` (what decode checks)."""
     kind: Literal["W"] = "W"
     W: Tensor
+
+
+@dataclass(frozen=True, slots=True)
+class Vector:
+    """The float64 tensor of a W message: same fields and methods as :class:`Tensor`, no pydantic."""
+    dtype: str
+    shape: list[int]
+    data: bytes
+
+    numpy = Tensor.numpy
+    torch = Tensor.torch
+    view = Tensor.view
+
+
+@dataclass(frozen=True, slots=True)
+class WMsg:
+    """agent i -> neighbours of step t: W_i(t) of round k (step = t), a record of the :class:`WSchema` fields."""
+    run: str
+    sender: str
+    round: int
+    step: int
+    W: Vector
+    seq: int = 0
+    v: int = VERSION
+    kind: str = "W"
 
 
 class Report(Header):
     """agent i -> coordinator: round k done."""
     kind: Literal["report"] = "report"
     td_error: float
-    critic_s: float = Field(ge=0)
-    actor_s: float = Field(ge=0)
+    critic_s: float = Field(ge=0)  # from the critic's first step to its last (the caller's clock)
     missed: int = Field(0, ge=0)
     W_mixed: int = Field(0, ge=0)  # neighbours' W_j(t) that entered a critic step so far
     resumed_from: int = Field(-1, ge=-1)  # first report after a restart: the checkpointed round
@@ -195,7 +213,8 @@ class Eval(Header):
     forward_prob: list[float] = Field([], max_length=4096)  # per agent, 1 - pi_i(stay | s_0)
 
 
-Message = Annotated[Union[RoundStart, Stop, Live, Resend, Control, Ack, Theta, Batch, Reward, WMsg, Report, Eval], Field(discriminator="kind")]
+Message = Annotated[Union[RoundStart, Stop, Live, Resend, Control, Ack, Theta, Batch, Reward, WSchema, Report, Eval],
+                    Field(discriminator="kind")]
 _ADAPTER: TypeAdapter = TypeAdapter(Message)
 KINDS: dict[str, type[Header]] = {c.model_fields["kind"].default: c for c in get_args(get_args(Message)[0])}  # kind -> model
 
@@ -205,11 +224,16 @@ def _plain(msg: BaseModel) -> dict:
     return {k: (_plain(v) if isinstance(v, BaseModel) else v) for k, v in msg.__dict__.items()}
 
 
-def encode(msg: Header) -> bytes:
+def encode(msg: Header | WMsg) -> bytes:
+    if type(msg) is WMsg:  # the schema's field order
+        t = msg.W
+        return msgpack.packb({"v": msg.v, "run": msg.run, "sender": msg.sender, "round": msg.round, "step": msg.step,
+                              "seq": msg.seq, "kind": "W", "W": {"dtype": t.dtype, "shape": t.shape, "data": t.data}},
+                             use_bin_type=True)
     return msgpack.packb(_plain(msg), use_bin_type=True)
 
 
-_W_FIELDS = frozenset(WMsg.model_fields)
+_W_FIELDS = frozenset(WSchema.model_fields)
 _T_FIELDS = frozenset(Tensor.model_fields)
 
 
@@ -218,7 +242,7 @@ def _nonneg_int(x) -> bool:
 
 
 def _fast_W(data: dict) -> WMsg | None:
-    """The hot path: a W message checked by hand exactly as the models would (None: let pydantic decide)."""
+    """The hot path: a W message checked by hand exactly as WSchema would (None: let pydantic say why not)."""
     if data.keys() != _W_FIELDS:
         return None
     t = data["W"]
@@ -234,13 +258,8 @@ def _fast_W(data: dict) -> WMsg | None:
 
 
 def w_message(run: str, sender: str, rnd: int, step: int, seq: int, data: bytes, shape: list[int]) -> WMsg:
-    """A trusted W message (fields in the model's order, as ``model_construct`` would build it)."""
-    return _trusted(WMsg, {"v": VERSION, "run": run, "sender": sender, "round": rnd, "step": step, "seq": seq,
-                           "kind": "W", "W": _trusted(Tensor, {"dtype": "<f8", "shape": shape, "data": data}, _T_FIELDS)},
-                    _W_GIVEN)
-
-
-_W_GIVEN = frozenset(("run", "sender", "round", "step", "seq", "W"))
+    """A W message (a record; its tensor is float64)."""
+    return WMsg(run, sender, rnd, step, Vector("<f8", shape, data), seq)
 
 
 def message_cap(problem) -> int:
@@ -269,100 +288,13 @@ def decode(payload: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> Header:
         if fast is not None:
             return fast
     try:
-        return _ADAPTER.validate_python(data)
+        msg = _ADAPTER.validate_python(data)
     except ValidationError as e:
         err = e.errors()[0]
         reason = "nonfinite" if "non-finite" in err["msg"] or err["type"] == "finite_number" \
             else "shape" if "tensor" in err["msg"] else "schema"
         raise ProtocolError(reason, f"{'.'.join(map(str, err['loc']))}: {err['msg']}"[:200]) from None
-
-
-# ---- keys ------------------------------------------------------------------------------------
-class Keys:
-    """Every key expression of one run."""
-
-    def __init__(self, run: str):
-        self.run = run
-        self.root = f"{PREFIX}/{run}"
-
-    round = property(lambda self: f"{self.root}/clock/round")
-    stop = property(lambda self: f"{self.root}/clock/stop")
-    live = property(lambda self: f"{self.root}/clock/live")
-    resend = property(lambda self: f"{self.root}/clock/resend")
-    ack = property(lambda self: f"{self.root}/control/ack")
-    batch = property(lambda self: f"{self.root}/env/batch")
-    eval = property(lambda self: f"{self.root}/env/eval")
-    all = property(lambda self: f"{self.root}/**")
-
-    def theta(self, i: int | str) -> str:
-        return f"{self.root}/agent/{i}/theta"
-
-    def W(self, i: int | str) -> str:
-        return f"{self.root}/agent/{i}/W"
-
-    def report(self, i: int | str) -> str:
-        return f"{self.root}/agent/{i}/report"
-
-    def reward(self, i: int | str) -> str:
-        return f"{self.root}/env/reward/{i}"
-
-    alive_prefix = property(lambda self: f"{self.root}/alive/")
-
-    def alive(self, role: str, ident: int | str = 0) -> str:
-        return f"{self.root}/alive/{role}/{ident}"
-
-    def control(self, what: str = "*") -> str:
-        return f"{self.root}/control/{what}"
-
-
-_KIND = {("clock", "round"): "round", ("clock", "stop"): "stop", ("clock", "live"): "live", ("clock", "resend"): "resend",
-         ("env", "batch"): "batch", ("env", "eval"): "eval", ("env", "reward"): "reward", ("agent", "theta"): "theta",
-         ("agent", "W"): "W", ("agent", "report"): "report", ("control", "request"): "control", ("control", "ack"): "ack"}
-
-
-def _agent_id(chunk: str) -> bool:
-    """A canonical agent id: 1, 2, ... (not 01, +1, 1.0: another spelling of a key is another key)."""
-    return chunk.isascii() and chunk.isdigit() and chunk[0] != "0"
-
-
-def expected_sender(keys: Keys, key: str) -> str | None:
-    """The only sender allowed to publish on ``key`` (None: unknown key)."""
-    if not key.startswith(keys.root + "/"):
-        return None
-    rel = key[len(keys.root) + 1:].split("/")
-    if rel in (["clock", "round"], ["clock", "stop"], ["clock", "live"], ["clock", "resend"], ["control", "ack"]):
-        return "coord"
-    if rel in (["env", "batch"], ["env", "eval"]) or (rel[:2] == ["env", "reward"] and len(rel) == 3 and _agent_id(rel[2])):
-        return "env"
-    if rel[:1] == ["agent"] and len(rel) == 3 and _agent_id(rel[1]) and rel[2] in ("theta", "W", "report"):
-        return f"agent/{rel[1]}"
-    if rel == ["control", "request"]:
-        return "cli"
-    return None
-
-
-def expected_kind(keys: Keys, key: str) -> str | None:
-    """The only message kind that travels on ``key``."""
-    rel = key[len(keys.root) + 1:].split("/")
-    return _KIND.get((rel[0], rel[-1] if rel[0] == "agent" else rel[1])) if len(rel) >= 2 else None
-
-
-_SENDERS: dict[tuple[str, str], str | None] = {}  # (root, key) -> expected sender (a few keys per run)
-
-
-def check(keys: Keys, key: str, msg: Header) -> None:
-    """Reject a decoded message that does not belong to this run or to the key it came on."""
-    if msg.run != keys.run:
-        raise ProtocolError("run", msg.run[:40])
-    ck = (keys.root, key)
-    want = _SENDERS.get(ck, "")
-    if want == "":
-        want = expected_sender(keys, key)
-        if len(_SENDERS) < 4096:
-            _SENDERS[ck] = want
-    if want is None or msg.sender != want:
-        raise ProtocolError("sender", f"{msg.sender!r} on {key}")
-    if msg.kind != expected_kind(keys, key):
-        raise ProtocolError("kind", f"{msg.kind!r} on {key}")
-    if isinstance(msg, Reward) and key != keys.reward(msg.agent):
-        raise ProtocolError("sender", f"reward for {msg.agent} on {key}")
+    if type(msg) is WSchema:  # valid but not hand-checked (e.g. an "<i8" W, which the agent rejects): the record
+        t = msg.W
+        return WMsg(msg.run, msg.sender, msg.round, msg.step, Vector(t.dtype, list(t.shape), t.data), msg.seq)
+    return msg
