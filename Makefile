@@ -20,6 +20,7 @@ demo: venv
 	$(BIN)/dnpg run scenarios/path-3-2-1.toml --out $(RUNS)/demo-3-2-1 --set train.rounds=100
 
 test: venv
+	$(BIN)/lint-imports  # the layers and contracts of pyproject.toml [tool.importlinter]
 	$(BIN)/python -m pytest -q -m 'not slow' tests
 
 bench: venv

@@ -83,7 +83,7 @@ def _register_runtime() -> None:
 
 
 def _register_extras() -> None:  # dnpg plot, dnpg experiment (matplotlib is imported only when drawing)
-    from dnpg.experiments import plan as experiment, plot
+    from dnpg.experiments import plot, runner as experiment
     plot.register(app)
     experiment.register(app)
 

@@ -3,12 +3,9 @@ doubly stochastic with minimum nonzero weight alpha, and uniform strong connecti
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Iterable
+from typing import Iterable
 
 import numpy as np
-
-if TYPE_CHECKING:  # pragma: no cover
-    from topologies.schedule import Schedule
 
 TOL = 1e-12  # tolerance of the doubly-stochastic check
 
@@ -52,7 +49,7 @@ def _fmt_comps(comps: list[list[int]]) -> str:
     return " | ".join("{" + ", ".join(map(str, c)) + "}" for c in comps)
 
 
-def check_assumption(s: Schedule, window: int, isolated: Iterable[int] = frozenset()) -> AssumptionReport:
+def check_assumption(s, window: int, isolated: Iterable[int] = frozenset()) -> AssumptionReport:
     """Check Assumption 1 over one period of ``s``.
 
     * every weight matrix is symmetric, nonnegative and doubly stochastic (rows and columns sum

@@ -27,17 +27,15 @@ import warnings
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterable, Literal
+from typing import Iterable, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, StrictInt, ValidationError, ValidationInfo, field_validator, \
     model_validator
 
 from dnpg.errors import UserError
+from dnpg.tomlfile import read_toml
 from topologies.assumption import AssumptionReport, check_assumption  # noqa: F401 (AssumptionReport re-exported)
-
-if TYPE_CHECKING:  # pragma: no cover
-    from dnpg.model.config import TopologyConfig
 
 __all__ = ["Graph", "Schedule", "AssumptionReport", "TopologyWarning", "metropolis", "matchings", "ring",
            "complete", "from_file", "build_schedule", "check_assumption"]
@@ -291,7 +289,6 @@ def from_file(path: str | Path, n: int) -> Schedule:
     """Read a topology TOML file for ``n`` agents; any problem is a one-line UserError."""
     _check_n(n)
     path = Path(path)
-    from dnpg.model.config import read_toml  # config imports this module's users, not this module
     data = read_toml(path, "topology")
     try:
         spec = _TopologyFile.model_validate(data, context={"n": n})
@@ -302,8 +299,8 @@ def from_file(path: str | Path, n: int) -> Schedule:
     return Schedule(n, tuple(Graph.from_pairs(n, g.edges) for g in spec.graphs or ()))
 
 
-def build_schedule(cfg: "TopologyConfig", n: int, base_dir: str | Path = ".") -> Schedule:
-    """The schedule of a scenario's ``[topology]`` section for ``n`` agents.
+def build_schedule(cfg, n: int, base_dir: str | Path = ".") -> Schedule:
+    """The schedule of a scenario's ``[topology]`` section (``cfg``: a dnpg.model.config.TopologyConfig) for ``n`` agents.
 
     ``cfg.isolate`` is *not* applied here (the runtime passes isolated sets to ``graph_at`` /
     ``weights_at``). The schedule is checked against Assumption 1 over ``D = cfg.window`` (default:

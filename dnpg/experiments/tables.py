@@ -127,7 +127,7 @@ def _claim_lines(cl: dict, fwd: dict) -> list[str]:
 
 
 def markdown(meta: dict, rows: list[dict], cl: dict, fwd: dict, figs: list[str], band: str) -> str:
-    L = [f"# dnpg experiment paper — results", "",
+    L = ["# dnpg experiment paper — results", "",
          f"Command: `{meta['command']}` (commit {meta.get('commit') or '?'}); rounds K = {meta['rounds']}, seeds "
          f"0..{meta['seeds'] - 1} ({meta['seeds']}), {'dnpg run (distributed)' if meta['distributed'] else 'dnpg sim (serial)'}"
          f", --jobs {meta['jobs']}; wall time of the invocation that ran the runs {meta['wall_s']:.0f} s"

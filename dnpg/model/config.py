@@ -13,6 +13,7 @@ import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from dnpg.errors import UserError
+from dnpg.tomlfile import read_toml
 
 
 class _Section(BaseModel):
@@ -115,7 +116,7 @@ class ModelConfig(_Section):
 
 
 class CriticConfig(_Section):
-    """Distributed critic step (eq. thekeystepindistributedneuralTDalgorithm)."""
+    """Distributed critic step (eq. 28)."""
 
     T_c: int = Field(100, ge=1, description="consensus TD steps per round")
     eta_c: float = Field(1.0, gt=0, description="critic step size (constant schedule) or its scale (theory schedule)")
@@ -125,7 +126,7 @@ class CriticConfig(_Section):
 
 
 class ActorConfig(_Section):
-    """Decentralized actor step (eq. thesetimationofJpiTheta, theupdateofpolicyparameter)."""
+    """Decentralized actor step (eqs. 30, 31)."""
 
     eta_a: float = Field(16000.0, gt=0, description="actor step size")
     batch: int = Field(64, ge=1, description="|B|, samples from the visitation measure per round")
@@ -279,20 +280,6 @@ def scenario_from_dict(data: dict, source: str, overrides: list[str] = ()) -> Sc
     except ValidationError as err:
         raise UserError(_format_error(err, source)) from None
 
-
-def read_toml(path: str | Path, what: str) -> dict:
-    """Parse a TOML file; unreadable, non-UTF-8 or invalid TOML is a one-line UserError."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise UserError(f"{path}: cannot read {what} file ({e.strerror or e})") from None
-    except UnicodeDecodeError:
-        raise UserError(f"{path}: {what} file is not UTF-8 text") from None
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise UserError(" ".join(f"{path}: not valid TOML ({e})".split())) from None
 
 
 def load_scenario(path: str | Path, overrides: list[str] = ()) -> Scenario:
