@@ -1,0 +1,65 @@
+"""Serial against distributed: ``dnpg sim`` and ``dnpg run`` of the same scenario, seed and rounds, interleaved.
+
+    python bench/modes.py [--scenario scenarios/path-3-2-1.toml] [--rounds 40] [--repeats 2] [--set k=v ...]
+
+Runs sim, run, sim, run, ... (``--repeats`` pairs) so that a change of load shows as a spread of both. The wall
+time per round of each comes from its metrics rows, start-up excluded: (wall_s of the last row - wall_s of the
+first row) / (rows - 1), i.e. rounds 1..K-1 as the coordinator clocked them. Prints one JSON object with every
+run's figure, the medians and their ratio distributed / serial, and whether the digests of the two modes agree.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def per_round(run_dir: Path) -> float:
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    if len(rows) < 2:
+        raise RuntimeError(f"{run_dir}: {len(rows)} rows; need 2 or more")
+    return (rows[-1]["wall_s"] - rows[0]["wall_s"]) / (len(rows) - 1)
+
+
+def one(mode: str, scenario: str, out: Path, sets: list[str]) -> dict:
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, "-m", "dnpg.cli", mode, scenario, "--out", str(out), "--quiet",
+                        *[x for s in sets for x in ("--set", s)]], cwd=ROOT, capture_output=True, text=True,
+                       timeout=3600)
+    if p.returncode != 0:
+        raise RuntimeError(f"dnpg {mode} failed: {p.stderr[-2000:]}")
+    s = json.loads((out / "summary.json").read_text())
+    return {"mode": mode, "s_per_round": per_round(out), "wall_s": time.monotonic() - t0, "digests": s["digests"]}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenario", default="scenarios/path-3-2-1.toml")
+    ap.add_argument("--rounds", type=int, default=40)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--set", dest="sets", action="append", default=[])
+    a = ap.parse_args()
+    sets = [f"train.rounds={a.rounds}", *a.sets]
+    runs: list[dict] = []
+    with tempfile.TemporaryDirectory(prefix="dnpg-modes-") as td:
+        for r in range(a.repeats):
+            for mode in ("sim", "run"):
+                runs.append(one(mode, a.scenario, Path(td, f"{mode}-{r}"), sets))
+    med = {m: statistics.median(x["s_per_round"] for x in runs if x["mode"] == m) for m in ("sim", "run")}
+    same = all(x["digests"] == runs[0]["digests"] for x in runs)
+    print(json.dumps({"scenario": a.scenario, "rounds": a.rounds, "overrides": a.sets,
+                      "runs": [{k: v for k, v in x.items() if k != "digests"} for x in runs],
+                      "serial_s_per_round": med["sim"], "distributed_s_per_round": med["run"],
+                      "ratio": med["run"] / med["sim"], "digests_equal": same}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
