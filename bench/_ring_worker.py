@@ -128,7 +128,8 @@ def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
 
         x = np.full(payload, float(i), dtype="<f8")
         resends: list[int] = []  # steps at which we re-put (should stay empty)
-        t0 = time.perf_counter()
+        t0, me = time.perf_counter(), psutil.Process()
+        cpu0 = sum(me.cpu_times()[:2])
         for t in range(steps):
             msg = _HDR.pack(t) + x.tobytes() if floor is None else floor.message(t)
             pub.put(msg)
@@ -147,8 +148,9 @@ def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
             if sh.stop.is_set() or time.monotonic() > deadline:
                 raise TimeoutError(f"worker {i}: out of time at step {t}")
             if t == 0:
-                t0 = time.perf_counter()
+                t0, cpu0 = time.perf_counter(), sum(me.cpu_times()[:2])
         elapsed = time.perf_counter() - t0
+        cpu = sum(me.cpu_times()[:2]) - cpu0
         rss = psutil.Process().memory_info().rss
 
         sh.token(f"{prefix}/done/{i}")
@@ -156,7 +158,7 @@ def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
             raise TimeoutError(f"worker {i}: neighbours not done")
 
     timed = max(steps - 1, 0)
-    return {"i": i, "steps": steps, "timed_steps": timed, "elapsed_s": elapsed,
+    return {"i": i, "steps": steps, "timed_steps": timed, "elapsed_s": elapsed, "cpu_s": cpu,
             "steps_per_s": timed / elapsed if elapsed > 0 else 0.0,
             "rss_mb": rss / 2**20, "resends": resends,
             "x_mean": float(x.mean()), "x_spread": float(x.max() - x.min()),

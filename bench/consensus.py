@@ -54,27 +54,53 @@ kind = "ring"
     return path, n * m * d
 
 
-def sample_rss(run_dir: Path, stop: threading.Event, peaks: dict) -> None:
-    while not stop.wait(0.5):
+def _rows(run_dir: Path) -> int:
+    try:
+        return (run_dir / "metrics.jsonl").read_bytes().count(b"\n")
+    except OSError:
+        return 0
+
+
+def sample_rss(run_dir: Path, stop: threading.Event, peaks: dict, cpu: dict | None = None) -> None:
+    """Peak RSS / PSS / USS per role; with ``cpu``, every process's CPU seconds when the first row is written and
+    at the last sample, and the rows then (CPU per consensus step, start-up excluded)."""
+    while not stop.wait(0.25 if cpu is not None else 0.5):
         try:
             procs = json.loads((run_dir / "processes.json").read_text())
         except (OSError, ValueError):
             continue
+        rows = _rows(run_dir)
         for p in procs:
             try:  # RSS counts the shared torch/Zenoh pages in full; PSS shares them out, USS leaves them out
-                m = psutil.Process(p["pid"]).memory_full_info()
+                proc = psutil.Process(p["pid"])
+                m = proc.memory_full_info()
+                c = sum(proc.cpu_times()[:2])
             except psutil.Error:
                 continue
             for name, v in (("", m.rss), ("pss:", m.pss), ("uss:", m.uss)):
                 key = name + p["role"]
                 peaks[key] = max(peaks.get(key, 0.0), v / 2**20)
+            if cpu is not None and rows >= 1:
+                start = cpu.setdefault("start", {})
+                start.setdefault(p["pid"], (rows, c, p["role"]))
+                cpu.setdefault("end", {})[p["pid"]] = (rows, c, p["role"])
+
+
+def cpu_per_step(cpu: dict, t_c: int) -> dict:
+    """CPU ms per consensus step by role (sum over its processes), between the first row and the last sample."""
+    out: dict[str, float] = {}
+    for pid, (r1, c1, role) in cpu.get("end", {}).items():
+        r0, c0, _ = cpu["start"][pid]
+        if r1 > r0:
+            out[role] = out.get(role, 0.0) + 1e3 * (c1 - c0) / ((r1 - r0) * t_c)
+    return {k: round(v, 3) for k, v in sorted(out.items())}
 
 
 def run_dnpg(n: int, rounds: int, t_c: int, tmp: Path, extra: tuple[str, ...] = ()) -> dict:
     scen, size = scenario_for(n, tmp)
     out = tmp / ("-".join([f"run-{n}", *(x.strip("-") for x in extra)]))
-    stop, peaks = threading.Event(), {}
-    th = threading.Thread(target=sample_rss, args=(out, stop, peaks), daemon=True)
+    stop, peaks, cpu = threading.Event(), {}, {}
+    th = threading.Thread(target=sample_rss, args=(out, stop, peaks, cpu), daemon=True)
     th.start()
     t0 = time.monotonic()
     try:
@@ -90,7 +116,8 @@ def run_dnpg(n: int, rounds: int, t_c: int, tmp: Path, extra: tuple[str, ...] = 
     rows = [json.loads(line) for line in open(out / "metrics.jsonl")]
     rates = [t_c / r["critic_s"] for r in rows[1:] if r.get("critic_s")]
     return {"steps_per_s": statistics.median(rates), "rounds": rounds, "T_c": t_c, "payload_floats": size,
-            "wall_s": time.monotonic() - t0, "rss_mb": {k: round(v, 1) for k, v in peaks.items()}}
+            "wall_s": time.monotonic() - t0, "rss_mb": {k: round(v, 1) for k, v in peaks.items()},
+            "cpu_ms_per_step": cpu_per_step(cpu, t_c)}
 
 
 def main() -> int:
@@ -113,6 +140,7 @@ def main() -> int:
             floor = run_raw_ring(n=n, steps=a.steps, payload=size, floor_scenario=scen)
             raw = (raw1["steps_per_s"] + raw2["steps_per_s"]) / 2
             res[str(n)] = {"raw_steps_per_s": raw, "raw_runs_steps_per_s": [raw1["steps_per_s"], raw2["steps_per_s"]],
+                           "raw_cpu_ms_per_step": raw1["cpu_ms_per_step"],
                            "dnpg_steps_per_s": dn["steps_per_s"], "ratio": dn["steps_per_s"] / raw,
                            "floor_steps_per_s": floor["steps_per_s"], "floor_ratio": floor["steps_per_s"] / raw,
                            "dnpg_vs_floor": dn["steps_per_s"] / floor["steps_per_s"],

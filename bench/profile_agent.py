@@ -76,12 +76,17 @@ def main() -> int:
     ap.add_argument("--native", action="store_true", help="py-spy --native (torch and Zenoh frames)")
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--set", action="append", default=[], help="extra scenario override for dnpg run")
+    ap.add_argument("--scenario", default=None, help="a scenario file instead of the ring-N of bench/consensus.py "
+                    "(its own T_c and evaluation settings)")
     a = ap.parse_args()
     spy = shutil.which("py-spy") or str(Path(sys.executable).parent / "py-spy")
     with tempfile.TemporaryDirectory(prefix="dnpg-profile-") as td:
-        scen, _ = scenario_for(a.n, Path(td))
         out = Path(td) / "run"
-        sets = [f"train.rounds={a.rounds}", f"critic.T_c={a.t_c}", "train.eval_every=1000000", *a.set]
+        if a.scenario:
+            scen, sets = a.scenario, [f"train.rounds={a.rounds}", *a.set]
+        else:
+            scen = scenario_for(a.n, Path(td))[0]
+            sets = [f"train.rounds={a.rounds}", f"critic.T_c={a.t_c}", "train.eval_every=1000000", *a.set]
         run = subprocess.Popen([sys.executable, "-m", "dnpg.cli", "run", str(scen), "--out", str(out), "--quiet",
                                 *[x for s in sets for x in ("--set", s)]], cwd=ROOT,
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -108,7 +113,8 @@ def main() -> int:
             except subprocess.TimeoutExpired:
                 run.kill()
                 run.wait()
-    res.update(n=a.n, T_c=a.t_c, seconds=a.seconds, agent=a.agent, native=a.native)
+    res.update(scenario=a.scenario or f"ring-{a.n}", T_c=None if a.scenario else a.t_c, seconds=a.seconds,
+               agent=a.agent, native=a.native)
     print(json.dumps(res, indent=1))
     return 0
 

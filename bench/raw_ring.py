@@ -44,6 +44,13 @@ def _rss_mb(pid: int) -> float | None:
         return None
 
 
+def _cpu_s(pid: int) -> float:
+    try:
+        return sum(psutil.Process(pid).cpu_times()[:2])
+    except psutil.Error:
+        return 0.0
+
+
 def run_raw_ring(n: int = 6, steps: int = 2000, payload: int = 3744,
                  timeout: float = 120.0, floor_scenario: Path | None = None,
                  floor_parts: tuple[str, ...] = ()) -> dict:
@@ -64,6 +71,7 @@ def run_raw_ring(n: int = 6, steps: int = 2000, payload: int = 3744,
                 endpoint = f"tcp/127.0.0.1:{free_port()}"
                 try:
                     router = spawn_router(endpoint, tmpdir / "router.ready", log=logs[0])
+                    router_cpu0 = _cpu_s(router.pid)  # its start-up excluded, the workers' connecting included
                     break
                 except RuntimeError:
                     if attempt == 2:
@@ -85,7 +93,7 @@ def run_raw_ring(n: int = 6, steps: int = 2000, payload: int = 3744,
                 return all(w.poll() == 0 for w in workers)
 
             wait_until(finished, timeout + 10, interval=0.02, what="ring workers")
-            router_rss = _rss_mb(router.pid)
+            router_rss, router_cpu = _rss_mb(router.pid), _cpu_s(router.pid) - router_cpu0
             bad = [i for i, w in enumerate(workers) if w.returncode not in (None, 0)]
             if bad:
                 tail = (tmpdir / f"worker-{bad[0]}.log").read_text(errors="replace")[-2000:]
@@ -108,6 +116,10 @@ def run_raw_ring(n: int = 6, steps: int = 2000, payload: int = 3744,
         # Re-puts after a 0.5 s silence (messages are never lost with BLOCK; a busy machine
         # can delay them, mostly at step 0).
         "resends": sum(len(r["resends"]) for r in results),
+        # CPU seconds per ring step: every worker's over its timed steps, the router's over the whole run (an
+        # upper bound: it includes the start-up)
+        "cpu_ms_per_step": {"workers": 1e3 * sum(r["cpu_s"] for r in results) / max(results[0]["timed_steps"], 1),
+                            "router_upper_bound": 1e3 * router_cpu / max(results[0]["timed_steps"], 1)},
         "rejected": sum(r.get("rejected", 0) for r in results),
         "W_sha256": [r.get("W_sha256") for r in results],  # floor ring: every worker's final W_i
         # Ring averaging keeps the mean (n-1)/2 and shrinks the spread between workers.

@@ -1,0 +1,135 @@
+"""What one agent-step costs, part by part, in one process: the isolated cost of each piece of the hot path.
+
+    python bench/step_parts.py [--scenario scenarios/path-3-2-1.toml] [--ring N] [--repeat 2000]
+
+For the agent core of a real problem (the shipped 3-2-1, or with ``--ring N`` the ring-N scenario of
+bench/consensus.py): the critic step (agent.steps.CriticStep), encoding a W message, decoding + checking one
+(protocol.decode, routes.check), the range check (ball_distance), and the whole agent-step as the core runs it
+(``AgentCore.handle`` of every neighbour's W_j(t) of a step, through the critic step, to the W_i(t+1) it
+publishes, instructions included), with the neighbours' messages pre-encoded and decoded as the shell does.
+Median microseconds per call over ``--repeat`` calls. Prints JSON. The live system's per-step time comes from
+bench/consensus.py and bench/profile_agent.py; the difference is what running it in processes adds.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from agent.core import AgentCore  # noqa: E402
+from dnpg.model.config import load_scenario  # noqa: E402
+from dnpg.model.networks import ball_distance  # noqa: E402
+from dnpg.model.problem import Problem  # noqa: E402
+from dnpg.wire import protocol as pr  # noqa: E402
+from dnpg.wire import routes  # noqa: E402
+
+RUN = "parts"
+
+
+def timed(fn, repeat: int) -> float:
+    """Median microseconds of ``fn()`` (batches of 10 calls, to keep the clock's own cost out)."""
+    out = []
+    for _ in range(max(repeat // 10, 5)):
+        t0 = time.perf_counter()
+        for _ in range(10):
+            fn()
+        out.append((time.perf_counter() - t0) / 10 * 1e6)
+    return statistics.median(out)
+
+
+def core_steps(problem: Problem, i: int, repeat: int) -> float:
+    """Median us per agent-step of AgentCore.handle: each step, the W_j(t) of every neighbour of step t (decoded
+    from real payloads, as the shell hands them over) -> the critic step -> the W_i(t+1) to publish."""
+    T_c = problem.scenario.critic.T_c
+    core = AgentCore(problem, i, RUN)
+    keys = routes.Keys(RUN)
+    n = problem.n
+    z = np.repeat(problem.world.start[None], T_c, 0)
+    T = pr.Tensor.of
+    core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, n + 1))), 0.0)
+    b = problem.scenario.actor.batch
+    zb = np.repeat(problem.world.start[None], b, 0)
+    core.handle(pr.Batch(run=RUN, sender="env", round=0, s=T(z), a=T(np.zeros_like(z)), s2=T(z),
+                         a2=T(np.zeros_like(z)), bs=T(zb), ba=T(np.zeros_like(zb))), 0.0)
+    core.handle(pr.Reward(run=RUN, sender="env", round=0, agent=i, r=T(np.full(T_c, -0.5))), 0.0)
+    W = problem.init.W0.numpy().tobytes()
+    shape = list(problem.init.W0.shape)
+    per_step = []
+    for t in range(T_c - 1):
+        phase = t % core.period
+        nbrs = sorted(core.phase_nbrs[phase])
+        payloads = [(keys.W(j, phase), pr.encode(pr.w_message(RUN, f"agent/{j}", 0, t, t + 1, W, shape))) for j in nbrs]
+        t0 = time.perf_counter()
+        for key, p in payloads:
+            msg = pr.decode(p)
+            routes.check(keys, key, msg)
+            out = core.handle(msg, 0.0)
+        for o in out:  # the shell encodes what it publishes
+            pr.encode(o.msg)
+        per_step.append((time.perf_counter() - t0) * 1e6)
+    return statistics.median(per_step)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenario", default="scenarios/path-3-2-1.toml")
+    ap.add_argument("--ring", type=int, default=None, help="the ring-N scenario of bench/consensus.py instead")
+    ap.add_argument("--repeat", type=int, default=2000)
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory() as td:
+        if a.ring:
+            from consensus import scenario_for
+            scen = str(scenario_for(a.ring, Path(td))[0])
+        else:
+            scen = a.scenario
+        problem = Problem(load_scenario(scen, ["critic.T_c=200"]))
+    init = problem.init
+    n, (_, m, d) = problem.n, init.W0.shape
+    from agent import steps
+    ws = steps.CriticStep(init)
+    g = torch.Generator().manual_seed(0)
+    Wn = [init.W0 + 0.01 * torch.randn(init.W0.shape, generator=g, dtype=torch.float64) for _ in range(3)]
+    xx = torch.randn(n, d, 2, generator=g, dtype=torch.float64)
+    xx = (xx / xx.norm(dim=1, keepdim=True)).contiguous()
+    x0 = xx[:, None, :, 0]
+    row = [(1, 1 / 3), (2, 1 / 3), (3, 1 / 3)]
+    own = [Wn[0]]
+
+    def critic():
+        with torch.inference_mode():
+            own[0], _ = ws.step(row, [own[0], Wn[1], Wn[2]], own[0], xx, x0, -0.5, 1.0, 0.9, 0.5, 1.0)
+
+    keys = routes.Keys(RUN)
+    Wb = init.W0.numpy().tobytes()
+    msg = pr.w_message(RUN, "agent/2", 0, 3, 4, Wb, list(init.W0.shape))
+    payload = pr.encode(msg)
+    W0flat = init.W0.numpy().reshape(n, -1)
+    buf = np.empty_like(W0flat)
+
+    def decode_check():
+        routes.check(keys, keys.W(2, 0), pr.decode(payload))
+
+    res = {"scenario": scen if not a.ring else f"ring-{a.ring}", "W_shape": [n, m, d], "W_bytes": len(Wb),
+           "us": {"critic_step": timed(critic, a.repeat),
+                  "encode_W": timed(lambda: pr.encode(pr.w_message(RUN, "agent/1", 0, 3, 4, Wb, [n, m, d])), a.repeat),
+                  "decode_check_W": timed(decode_check, a.repeat),
+                  "ball_distance": timed(lambda: ball_distance(Wb, W0flat, buf), a.repeat),
+                  "agent_step_in_core": core_steps(problem, 1, a.repeat)}}
+    print(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
