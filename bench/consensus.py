@@ -61,9 +61,10 @@ def _rows(run_dir: Path) -> int:
         return 0
 
 
-def sample_rss(run_dir: Path, stop: threading.Event, peaks: dict, cpu: dict | None = None) -> None:
+def sample_rss(run_dir: Path, stop: threading.Event, peaks: dict, cpu: dict | None = None, rounds: int = 0) -> None:
     """Peak RSS / PSS / USS per role; with ``cpu``, every process's CPU seconds when the first row is written and
-    at the last sample, and the rows then (CPU per consensus step, start-up excluded)."""
+    at the last sample before the last row (``rounds``), and the rows then: CPU per consensus step, start-up and
+    the final evaluation excluded."""
     while not stop.wait(0.25 if cpu is not None else 0.5):
         try:
             procs = json.loads((run_dir / "processes.json").read_text())
@@ -80,7 +81,7 @@ def sample_rss(run_dir: Path, stop: threading.Event, peaks: dict, cpu: dict | No
             for name, v in (("", m.rss), ("pss:", m.pss), ("uss:", m.uss)):
                 key = name + p["role"]
                 peaks[key] = max(peaks.get(key, 0.0), v / 2**20)
-            if cpu is not None and rows >= 1:
+            if cpu is not None and 1 <= rows < rounds:
                 start = cpu.setdefault("start", {})
                 start.setdefault(p["pid"], (rows, c, p["role"]))
                 cpu.setdefault("end", {})[p["pid"]] = (rows, c, p["role"])
@@ -100,7 +101,7 @@ def run_dnpg(n: int, rounds: int, t_c: int, tmp: Path, extra: tuple[str, ...] = 
     scen, size = scenario_for(n, tmp)
     out = tmp / ("-".join([f"run-{n}", *(x.strip("-") for x in extra)]))
     stop, peaks, cpu = threading.Event(), {}, {}
-    th = threading.Thread(target=sample_rss, args=(out, stop, peaks, cpu), daemon=True)
+    th = threading.Thread(target=sample_rss, args=(out, stop, peaks, cpu, rounds), daemon=True)
     th.start()
     t0 = time.monotonic()
     try:
