@@ -61,6 +61,8 @@ class RoundState:
 
 
 class AgentCore(CoreBase):
+    W_range_checked = True  # every W_j(t) goes through the range check, which also rejects non-finite values
+
     def __init__(self, problem: Problem, agent_id: int, run: str):
         super().__init__(run, "agent", agent_id)
         self.p, self.i = problem, agent_id
@@ -98,6 +100,8 @@ class AgentCore(CoreBase):
     def handle(self, event, now: float) -> list[Instruction]:
         if getattr(event, "kind", None) == "W":  # the hot path, straight to its handler
             return self.on_W(event, now)
+        if torch.is_inference_mode_enabled():  # the agent's shell sets it once per thread
+            return super().handle(event, now)
         with torch.inference_mode():  # no autograd bookkeeping anywhere in the agent
             return super().handle(event, now)
 
@@ -244,18 +248,24 @@ class AgentCore(CoreBase):
             return self._reject(v, f"W from {msg.sender}, round {msg.round} step {msg.step}")
         self.inbox.setdefault((msg.round, msg.step), {})[agent_of(msg.sender)] = (msg.W, v)
         self.stats["W_received"] += 1
-        with torch.inference_mode():  # no autograd bookkeeping: about 25% off every critic step
+        if torch.is_inference_mode_enabled():
+            return self._advance(now)
+        with torch.inference_mode():  # no autograd bookkeeping: about a quarter off every critic step
             return self._advance(now)
 
     def _W_verdict(self, msg: pr.WMsg) -> str | float | None:
         """A W_j(t): the rejection reason; None to drop it unread (stale: a resend, or a step already mixed without
-        it); or, to keep it, its distance max_j ||W_j - W(0)_j|| from the initialisation (the critic step bounds
-        its own distance with it)."""
+        it); or, to keep it, its distance max_j ||W_j - W(0)_j|| from the initialisation (the critic step bounds its
+        own distance with it). The range check comes first: it is also the finite check (the shell skips that pass),
+        so a malformed W is counted even when it is stale."""
         if msg.W.shape != self._W_shape or msg.W.dtype != "<f8":
             return "shape"
         j = agent_of(msg.sender)
         if j not in self.neighbours:
             return "sender"
+        dist = ball_distance(msg.W.data, self._W0, self._ball_buf)  # inf or NaN for a non-finite value
+        if not dist <= self.init.radius * (1 + 1e-9):  # every W_j(t) a peer sends is projected onto S_B^W
+            return "range" if np.isfinite(np.frombuffer(msg.W.data, "<f8")).all() else "nonfinite"
         if msg.round < self.round or (msg.round == self.round and msg.step < max(self.t, 0)):
             return None
         if not (msg.round <= self.round + 1 and msg.step < self.T_c):
@@ -264,9 +274,6 @@ class AgentCore(CoreBase):
             return "phase"  # published on the key of a phase in which j is our neighbour, for a step of another
         if j in self.inbox.get((msg.round, msg.step), ()):
             return "duplicate"  # the first W_j(t) counts; a second one cannot replace it
-        dist = ball_distance(msg.W.data, self._W0, self._ball_buf)
-        if not dist <= self.init.radius * (1 + 1e-9):
-            return "range"  # every W_j(t) a peer sends is projected onto S_B^W
         return dist
 
     def _row(self, t: int) -> Row:
@@ -318,9 +325,9 @@ class AgentCore(CoreBase):
         self.seq += 1
         rs = self.r
         phase = (rs.k * self.T_c + rs.t) % self.period
-        return [Publish(self.keys.W(self.i, phase),
-                        pr.w_message(self.keys.run, self.sender, rs.k, rs.t, self.seq, self.W.numpy().tobytes(),
-                                     self._W_shape))]
+        return [Publish(self.keys.W(self.i, phase),  # one copy of W_i(t): into the frame that travels
+                        pr.w_message(self.keys.run, self.sender, rs.k, rs.t, self.seq,
+                                     memoryview(self.W.numpy()).cast("B"), self._W_shape))]
 
     def on_tick(self, ev: Tick, now: float) -> list[Instruction]:
         """The deadline of step t: neighbours whose W_j(t) has not come are mixed out of it."""

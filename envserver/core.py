@@ -5,21 +5,33 @@
   ... and RoundStart(k) (not final) -> Batch(k) to all, Reward_i(k) to agent i only,
                                  drawn from stream(seed, "env", k) so any process can redo them;
                                  then Checkpoint (the shell adds what it published, for a Resend).
+The samples go out first and the evaluation of round k is deferred (``Defer(Evaluate(k))``): the agents' critic
+steps need the batch, not J, so J is computed while they run. The samples do not depend on the evaluation.
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from dnpg.model.networks import in_critic_ball
 from dnpg.wire import protocol as pr
-from dnpg.wire.machine import Checkpoint, CoreBase, Instruction, Publish
+from dnpg.wire.machine import Checkpoint, CoreBase, Defer, Instruction, Publish
 from dnpg.wire.routes import agent_of, subscriptions
 from dnpg.model.problem import Problem
 from dnpg.model.rng import stream
 from dnpg.model.exact import ExactEvaluator
 from envserver.sampler import monte_carlo_J
 from envserver.sampler import PolicySampler, actor_batch, restart_chain
+
+
+@dataclass(frozen=True)
+class Evaluate:
+    """The deferred evaluation of round k: J(theta(k)), ||grad J||, the consensus error of the W_i entering it."""
+    k: int
+    thetas: torch.Tensor
+    Ws: torch.Tensor
 
 
 class EnvCore(CoreBase):
@@ -36,11 +48,13 @@ class EnvCore(CoreBase):
         self.last: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
         self.last_round: dict[int, int] = {}
         self.evaluated: set[int] = set()
+        self.evaluating: set[int] = set()  # deferred: sampled first, evaluated next
         self.sampled: set[int] = set()
         self._W0 = problem.init.W0.numpy()
         self._theta0 = [problem.init.theta0(i).numpy() for i in range(1, problem.n + 1)]
         self.on_message.update({"theta": self.on_theta, "round": self.on_round, "live": self.on_live})
         self.checks.update({"theta": self.check_theta, "round": self.check_round, "live": self.check_live})
+        self.on_event[Evaluate] = self.on_evaluate
 
     def subscriptions(self) -> list[str]:
         return subscriptions(self.keys, "env")
@@ -121,6 +135,7 @@ class EnvCore(CoreBase):
 
     def _progress(self) -> list[Instruction]:
         out: list[Instruction] = []
+        later: list[Instruction] = []
         n = self.p.n
         for k in sorted(set(self.thetas) | set(self.live)):
             got = self.thetas.get(k, {})
@@ -131,23 +146,26 @@ class EnvCore(CoreBase):
             old = {i: self.last.get(i, (init.theta0(i), init.W0)) for i in range(1, n + 1) if i not in got}
             thetas = torch.stack([got[i].theta.torch() if i in got else old[i][0] for i in range(1, n + 1)])
             Ws = torch.stack([got[i].W.torch() if i in got else old[i][1] for i in range(1, n + 1)])
-            table = None
-            if k not in self.evaluated:  # the consensus error is over the agents of round k (not the dead)
-                live_Ws = torch.stack([got[i].W.torch() for i in sorted(got)]) if old and got else Ws
-                ev, table = self.evaluate(k, thetas, live_Ws)
-                out.append(ev)
-                self.evaluated.add(k)
             if not self.starts[k].final and k not in self.sampled:
-                out += self.sample_round(k, thetas, table)
+                out += self.sample_round(k, thetas)
                 self.sampled.add(k)
+            if k not in self.evaluated and k not in self.evaluating:  # over the agents of round k (not the dead)
+                live_Ws = torch.stack([got[i].W.torch() for i in sorted(got)]) if old and got else Ws
+                later.append(Defer(Evaluate(k, thetas, live_Ws)))
+                self.evaluating.add(k)
             self.thetas.pop(k, None)
-        return out + [Checkpoint(self.checkpoint())] if out else out
+        return out + ([Checkpoint(self.checkpoint())] if out else []) + later
 
-    def evaluate(self, k: int, thetas: torch.Tensor, Ws: torch.Tensor) -> tuple[Publish, torch.Tensor | None]:
+    def on_evaluate(self, ev: Evaluate, now: float) -> list[Instruction]:
+        self.evaluating.discard(ev.k)
+        self.evaluated.add(ev.k)
+        return [self.evaluate(ev.k, ev.thetas, ev.Ws), Checkpoint(self.checkpoint())]
+
+    def evaluate(self, k: int, thetas: torch.Tensor, Ws: torch.Tensor) -> Publish:
         cons = float(((Ws - Ws.mean(0)) ** 2).flatten(1).sum(1).mean().sqrt())
         sc = self.p.scenario
         if k % sc.train.eval_every and not self.starts[k].final:  # not an evaluation round: no J
-            return self._publish(self.keys.eval, pr.Eval, round=k, J=None, consensus_error=cons), None
+            return self._publish(self.keys.eval, pr.Eval, round=k, J=None, consensus_error=cons)
         if self.evaluator is not None:
             if k % sc.train.grad_every == 0 or self.starts[k].final:
                 J, grad, pi = self.evaluator.J_and_grad(thetas)
@@ -155,18 +173,16 @@ class EnvCore(CoreBase):
             else:
                 (J, pi), grad_norm = self.evaluator.J_and_policies(thetas), None
             fwd = (1.0 - pi[:, self.p.world.start_index, 0]).tolist()
-            msg = self._publish(self.keys.eval, pr.Eval, round=k, J=J, grad_norm=grad_norm,
-                            consensus_error=cons, forward_prob=fwd)
-            return msg, pi
+            return self._publish(self.keys.eval, pr.Eval, round=k, J=J, grad_norm=grad_norm,
+                                 consensus_error=cons, forward_prob=fwd)
         mc = monte_carlo_J(self.p.world, self.p.feature_name, self.p.init, thetas,
                            stream(sc.train.seed, "env", "mc", k), episodes=self.mc_episodes)
         return self._publish(self.keys.eval, pr.Eval, round=k, J=mc.J, J_half_width=mc.half_width,
-                         consensus_error=cons), None
+                             consensus_error=cons)
 
-    def sample_round(self, k: int, thetas: torch.Tensor, table: torch.Tensor | None) -> list[Publish]:
+    def sample_round(self, k: int, thetas: torch.Tensor) -> list[Publish]:
         sc, world = self.p.scenario, self.p.world
-        if table is None and self.evaluator is not None:
-            table = self.evaluator.local_policies(thetas).detach()
+        table = self.evaluator.local_policies(thetas).detach() if self.evaluator is not None else None
         pol = PolicySampler(world, self.p.feature_name, self.p.init, thetas, table)
         rng = stream(sc.train.seed, "env", "round", k)
         cb = restart_chain(world, pol, sc.critic.T_c, rng)

@@ -45,7 +45,7 @@ try:
     while any(left.values()):  # interleave the types, a batch of each at a time
         for key, payload in templates.items():
             k = min(left[key], 100)
-            kind = msgpack.unpackb(payload, raw=False)["kind"]
+            kind = mutate.decoded(payload)["kind"]
             for m in mutate.mutants(payload, rng, k, cap, definite=True):
                 pubs[key].put(m)
             left[key] -= k

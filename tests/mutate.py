@@ -13,9 +13,44 @@ sends one (see ``DEFINITE``).
 from __future__ import annotations
 
 import math
+import struct
 
 import msgpack
 import numpy as np
+
+# The W frame (dnpg.wire.protocol), written out again here: this module is imported by a process without torch,
+# and an independent codec is the better oracle. Header: magic, version, rank, len(run), len(sender), round, step,
+# seq, then rank int64 dims, run, sender, zero padding to 8 bytes, float64 data.
+W_MAGIC = b"\xc1W"
+_HEAD = struct.Struct("<2sBBHHqqq")
+
+
+def unframe(p: bytes) -> dict:
+    """A W frame as the dict its msgpack form would be (v, run, sender, round, step, seq, kind, W)."""
+    _, v, rank, lr, ls, rnd, step, seq = _HEAD.unpack_from(p)
+    shape = list(struct.unpack_from(f"<{rank}q", p, _HEAD.size))
+    off = _HEAD.size + 8 * rank
+    start = off + lr + ls + (-(off + lr + ls) % 8)
+    return {"v": v, "run": p[off:off + lr].decode(), "sender": p[off + lr:off + lr + ls].decode(), "round": rnd,
+            "step": step, "seq": seq, "kind": "W", "W": {"dtype": "<f8", "shape": shape, "data": p[start:]}}
+
+
+def frame(d: dict) -> bytes | None:
+    """``d`` as a W frame, or None where the frame cannot hold it (a field missing or of another type, an extra
+    field, a number out of the header's range): such a W goes out as msgpack, which receivers refuse."""
+    keys = {"v", "run", "sender", "round", "step", "seq", "kind", "W"}
+    t = d.get("W")
+    try:
+        if set(d) != keys or d["kind"] != "W" or not isinstance(t, dict) or set(t) != {"dtype", "shape", "data"} \
+                or t["dtype"] != "<f8" or type(t["data"]) is not bytes or not isinstance(d["run"], str) \
+                or not isinstance(d["sender"], str) or not all(type(d[k]) is int for k in ("v", "round", "step", "seq")):
+            return None
+        r, snd = d["run"].encode(), d["sender"].encode()
+        head = _HEAD.pack(W_MAGIC, d["v"], len(t["shape"]), len(r), len(snd), d["round"], d["step"], d["seq"]) \
+            + struct.pack(f"<{len(t['shape'])}q", *t["shape"])
+    except (struct.error, TypeError, OverflowError):
+        return None
+    return head + r + snd + bytes(-(len(head) + len(r) + len(snd)) % 8) + t["data"]
 
 SWAPS = [None, True, 0, -1, 2**63, -2**63, 1.5, math.nan, "x", "", b"\x00", [], [1, "a"], {}, {"v": 1}]
 TENSOR_FIELDS = ("W", "theta", "r", "s", "a", "s2", "a2", "bs", "ba")
@@ -26,6 +61,10 @@ def _tensors(d: dict) -> list[str]:
 
 
 def _pack(d) -> bytes:
+    if isinstance(d, dict) and d.get("kind") == "W":
+        f = frame(d)
+        if f is not None:
+            return f
     return msgpack.packb(d, use_bin_type=True)
 
 
@@ -184,7 +223,12 @@ DEFINITE = [op_truncate, op_garbage, op_random_msgpack, op_delete, op_swap, op_e
             op_kind, op_round, op_nonfinite, op_shape, op_dtype, op_range, op_huge]
 
 
+def decoded(payload: bytes) -> dict:
+    """The field dict of an encoded message (msgpack map or W frame)."""
+    return unframe(payload) if payload[:2] == W_MAGIC else msgpack.unpackb(payload, raw=False)
+
+
 def mutants(payload: bytes, rng: np.random.Generator, k: int, cap: int, definite: bool = False) -> list[bytes]:
-    d = msgpack.unpackb(payload, raw=False)
+    d = decoded(payload)
     ops = DEFINITE if definite else OPS
     return [ops[int(rng.integers(len(ops)))](rng, payload, d, cap) for _ in range(k)]

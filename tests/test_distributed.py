@@ -84,7 +84,7 @@ def test_hostile_messages_rejected_and_result_unchanged(tmp_path):
     try:
         wait_for(lambda: metrics_rows(run_dir) >= 1, 120, "a round")
         info = json.loads((run_dir / "run.json").read_text())
-        inj = subprocess.run([sys.executable, str(ROOT / "tests" / "inject.py"), info["router"], info["run"],
+        inj = subprocess.run([sys.executable, str(ROOT / "tests" / "inject.py"), info["router"], str(run_dir),
                               str(run_dir / "secrets" / "tester.secret")],
                              capture_output=True, text=True, timeout=60)
         assert inj.returncode == 0, inj.stderr

@@ -28,7 +28,7 @@ from coordinator.core import CoordCore
 from dnpg.wire import protocol as pr
 from dnpg.wire import routes
 from dnpg.wire.bus import key_matches
-from dnpg.wire.machine import Publish, Rejected
+from dnpg.wire.machine import Defer, Publish, Rejected
 from dnpg.model.config import load_scenario
 from dnpg.model.problem import Problem
 from dnpg.run.serial import announce, run_serial
@@ -61,8 +61,12 @@ def fuzzed_serial(problem: Problem, per_type: int | None, seed: int = 0):
     def handle(core, msg):
         return core.handle(msg, time.perf_counter() - t0)
 
-    def enqueue(instructions) -> None:
-        queue.extend((o.key, pr.encode(o.msg)) for o in instructions if type(o) is Publish)
+    def enqueue(instructions, core) -> None:
+        for o in instructions:
+            if type(o) is Publish:
+                queue.append((o.key, pr.encode(o.msg)))
+            elif type(o) is Defer:  # the envserver's evaluation, right after its samples
+                enqueue(handle(core, o.event), core)
 
     def deliver(key: str, payload: bytes) -> None:
         msg = pr.decode(payload, cap)
@@ -70,7 +74,7 @@ def fuzzed_serial(problem: Problem, per_type: int | None, seed: int = 0):
         legit[msg.kind] += 1
         for e, c in subs:
             if key_matches(e, key):
-                enqueue(handle(c, msg))
+                enqueue(handle(c, msg), c)
 
     def hostile(key: str, payload: bytes, kind: str, receivers: list) -> None:
         """One hostile payload: it must be rejected by the codec / check or by every core it reaches."""
@@ -102,7 +106,7 @@ def fuzzed_serial(problem: Problem, per_type: int | None, seed: int = 0):
         for m in mutate.mutants(payload, rng, n, cap):
             hostile(key, m, kind, receivers)
 
-    enqueue(announce(coord, 0.0))
+    enqueue(announce(coord, 0.0), coord)
     if per_type is not None:
         _, _, budget["counts"] = fuzzed_serial(problem, None)
     while queue:  # to the end: the final Stop too

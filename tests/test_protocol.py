@@ -42,18 +42,74 @@ def test_roundtrip_is_exact():
     assert torch.equal(back.W.torch(), W) and pr.encode(back) == pr.encode(m)
 
 
-def test_W_record_and_schema_agree_on_the_wire():
-    """A W message encodes to the bytes its pydantic schema (WSchema) would, field for field, and decodes back to
-    the record; the hand check accepts exactly what the schema accepts on a W that is valid but unusual."""
-    data = np.arange(6.0).tobytes()
-    rec = pr.w_message("run-x", "agent/3", 4, 5, 6, data, [2, 3])
+def test_W_frame_is_the_schema_fields_and_the_raw_data():
+    """A W message travels as a frame: its header carries the WSchema fields, its data the float64 bytes in place (the
+    decoded W is a view into the payload, no copy); a W as msgpack is refused."""
+    W = np.arange(6.0).reshape(2, 3)
+    rec = pr.w_message("run-x", "agent/3", 4, 5, 6, W.tobytes(), [2, 3])
+    frame = pr.encode(rec)
+    assert frame[:2] == pr.W_MAGIC and frame.endswith(W.tobytes()) and len(frame) % 8 == 0
+    back = pr.decode(frame)
+    assert back == rec and (back.run, back.sender, back.round, back.step, back.seq) == ("run-x", "agent/3", 4, 5, 6)
+    assert back.W.data.obj is frame  # a view into the received bytes
+    assert torch.equal(back.W.view(), torch.from_numpy(W))
     model = pr.WSchema(run="run-x", sender="agent/3", round=4, step=5, seq=6,
-                       W=pr.Tensor(dtype="<f8", shape=[2, 3], data=data))
-    assert pr.encode(rec) == msgpack.packb(model.model_dump(), use_bin_type=True)
-    assert pr.decode(pr.encode(model)) == rec
-    ints = pr.WSchema(run="r", sender="agent/1", round=0, W=pr.Tensor(dtype="<i8", shape=[1], data=bytes(8)))
-    got = pr.decode(msgpack.packb(ints.model_dump(), use_bin_type=True))  # the schema allows <i8; the agent rejects it
-    assert type(got) is pr.WMsg and got.W.dtype == "<i8"
+                       W=pr.Tensor(dtype="<f8", shape=[2, 3], data=W.tobytes()))
+    with pytest.raises(pr.ProtocolError, match="schema"):
+        pr.decode(msgpack.packb(model.model_dump(), use_bin_type=True))
+
+
+def _frame(**kw) -> bytes:
+    """A W frame with any header field set by hand (for malformed ones)."""
+    import struct
+    f = {"magic": pr.W_MAGIC, "v": 1, "shape": [2], "run": b"r", "sender": b"agent/1", "round": 0, "step": 0, "seq": 0,
+         "pad": None, "data": np.zeros(2).tobytes(), **kw}
+    head = struct.pack("<2sBBHHqqq", f["magic"], f["v"], len(f["shape"]), len(f["run"]), len(f["sender"]), f["round"],
+                       f["step"], f["seq"]) + struct.pack(f"<{len(f['shape'])}q", *f["shape"])
+    n = len(head) + len(f["run"]) + len(f["sender"])
+    return head + f["run"] + f["sender"] + (f["pad"] if f["pad"] is not None else bytes(-n % 8)) + f["data"]
+
+
+@pytest.mark.parametrize("kw,reason", [
+    ({}, None),
+    ({"v": 2}, "version"),
+    ({"shape": [1, 1, 1, 1, 2]}, "shape"),
+    ({"shape": [3]}, "shape"),
+    ({"data": np.zeros(2).tobytes() + b"x"}, "shape"),
+    ({"pad": b"\x01" * 7}, "shape"),
+    ({"round": -1}, "schema"),
+    ({"seq": -5}, "schema"),
+    ({"run": b"\xff\xfe"}, "schema"),
+    ({"sender": b"a" * 65}, "schema"),
+    ({"data": np.array([1.0, math.nan]).tobytes()}, "nonfinite"),
+])
+def test_malformed_W_frames_rejected_with_reason(kw, reason):
+    frame = _frame(**kw)
+    if reason is None:
+        assert pr.decode(frame).W.shape == [2]
+        return
+    with pytest.raises(pr.ProtocolError) as e:
+        pr.decode(frame)
+    assert e.value.reason == reason
+    with pytest.raises(pr.ProtocolError):
+        pr.decode(frame[:20])  # truncated: never a crash
+
+
+def test_a_range_checking_receiver_skips_the_finite_pass_and_rejects_what_it_skipped(problem):
+    """decode(finite_W=False) lets a non-finite W frame through; the agent core, whose range check covers it, then
+    rejects it as non-finite (and a finite W far off its ball as out of range)."""
+    core = AgentCore(problem, 1, RUN)
+    core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, 7))), 0.0)
+    W0 = problem.init.W0.numpy()
+    for value, reason in ((math.inf, "nonfinite"), (math.nan, "nonfinite"), (1e200, "range")):
+        bad = W0.copy()
+        bad[1, 0, 0] = value
+        frame = pr.encode(pr.w_message(RUN, "agent/2", 0, 0, 1, bad.tobytes(), list(W0.shape)))
+        if value != 1e200:
+            with pytest.raises(pr.ProtocolError, match="nonfinite"):
+                pr.decode(frame)
+        msg = pr.decode(frame, finite_W=False)
+        assert rejected(core.handle(msg, 0.0)) == [reason]
 
 
 @pytest.mark.parametrize("payload,reason", [
@@ -61,11 +117,14 @@ def test_W_record_and_schema_agree_on_the_wire():
     (msgpack.packb([1, 2]), "schema"),
     (msgpack.packb({"v": 2, "kind": "W"}), "version"),
     (msgpack.packb({"v": 1, "kind": "nope", "run": RUN, "sender": "x", "round": 0}), "schema"),
-    (msgpack.packb({"v": 1, "kind": "W", "run": RUN, "sender": "agent/1", "round": 0,
-                    "W": {"dtype": "<f8", "shape": [2], "data": b"\0" * 8}}), "shape"),
-    (msgpack.packb({"v": 1, "kind": "W", "run": RUN, "sender": "agent/1", "round": 0,
-                    "W": {"dtype": "<f8", "shape": [1], "data": np.array([math.nan]).tobytes()}}), "nonfinite"),
-    (msgpack.packb({"v": 1, "kind": "W", "run": RUN, "sender": "agent/1", "round": -1,
+    (msgpack.packb({"v": 1, "kind": "theta", "run": RUN, "sender": "agent/1", "round": 0,
+                    "theta": {"dtype": "<f8", "shape": [2], "data": b"\0" * 8},
+                    "W": {"dtype": "<f8", "shape": [0], "data": b""}}), "shape"),
+    (msgpack.packb({"v": 1, "kind": "theta", "run": RUN, "sender": "agent/1", "round": 0,
+                    "theta": {"dtype": "<f8", "shape": [1], "data": np.array([math.nan]).tobytes()},
+                    "W": {"dtype": "<f8", "shape": [0], "data": b""}}), "nonfinite"),
+    (msgpack.packb({"v": 1, "kind": "theta", "run": RUN, "sender": "agent/1", "round": -1,
+                    "theta": {"dtype": "<f8", "shape": [0], "data": b""},
                     "W": {"dtype": "<f8", "shape": [0], "data": b""}}), "schema"),
 ])
 def test_malformed_payloads_rejected_with_reason(payload, reason):

@@ -15,7 +15,7 @@ from dnpg.model.problem import Problem
 from dnpg.run.serial import announce
 from dnpg.wire import protocol as pr
 from dnpg.wire import routes
-from dnpg.wire.machine import Checkpoint, Finished, Link, Publish, Tick, Token
+from dnpg.wire.machine import Checkpoint, Defer, Finished, Link, Publish, Tick, Token
 from envserver.core import EnvCore
 
 RUN = "t"
@@ -225,13 +225,16 @@ def test_envserver_uses_the_last_policy_of_an_agent_that_died(problem):
     for i in range(1, 6):
         assert env.handle(theta(i, 0), 0.0) == []  # waits for agent 6
     out = env.handle(pr.Live(run=RUN, sender="coord", round=0, live=[1, 2, 3, 4, 5]), 0.0)
-    assert kinds(out)[:2] == ["Eval", "Batch"] and len(pubs(out)) == 2 + problem.n  # rewards go to every robot
-    assert type(out[-1]) is Checkpoint  # after what it published
+    assert kinds(out) == ["Batch"] + ["Reward"] * problem.n  # rewards go to every robot, the batch first
+    assert [type(o) for o in out[-2:]] == [Checkpoint, Defer]  # checkpointed after what it published; then J
+    ev = env.handle(out[-1].event, 0.0)
+    assert kinds(ev) == ["Eval"] and type(ev[-1]) is Checkpoint
     ref = EnvCore(problem, RUN)
     ref.handle(start, 0.0)
     for i in range(1, 7):
         ref_out = ref.handle(theta(i, 0), 0.0)
-    assert out[0].msg.J == ref_out[0].msg.J  # agent 6's robot ran its last (here: initial) policy
+    (ref_ev,) = pubs(ref.handle(ref_out[-1].event, 0.0))
+    assert pubs(ev)[0].msg.J == ref_ev.msg.J  # agent 6's robot ran its last (here: initial) policy
     state = env.checkpoint()
     again = EnvCore(problem, RUN)
     again.restore(state)

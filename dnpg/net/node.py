@@ -6,8 +6,9 @@ a lock, and carries out the core's instructions at once: no queue, no hand-over 
 path. The main thread only ticks the core (deadlines, re-requests) and watches for SIGINT/SIGTERM.
 
 Instructions (``dnpg.wire.machine``): Publish is encoded and put here, and kept for a Resend; Rejected is logged
-(the first 20 of a reason, then every 1000th); Checkpoint, Rows, Status and Finished go to the role's handlers
-(``on``), and after a Finished the loop ends. A Resend from the coordinator is answered here, never by a core:
+(the first 20 of a reason, then every 1000th); Defer hands its event to the core right away (after what came
+before it); Checkpoint, Rows, Status and Finished go to the role's handlers (``on``), and after a Finished the
+loop ends. A Resend from the coordinator is answered here, never by a core:
 every message published for rounds >= k - 1 is put again, of the W_i(t) stream only the last ``w_keep`` -- what a
 stuck neighbour can be waiting for -- not a round's T_c vectors.
 """
@@ -26,7 +27,7 @@ from dnpg.errors import UserError
 from dnpg.net.transport import Shell, client_config
 from dnpg.wire import protocol as pr
 from dnpg.wire import routes
-from dnpg.wire.machine import Core, Finished, Instruction, Link, Malformed, Notice, Publish, Rejected, Tick, Token
+from dnpg.wire.machine import Core, Defer, Finished, Instruction, Link, Malformed, Notice, Publish, Rejected, Tick, Token
 
 log = logging.getLogger("dnpg.node")
 
@@ -46,7 +47,7 @@ class Node:
     def __init__(self, core: Core, connect: list[str], run: str, *, max_bytes: int = pr.MAX_MESSAGE_BYTES,
                  lease_ms: int | None = None, extra_json5: dict | None = None,
                  on: dict[type, Callable] | None = None, replay: bool = False, w_keep: int = 2,
-                 watch_tokens: bool = False, tick_s: float = 0.1):
+                 watch_tokens: bool = False, tick_s: float = 0.1, per_thread: Callable[[], object] | None = None):
         torch.set_num_threads(1)
         # Zenoh delivers on its own threads, which need the GIL to hand a sample over: a short switch
         # interval (default 5 ms) keeps that hand-over from waiting behind another thread's compute.
@@ -63,6 +64,9 @@ class Node:
         self.replay_W: deque[tuple[int, str, bytes]] = deque(maxlen=max(1, w_keep))  # the last W_i(t) messages
         self.resent = 0
         self.link_up: bool | None = None
+        # once in every thread that calls the core (Zenoh's delivery threads, the main thread's ticks), e.g. the
+        # agent's thread-wide torch inference mode; what it returns is kept alive with the thread
+        self.per_thread, self._tls = per_thread, threading.local()
         user = (extra_json5 or {}).get("transport/auth/usrpwd/user")
         self.shell = join(client_config(connect, lease_ms=lease_ms, **(extra_json5 or {})),
                           f"{core.role} {core.ident}", connect, user)
@@ -77,8 +81,13 @@ class Node:
         return time.monotonic() - self.t0
 
     # ---- delivery (Zenoh threads) ------------------------------------------------------------
+    def _thread_ready(self) -> None:
+        if self.per_thread is not None and not hasattr(self._tls, "kept"):
+            self._tls.kept = self.per_thread()
+
     def _on_sample(self, sample) -> None:
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
+        self._thread_ready()
         with self.lock:
             if self.serving:
                 self._deliver(key, payload)
@@ -88,7 +97,7 @@ class Node:
     def _deliver(self, key: str, payload: bytes) -> None:
         """Under the lock: decode, check, hand to the core, carry out what it says."""
         try:
-            msg = pr.decode(payload, self.max_bytes)
+            msg = pr.decode(payload, self.max_bytes, finite_W=not self.core.W_range_checked)
             routes.check(self.keys, key, msg)
         except pr.ProtocolError as e:
             self._run(self.core.handle(Malformed(key, e.reason, str(e)), self.now()))
@@ -100,6 +109,7 @@ class Node:
         self._run(self.core.handle(msg, self.now()))
 
     def _event(self, ev) -> None:
+        self._thread_ready()
         with self.lock:
             if self.serving:
                 self._run(self.core.handle(ev, self.now()))
@@ -119,6 +129,8 @@ class Node:
                     log.warning("rejected message: %s (%s) (%d so far)", ins.reason, ins.detail, n)
             elif type(ins) is Notice:
                 log.warning("%s", ins.text)
+            elif type(ins) is Defer:  # what came before it is out: now the deferred work
+                self._run(self.core.handle(ins.event, self.now()))
             else:
                 handler = self.on.get(type(ins))
                 if handler is not None:
@@ -148,6 +160,7 @@ class Node:
         """Declare the liveliness token, carry out ``first``, then deliver and tick until Finished (returned) or a
         signal (None)."""
         self.shell.token(self.keys.alive(self.core.role, self.core.ident))
+        self._thread_ready()
         with self.lock:
             self.serving = True
             self._run(list(first))

@@ -18,7 +18,7 @@ from coordinator.core import CoordCore
 from dnpg.store.summary import build_summary
 from dnpg.wire import protocol as pr
 from dnpg.wire import routes
-from dnpg.wire.machine import Finished, Link, Publish, Rows, Token
+from dnpg.wire.machine import Defer, Finished, Link, Publish, Rows, Token
 from dnpg.wire.bus import Bus
 from dnpg.model.problem import Problem
 from dnpg.run.progress import Progress
@@ -49,9 +49,10 @@ def run_serial(problem: Problem, out: str | Path, run: str | None = None, progre
         bus.taps.append(BusTap(mlog))
     result: dict = {}
 
-    def execute(instructions) -> None:
-        """What the Zenoh shells do, in one process: messages onto the bus, rows into metrics.jsonl; checkpoints
-        and status files are for processes that can die, rejections were counted by the cores."""
+    def execute(instructions, core) -> None:
+        """What the Zenoh shells do, in one process: messages onto the bus, rows into metrics.jsonl, deferred work
+        right after what came before it; checkpoints and status files are for processes that can die, rejections
+        were counted by the cores."""
         for ins in instructions:
             if type(ins) is Publish:
                 bus.publish(ins.key, pr.encode(ins.msg) if wire else ins.msg)
@@ -59,6 +60,8 @@ def run_serial(problem: Problem, out: str | Path, run: str | None = None, progre
                 rd.append_rows(ins.rows)
                 r = ins.rows[-1]
                 bar.update(r["round"] + 1, J=f"{r['J']:.5f}" if r["J"] is not None else "-")
+            elif type(ins) is Defer:
+                execute(core.handle(ins.event, clock()), core)
             elif type(ins) is Finished and ins.result:  # the coordinator's: row K-1 and J(theta(K)) are in
                 result.update(ins.result)
 
@@ -66,7 +69,7 @@ def run_serial(problem: Problem, out: str | Path, run: str | None = None, progre
         def handler(key: str, payload) -> None:
             msg = pr.decode(payload) if wire else payload
             routes.check(keys, key, msg)
-            execute(core.handle(msg, clock()))
+            execute(core.handle(msg, clock()), core)
         for expr in core.subscriptions():
             bus.subscribe(expr, handler)
 
@@ -74,7 +77,7 @@ def run_serial(problem: Problem, out: str | Path, run: str | None = None, progre
     connect(env)                   # round clock (coord -> env), theta_i(k) (agents -> env)
     for a in agents:               # round clock, batch, own reward (env -> agent i), neighbours' W_j(t)
         connect(a)
-    execute(announce(coord, clock()))
+    execute(announce(coord, clock()), coord)
     bus.run(until=lambda: bool(result))
     bar.close()
     if mlog is not None:  # message log: what is still queued (the final Stop) is logged, then the file is finished

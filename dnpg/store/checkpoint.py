@@ -1,9 +1,9 @@
 """Per-process checkpoints: RUN_DIR/checkpoints/<role>-<id>.ckpt, written atomically each round.
 
 A checkpoint is a msgpack map ``{"v", "run", "role", "state"}``; ``state`` is what the core's
-``checkpoint()`` returns (numbers, strings, raw float64 bytes). It is written to a temporary file,
-fsynced and renamed over the old one, so a reader (a restarted process) sees the previous round's
-checkpoint or this one, never a torn file. A checkpoint of another run is ignored.
+``checkpoint()`` returns (numbers, strings, raw float64 bytes). It is written to a temporary file and
+renamed over the old one, so a reader (a restarted process) sees the previous round's checkpoint or this
+one, never a torn file. A checkpoint of another run is ignored.
 """
 from __future__ import annotations
 
@@ -26,7 +26,9 @@ class Checkpoints:
 
     def write(self, state: dict) -> None:
         data = msgpack.packb({"v": VERSION, "run": self.run, "role": self.name, "state": state}, use_bin_type=True)
-        atomic_write(self.path, data, mode=0o600)
+        # no fsync: a checkpoint is what a restarted *process* resumes from, and the rename is atomic against its
+        # death (the page cache outlives it); fsync would add ~0.6 ms to every round of every agent
+        atomic_write(self.path, data, mode=0o600, fsync=False)
         self.written += 1
 
     def load(self) -> dict | None:

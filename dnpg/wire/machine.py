@@ -10,6 +10,8 @@ on a monotonic clock) and returns the instructions the shell carries out, in ord
 ``Rows(rows)``                         append these rows to metrics.jsonl (the coordinator)
 ``Status(status)``                     the run's live status, for ``dnpg status`` (the coordinator)
 ``Notice(text)``                       something worth a line in the process's log (a deadline passed, ...)
+``Defer(event)``                       hand the core ``event`` as soon as the instructions before it are carried out
+                                       (work that must not hold back what was just published)
 ``Finished(reason, code, result)``     done: carry out the instructions after it, then stop with exit ``code``
 =====================================  ==========================================================================
 
@@ -65,13 +67,18 @@ class Notice:
 
 
 @dataclass(frozen=True, slots=True)
+class Defer:
+    event: Any
+
+
+@dataclass(frozen=True, slots=True)
 class Finished:
     reason: str                 # "done", "stop", "stalled", "not announced", ...
     code: int = 0               # the process's exit code
     result: dict = field(default_factory=dict)  # the coordinator: what summary.json is made of
 
 
-Instruction = Union[Publish, Checkpoint, Rejected, Rows, Status, Notice, Finished]
+Instruction = Union[Publish, Checkpoint, Rejected, Rows, Status, Notice, Defer, Finished]
 
 
 # ---- events besides the protocol messages --------------------------------------------------------
@@ -105,6 +112,7 @@ class Core(Protocol):
     role: str
     ident: int
     rejected: dict[str, int]
+    W_range_checked: bool
 
     def subscriptions(self) -> list[str]: ...
 
@@ -124,6 +132,7 @@ class CoreBase:
 
     role: str
     ident: int
+    W_range_checked = False  # True: the core range-checks every W it reads (the shell may skip the finite pass)
 
     def __init__(self, run: str, role: str, ident: int = 0):
         self.role, self.ident = role, ident

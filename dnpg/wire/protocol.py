@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass
+import struct
+from dataclasses import dataclass, field
 from typing import Annotated, Literal, Union, get_args
 
 import msgpack
@@ -159,17 +160,19 @@ class Reward(Header):
 
 
 class WSchema(Header):
-    """agent i -> neighbours: W_i(t) of round k (step = t). The schema of :class:`WMsg` (what decode checks)."""
+    """agent i -> neighbours: W_i(t) of round k (step = t). The fields of :class:`WMsg`, for the message log's JSON
+    schema; on the wire a W message is a frame (below), not msgpack."""
     kind: Literal["W"] = "W"
     W: Tensor
 
 
 @dataclass(frozen=True, slots=True)
 class Vector:
-    """The float64 tensor of a W message: same fields and methods as :class:`Tensor`, no pydantic."""
+    """The float64 tensor of a W message: the fields and methods of :class:`Tensor`, no pydantic. ``data`` is a
+    read-only view into the message's frame."""
     dtype: str
     shape: list[int]
-    data: bytes
+    data: bytes | memoryview
 
     numpy = Tensor.numpy
     torch = Tensor.torch
@@ -178,7 +181,8 @@ class Vector:
 
 @dataclass(frozen=True, slots=True)
 class WMsg:
-    """agent i -> neighbours of step t: W_i(t) of round k (step = t), a record of the :class:`WSchema` fields."""
+    """agent i -> neighbours of step t: W_i(t) of round k (step = t), a record of the :class:`WSchema` fields and
+    its encoded frame (``frame``: what travels; its W is a view into it)."""
     run: str
     sender: str
     round: int
@@ -187,6 +191,7 @@ class WMsg:
     seq: int = 0
     v: int = VERSION
     kind: str = "W"
+    frame: bytes | None = field(default=None, compare=False, repr=False)
 
 
 class Report(Header):
@@ -225,41 +230,64 @@ def _plain(msg: BaseModel) -> dict:
 
 
 def encode(msg: Header | WMsg) -> bytes:
-    if type(msg) is WMsg:  # the schema's field order
-        t = msg.W
-        return msgpack.packb({"v": msg.v, "run": msg.run, "sender": msg.sender, "round": msg.round, "step": msg.step,
-                              "seq": msg.seq, "kind": "W", "W": {"dtype": t.dtype, "shape": t.shape, "data": t.data}},
-                             use_bin_type=True)
+    if type(msg) is WMsg:
+        return msg.frame if msg.frame is not None else _frame(msg.run, msg.sender, msg.round, msg.step, msg.seq,
+                                                              msg.W.shape, msg.W.data, msg.W.dtype)
     return msgpack.packb(_plain(msg), use_bin_type=True)
 
 
-_W_FIELDS = frozenset(WSchema.model_fields)
-_T_FIELDS = frozenset(Tensor.model_fields)
+# ---- the W frame: the hot path's wire form ------------------------------------------------------
+# Not msgpack: a fixed little-endian header, the run id and the sender (UTF-8), zero padding to a multiple of 8, then
+# the raw float64 data. The receiver reads W_j(t) in place (a view into the payload, no copy); the sender writes it
+# with one copy. The first byte, 0xc1, is one msgpack never uses: no frame is msgpack and no msgpack is a frame.
+W_MAGIC = b"\xc1W"
+_W_HEAD = struct.Struct("<2sBBHHqqq")  # magic, version, rank, len(run), len(sender), round, step, seq (32 bytes)
+_DIMS = [struct.Struct(f"<{r}q") for r in range(5)]
 
 
-def _nonneg_int(x) -> bool:
-    return type(x) is int and x >= 0
+def _frame(run: str, sender: str, rnd: int, step: int, seq: int, shape: list[int], data, dtype: str = "<f8") -> bytes:
+    if dtype != "<f8":
+        raise ValueError("a W frame carries float64 data")
+    r, snd = run.encode(), sender.encode()
+    head = _W_HEAD.pack(W_MAGIC, VERSION, len(shape), len(r), len(snd), rnd, step, seq) + _DIMS[len(shape)].pack(*shape)
+    pad = -(len(head) + len(r) + len(snd)) % 8
+    return b"".join((head, r, snd, bytes(pad), data))
 
 
-def _fast_W(data: dict) -> WMsg | None:
-    """The hot path: a W message checked by hand exactly as WSchema would (None: let pydantic say why not)."""
-    if data.keys() != _W_FIELDS:
-        return None
-    t = data["W"]
-    run, sender = data["run"], data["sender"]
-    if not (type(run) is str and len(run) <= 128 and type(sender) is str and len(sender) <= 64
-            and _nonneg_int(data["round"]) and _nonneg_int(data["step"]) and _nonneg_int(data["seq"])
-            and type(t) is dict and t.keys() == _T_FIELDS and t["dtype"] == "<f8" and type(t["data"]) is bytes
-            and type(t["shape"]) is list and len(t["shape"]) <= 4 and all(_nonneg_int(x) for x in t["shape"])
-            and len(t["data"]) == math.prod(t["shape"]) * 8
-            and np.isfinite(np.frombuffer(t["data"], "<f8")).all()):
-        return None
-    return w_message(run, sender, data["round"], data["step"], data["seq"], t["data"], t["shape"])
+def w_message(run: str, sender: str, rnd: int, step: int, seq: int, data, shape: list[int]) -> WMsg:
+    """A W message and its frame (one copy of ``data``: bytes, or any C-contiguous float64 buffer)."""
+    frame = _frame(run, sender, rnd, step, seq, shape, data)
+    return WMsg(run, sender, rnd, step, Vector("<f8", list(shape), memoryview(frame)[len(frame) - math.prod(shape) * 8:]),
+                seq, frame=frame)
 
 
-def w_message(run: str, sender: str, rnd: int, step: int, seq: int, data: bytes, shape: list[int]) -> WMsg:
-    """A W message (a record; its tensor is float64)."""
-    return WMsg(run, sender, rnd, step, Vector("<f8", shape, data), seq)
+def _decode_W(payload: bytes, finite: bool) -> WMsg:
+    """A W frame, checked as WSchema would check its fields (``finite``: also every value; a receiver that range-checks
+    W itself skips this pass)."""
+    if len(payload) < _W_HEAD.size:
+        raise ProtocolError("schema", "W frame: truncated header")
+    magic, v, rank, lr, ls, rnd, step, seq = _W_HEAD.unpack_from(payload)
+    if v != VERSION:
+        raise ProtocolError("version", repr(v))
+    if rank > 4:
+        raise ProtocolError("shape", "W frame: tensor rank > 4")
+    off = _W_HEAD.size + 8 * rank
+    if len(payload) < off + lr + ls:
+        raise ProtocolError("schema", "W frame: truncated")
+    shape = list(_DIMS[rank].unpack_from(payload, _W_HEAD.size))
+    try:
+        run, sender = payload[off:off + lr].decode(), payload[off + lr:off + lr + ls].decode()
+    except UnicodeDecodeError:
+        raise ProtocolError("schema", "W frame: run or sender is not UTF-8") from None
+    if rnd < 0 or step < 0 or seq < 0 or len(run) > 128 or len(sender) > 64:
+        raise ProtocolError("schema", "W frame: a negative round, step or seq, or a run / sender too long")
+    start = off + lr + ls + (-(off + lr + ls) % 8)
+    if any(x < 0 for x in shape) or len(payload) - start != math.prod(shape) * 8 or payload[off + lr + ls:start].strip(b"\0"):
+        raise ProtocolError("shape", f"W frame: {len(payload) - start} data bytes for shape {shape}")
+    data = memoryview(payload)[start:]
+    if finite and not np.isfinite(np.frombuffer(data, "<f8")).all():
+        raise ProtocolError("nonfinite", "W frame: non-finite value")
+    return WMsg(run, sender, rnd, step, Vector("<f8", shape, data), seq, frame=payload)
 
 
 def message_cap(problem) -> int:
@@ -271,9 +299,13 @@ def message_cap(problem) -> int:
     return 2 * 8 * floats + 64 * 1024
 
 
-def decode(payload: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> Header:
+def decode(payload: bytes, max_bytes: int = MAX_MESSAGE_BYTES, finite_W: bool = True) -> Header | WMsg:
+    """A checked message (its key is routes.check's business). ``finite_W=False``: a W frame's values are not
+    checked here (a receiver whose range check rejects non-finite values anyway saves a pass over the data)."""
     if len(payload) > max_bytes:
         raise ProtocolError("size", f"{len(payload)} bytes")
+    if payload[:2] == W_MAGIC:
+        return _decode_W(payload, finite_W)
     try:
         data = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as e:  # msgpack raises several unrelated types
@@ -284,17 +316,11 @@ def decode(payload: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> Header:
     if type(v) is not int or v != VERSION:  # True == 1 in Python: not a version
         raise ProtocolError("version", repr(v)[:20])
     if data.get("kind") == "W":
-        fast = _fast_W(data)
-        if fast is not None:
-            return fast
+        raise ProtocolError("schema", "a W message travels as a W frame, not as msgpack")
     try:
-        msg = _ADAPTER.validate_python(data)
+        return _ADAPTER.validate_python(data)
     except ValidationError as e:
         err = e.errors()[0]
         reason = "nonfinite" if "non-finite" in err["msg"] or err["type"] == "finite_number" \
             else "shape" if "tensor" in err["msg"] else "schema"
         raise ProtocolError(reason, f"{'.'.join(map(str, err['loc']))}: {err['msg']}"[:200]) from None
-    if type(msg) is WSchema:  # valid but not hand-checked (e.g. an "<i8" W, which the agent rejects): the record
-        t = msg.W
-        return WMsg(msg.run, msg.sender, msg.round, msg.step, Vector(t.dtype, list(t.shape), t.data), msg.seq)
-    return msg
