@@ -66,6 +66,7 @@ class CoordCore(CoreBase):
         self.pending_start: int | None = None  # a round that waits for a live agent
         self.finished = False
         self.J_initial: float | None = None
+        self.J_star: float | None = None  # from Eval(0) (enumerable worlds)
         self.J_final: float | None = None
         self.last_J: float | None = None
         self.J_half_width = {"initial": 0.0, "final": 0.0}  # 95% Monte Carlo half-widths (0: exact J)
@@ -152,7 +153,7 @@ class CoordCore(CoreBase):
     def on_eval(self, msg: pr.Eval, now: float) -> list[Instruction]:
         self.evals[msg.round] = msg
         if msg.round == 0:
-            self.J_initial = msg.J
+            self.J_initial, self.J_star = msg.J, msg.J_star
             self.J_half_width["initial"] = msg.J_half_width
         if msg.J is not None:
             self.last_J = msg.J
@@ -183,7 +184,7 @@ class CoordCore(CoreBase):
         """What summary.json is made of (dnpg.store.summary.build_summary)."""
         return {"rounds": self.K, "J_initial": self.J_initial, "J_final": self.J_final,
                 "J_half_width": dict(self.J_half_width), "wall_s": now - (self.t_start or now),
-                "digests": dict(self.last_digests),
+                "digests": dict(self.last_digests), "J_star": self.J_star,
                 "extra": {"rejected": dict(self.rejected), "faults": self.events,
                           "agent_stats": {str(i): d for i, d in sorted(self.agent_stats.items())}}}
 
@@ -333,7 +334,7 @@ class CoordCore(CoreBase):
 
     def checkpoint(self, now: float) -> dict:
         return {"round": self.round, "written": self.written, "elapsed": now - (self.t_start or now),
-                "J_initial": self.J_initial, "last_J": self.last_J,
+                "J_initial": self.J_initial, "J_star": self.J_star, "last_J": self.last_J,
                 "round_live": {str(k): v for k, v in self.round_live.items()},
                 "round_iso": {str(k): v for k, v in self.round_iso.items()},
                 "round_t": {str(k): [t - (self.t_start or 0.0) for t in v] for k, v in self.round_t.items()},
@@ -347,7 +348,7 @@ class CoordCore(CoreBase):
         """Resume a restarted coordinator; ``written`` is the last row in metrics.jsonl (the truth)."""
         self.t_start = now - state["elapsed"]
         self.round, self.written = state["round"], written
-        self.J_initial, self.last_J = state["J_initial"], state["last_J"]
+        self.J_initial, self.J_star, self.last_J = state["J_initial"], state.get("J_star"), state["last_J"]
         self.round_live = {int(k): v for k, v in state["round_live"].items()}
         self.round_iso = {int(k): v for k, v in state["round_iso"].items()}
         self.round_t = {int(k): [t + self.t_start for t in v] for k, v in state["round_t"].items()}

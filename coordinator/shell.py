@@ -21,6 +21,7 @@ from dnpg.net.security import client_auth
 from dnpg.store.checkpoint import Checkpoints
 from dnpg.store.rundir import RunDir, atomic_write
 from dnpg.store.summary import build_summary
+from dnpg.wire import protocol as pr
 from dnpg.wire.machine import Checkpoint, Finished, Rows, Status
 
 log = logging.getLogger("dnpg")
@@ -57,7 +58,8 @@ def coordinator_main(run_dir: Path, connect: list[str], run: str | None = None, 
         rd.write_json("summary.json", build_summary(problem, mode="distributed", run=run, **ins.result))
         log.info("finished %d rounds in %.1f s", ins.result["rounds"], ins.result["wall_s"])
 
-    node = Node(core, connect, run, lease_ms=lease_ms(problem), extra_json5=auth, watch_tokens=True, tick_s=0.05,
+    node = Node(core, connect, run, max_bytes=pr.message_cap(problem), lease_ms=lease_ms(problem), extra_json5=auth,
+                watch_tokens=True, tick_s=0.05,
                 on={Rows: lambda ins: rd.append_rows(ins.rows), Checkpoint: lambda ins: ckpt.write(ins.state),
                     Status: status, Finished: finished})
     try:

@@ -32,6 +32,7 @@ class Evaluate:
     k: int
     thetas: torch.Tensor
     Ws: torch.Tensor
+    final: bool = False  # round k is the last (always evaluated, with its gradient)
 
 
 class EnvCore(CoreBase):
@@ -48,7 +49,7 @@ class EnvCore(CoreBase):
         self.last: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
         self.last_round: dict[int, int] = {}
         self.evaluated: set[int] = set()
-        self.evaluating: set[int] = set()  # deferred: sampled first, evaluated next
+        self.evaluating: dict[int, Evaluate] = {}  # deferred: sampled first, evaluated next (checkpointed)
         self.sampled: set[int] = set()
         self._W0 = problem.init.W0.numpy()
         self._theta0 = [problem.init.theta0(i).numpy() for i in range(1, problem.n + 1)]
@@ -61,18 +62,28 @@ class EnvCore(CoreBase):
 
     # ---- checkpoint (after every sampled round; a restarted envserver resumes from it) ----------
     def checkpoint(self) -> dict:
+        """The state after what was just published. An evaluation still deferred goes in with its inputs: a
+        restarted envserver owes the coordinator that Eval (the agents already have the round's samples, so nobody
+        publishes theta(k) again)."""
         keep = max(self.starts, default=0) - 1
+        raw = lambda t: (t.numpy().tobytes(), list(t.shape))  # noqa: E731
         return {"last": {str(i): (th.numpy().tobytes(), W.numpy().tobytes()) for i, (th, W) in self.last.items()},
                 "last_round": {str(i): k for i, k in self.last_round.items()},
                 "evaluated": sorted(k for k in self.evaluated if k >= keep),
-                "sampled": sorted(k for k in self.sampled if k >= keep)}
+                "sampled": sorted(k for k in self.sampled if k >= keep),
+                "evaluating": [(e.k, raw(e.thetas), raw(e.Ws), e.final) for e in self.evaluating.values()]}
 
     def restore(self, state: dict) -> None:
         init = self.p.init
-        as_t = lambda b, shape: torch.frombuffer(bytearray(b), dtype=torch.float64).reshape(shape).clone()
+        as_t = lambda b, shape: torch.frombuffer(bytearray(b), dtype=torch.float64).reshape(shape).clone()  # noqa: E731
         self.last = {int(i): (as_t(th, init.W0.shape[1:]), as_t(W, init.W0.shape)) for i, (th, W) in state["last"].items()}
         self.last_round = {int(i): k for i, k in state["last_round"].items()}
         self.evaluated, self.sampled = set(state["evaluated"]), set(state["sampled"])
+        self.evaluating = {k: Evaluate(k, as_t(*th), as_t(*W), final) for k, th, W, final in state.get("evaluating", [])}
+
+    def resume(self) -> list[Instruction]:
+        """What a restored envserver still owes: the deferred evaluations of its checkpoint."""
+        return [Defer(e) for e in self.evaluating.values()]
 
 
     # ---- what fits: pure checks, one per message kind (shapes, agent ids, rounds, parameter balls) ---------
@@ -151,30 +162,33 @@ class EnvCore(CoreBase):
                 self.sampled.add(k)
             if k not in self.evaluated and k not in self.evaluating:  # over the agents of round k (not the dead)
                 live_Ws = torch.stack([got[i].W.torch() for i in sorted(got)]) if old and got else Ws
-                later.append(Defer(Evaluate(k, thetas, live_Ws)))
-                self.evaluating.add(k)
+                self.evaluating[k] = Evaluate(k, thetas, live_Ws, self.starts[k].final)
+                later.append(Defer(self.evaluating[k]))
             self.thetas.pop(k, None)
         return out + ([Checkpoint(self.checkpoint())] if out else []) + later
 
     def on_evaluate(self, ev: Evaluate, now: float) -> list[Instruction]:
-        self.evaluating.discard(ev.k)
+        if ev.k in self.evaluated:
+            return []
+        self.evaluating.pop(ev.k, None)
         self.evaluated.add(ev.k)
-        return [self.evaluate(ev.k, ev.thetas, ev.Ws), Checkpoint(self.checkpoint())]
+        return [self.evaluate(ev.k, ev.thetas, ev.Ws, ev.final), Checkpoint(self.checkpoint())]
 
-    def evaluate(self, k: int, thetas: torch.Tensor, Ws: torch.Tensor) -> Publish:
+    def evaluate(self, k: int, thetas: torch.Tensor, Ws: torch.Tensor, final: bool) -> Publish:
         cons = float(((Ws - Ws.mean(0)) ** 2).flatten(1).sum(1).mean().sqrt())
         sc = self.p.scenario
-        if k % sc.train.eval_every and not self.starts[k].final:  # not an evaluation round: no J
+        if k % sc.train.eval_every and not final:  # not an evaluation round: no J
             return self._publish(self.keys.eval, pr.Eval, round=k, J=None, consensus_error=cons)
         if self.evaluator is not None:
-            if k % sc.train.grad_every == 0 or self.starts[k].final:
+            if k % sc.train.grad_every == 0 or final:
                 J, grad, pi = self.evaluator.J_and_grad(thetas)
                 grad_norm = float(grad.norm())
             else:
                 (J, pi), grad_norm = self.evaluator.J_and_policies(thetas), None
             fwd = (1.0 - pi[:, self.p.world.start_index, 0]).tolist()
+            J_star = float(self.evaluator.solver.optimal_values()[self.p.world.start_index]) if k == 0 else None
             return self._publish(self.keys.eval, pr.Eval, round=k, J=J, grad_norm=grad_norm,
-                                 consensus_error=cons, forward_prob=fwd)
+                                 consensus_error=cons, forward_prob=fwd, J_star=J_star)
         mc = monte_carlo_J(self.p.world, self.p.feature_name, self.p.init, thetas,
                            stream(sc.train.seed, "env", "mc", k), episodes=self.mc_episodes)
         return self._publish(self.keys.eval, pr.Eval, round=k, J=mc.J, J_half_width=mc.half_width,

@@ -30,7 +30,7 @@ def envserver_main(run_dir: Path, connect: list[str], run: str | None = None, se
         node.replay = [(k, key, bytes(p)) for k, key, p in state["replay"]]
         log.info("resumed from checkpoint (rounds evaluated up to %d)", max(core.evaluated, default=-1))
     try:
-        done = node.serve()
+        done = node.serve(first=core.resume())  # a deferred evaluation the checkpoint still owes
         log.info("stopped (%s)", done.reason if done else "signal")
     finally:
         node.close()

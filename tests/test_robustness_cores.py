@@ -227,7 +227,12 @@ def test_envserver_uses_the_last_policy_of_an_agent_that_died(problem):
     out = env.handle(pr.Live(run=RUN, sender="coord", round=0, live=[1, 2, 3, 4, 5]), 0.0)
     assert kinds(out) == ["Batch"] + ["Reward"] * problem.n  # rewards go to every robot, the batch first
     assert [type(o) for o in out[-2:]] == [Checkpoint, Defer]  # checkpointed after what it published; then J
+    killed = EnvCore(problem, RUN)  # an envserver that died between its samples and its evaluation ...
+    killed.restore(out[-2].state)
+    (owed,) = killed.resume()  # ... still owes the Eval, from its checkpoint
+    (owed_ev,) = pubs(killed.handle(owed.event, 0.0))
     ev = env.handle(out[-1].event, 0.0)
+    assert owed_ev.msg.J == pubs(ev)[0].msg.J and owed_ev.msg.consensus_error == pubs(ev)[0].msg.consensus_error
     assert kinds(ev) == ["Eval"] and type(ev[-1]) is Checkpoint
     ref = EnvCore(problem, RUN)
     ref.handle(start, 0.0)

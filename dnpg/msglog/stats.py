@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 
 from dnpg.msglog.reader import Log, human_bytes, natural
-from dnpg.wire import routes
 
 
 def _pct(lat: list[float]) -> tuple[str, str, str]:
@@ -53,6 +52,7 @@ def stats_text(lg: Log) -> str:
     reasons: Counter = Counter()
     rounds: dict[int, tuple[frozenset, bool]] = {}
     seen_W: dict[int, set] = defaultdict(set)
+    from dnpg.wire import routes
     keys = routes.Keys(lg.run)
     for r in lg.records(vectors=False):
         rel = lg.rel(r.key)

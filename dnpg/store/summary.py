@@ -6,15 +6,20 @@ from dnpg.store.rundir import gap
 from dnpg.model.exact import optimal_J
 
 
-def reference_values(problem: Problem) -> dict:
+def reference_values(problem: Problem, J_star: float | None = None) -> dict:
+    """The world's size and its optimum J* (given: the envserver's, in Eval(0); else value iteration here)."""
     w = problem.world
-    return {"states": w.n_states, "J_star": optimal_J(w) if w.enumerable else None}
+    if J_star is None and w.enumerable:
+        J_star = optimal_J(w)
+    return {"states": w.n_states, "J_star": J_star}
 
 
 def build_summary(problem: Problem, *, mode: str, run: str, rounds: int, J_initial, J_final, wall_s: float,
-                  digests: dict, extra: dict | None = None, J_half_width: dict | None = None) -> dict:
-    """``J_half_width``: {"initial", "final"} 95% Monte Carlo half-widths (0.0 = exact J; default exact)."""
-    ref = reference_values(problem)
+                  digests: dict, extra: dict | None = None, J_half_width: dict | None = None,
+                  J_star: float | None = None) -> dict:
+    """``J_half_width``: {"initial", "final"} 95% Monte Carlo half-widths (0.0 = exact J; default exact).
+    ``J_star``: the optimum if known (dnpg sim and run: from the envserver, which has the joint solver at hand)."""
+    ref = reference_values(problem, J_star)
     sc = problem.scenario
     out = {
         "run": run, "mode": mode, "scenario": sc.name, "seed": sc.train.seed, "agents": problem.n,

@@ -18,7 +18,6 @@ from typing import Annotated, Literal, Union, get_args
 
 import msgpack
 import numpy as np
-import torch
 from pydantic import BaseModel, ConfigDict, Field, StrictBytes, TypeAdapter, ValidationError, model_validator
 
 VERSION = 1
@@ -53,8 +52,9 @@ class Tensor(BaseModel):
         return self
 
     @classmethod
-    def of(cls, x: torch.Tensor | np.ndarray) -> "Tensor":
-        arr = x.detach().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+    def of(cls, x) -> "Tensor":
+        """From a torch tensor or a numpy array (float64 or int64)."""
+        arr = x.detach().numpy() if hasattr(x, "detach") else np.asarray(x)
         dt = "<f8" if arr.dtype.kind == "f" else "<i8"
         arr = np.ascontiguousarray(arr, dtype=dt)
         return cls.model_construct(dtype=dt, shape=list(arr.shape), data=arr.tobytes())
@@ -62,17 +62,27 @@ class Tensor(BaseModel):
     def numpy(self) -> np.ndarray:
         return np.frombuffer(self.data, self.dtype).reshape(self.shape).copy()
 
-    def torch(self) -> torch.Tensor:
-        return torch.from_numpy(self.numpy())
+    def torch(self):
+        return _torch().from_numpy(self.numpy())
 
-    def view(self) -> torch.Tensor:
+    def view(self):
         """A zero-copy, read-only torch view of ``data`` (a float64 tensor's hot path: the receiver only reads it)."""
-        return torch.from_numpy(np.frombuffer(self.data, self.dtype).reshape(self.shape))
+        return _torch().from_numpy(np.frombuffer(self.data, self.dtype).reshape(self.shape))
 
 
-with warnings.catch_warnings():  # torch warns once per process about read-only views; Tensor.view never writes
-    warnings.simplefilter("ignore", UserWarning)
-    torch.from_numpy(np.frombuffer(bytes(8), "<f8"))
+def _torch():
+    """torch, imported on first use: the router, the CLI's control commands and the message log never need it."""
+    global _torch_module
+    if _torch_module is None:
+        import torch
+        with warnings.catch_warnings():  # torch warns once per process about read-only views; view never writes
+            warnings.simplefilter("ignore", UserWarning)
+            torch.from_numpy(np.frombuffer(bytes(8), "<f8"))
+        _torch_module = torch
+    return _torch_module
+
+
+_torch_module = None
 
 
 
@@ -216,6 +226,7 @@ class Eval(Header):
     grad_norm: float | None = Field(None, ge=0)
     consensus_error: float = Field(ge=0)
     forward_prob: list[float] = Field([], max_length=4096)  # per agent, 1 - pi_i(stay | s_0)
+    J_star: float | None = None  # Eval(0) of an enumerable world: the optimum (the coordinator's summary needs it)
 
 
 Message = Annotated[Union[RoundStart, Stop, Live, Resend, Control, Ack, Theta, Batch, Reward, WSchema, Report, Eval],
