@@ -78,8 +78,9 @@ def _register_runtime() -> None:
     except ImportError:  # the distributed runtime is optional at import time of this module
         return
     launcher.register(app)
-    from dnpg.run import control  # live control: kill, restart, isolate, heal, status
+    from dnpg.run import control, zygote  # live control: kill, restart, isolate, heal, status
     control.register(app)
+    zygote.set_command(run_command)  # the children dnpg run forks run their command through it
 
 
 def _register_extras() -> None:  # dnpg plot, dnpg experiment (matplotlib is imported only when drawing)
@@ -88,32 +89,49 @@ def _register_extras() -> None:  # dnpg plot, dnpg experiment (matplotlib is imp
     experiment.register(app)
 
 
-def main() -> None:
-    from dnpg.threads import limit_env
-    limit_env()  # one OpenMP/BLAS thread, before numpy/torch load; children inherit it
+_registered = False
+
+
+def _register() -> None:
+    global _registered
+    if _registered:
+        return
+    _registered = True
     _register_runtime()
     _register_extras()
     from dnpg.experiments.scenario_gen import register as register_scenario  # dnpg scenario layered
     register_scenario(app)
+
+
+def run_command(args: list[str] | None = None) -> int:
+    """Run one dnpg command (``args``; default sys.argv[1:]) and return its exit code. Bad input is one line on stderr
+    and exit 2, never a traceback. ``dnpg run`` calls it in the children it forks (dnpg.run.zygote)."""
+    _register()
     try:
-        rc = app(standalone_mode=False)  # without standalone mode, click returns a command's typer.Exit code
+        rc = app(args=args, standalone_mode=False)  # click returns a command's typer.Exit code without standalone
     except UserError as e:
         typer.echo(f"error: {e}", err=True)
-        sys.exit(e.exit_code)
+        return e.exit_code
     except (typer.Exit, SystemExit) as e:
         code = getattr(e, "exit_code", getattr(e, "code", 0))
-        sys.exit(code or 0)
+        return code or 0
     except typer.Abort:
         typer.echo("aborted", err=True)
-        sys.exit(130)
+        return 130
     except Exception as e:  # click usage errors (typer vendors click): one line, exit 2
         if hasattr(e, "format_message") and hasattr(e, "exit_code"):
             ctx = getattr(e, "ctx", None)
             where = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
             typer.echo(f"error: {e.format_message()}{where}", err=True)
-            sys.exit(2)
+            return 2
         raise
-    sys.exit(rc if isinstance(rc, int) else 0)
+    return rc if isinstance(rc, int) else 0
+
+
+def main() -> None:
+    from dnpg.threads import limit_env
+    limit_env()  # one OpenMP/BLAS thread, before numpy/torch load; children inherit it
+    sys.exit(run_command())
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ from typing import Callable
 import torch
 
 from dnpg.errors import UserError
-from dnpg.net.transport import Shell, client_config
+from dnpg.net.transport import Shell, client_config, shm_pool_bytes
 from dnpg.wire import protocol as pr
 from dnpg.wire import routes
 from dnpg.wire.machine import Core, Defer, Finished, Instruction, Link, Malformed, Notice, Publish, Rejected, Tick, Token
@@ -68,7 +68,8 @@ class Node:
         # agent's thread-wide torch inference mode; what it returns is kept alive with the thread
         self.per_thread, self._tls = per_thread, threading.local()
         user = (extra_json5 or {}).get("transport/auth/usrpwd/user")
-        self.shell = join(client_config(connect, lease_ms=lease_ms, **(extra_json5 or {})),
+        self.shell = join(client_config(connect, lease_ms=lease_ms, shm_pool=shm_pool_bytes(max_bytes),
+                                        **(extra_json5 or {})),
                           f"{core.role} {core.ident}", connect, user)
         for expr in core.subscriptions():
             self.shell.subscribe(expr, self._on_sample)

@@ -22,13 +22,24 @@ def setup_logging(role: str, ident) -> None:
                         format=f"%(asctime)s {role}-{ident} %(levelname)s %(message)s")
 
 
+_PRELOADED: list[Problem] = []  # built by the template a child was forked from (dnpg.run.zygote)
+
+
+def preload(problem: Problem) -> None:
+    """Keep ``problem`` (its world, features, init and schedule computed) for the children forked from here."""
+    _ = problem.world, problem.d, problem.init, problem.schedule
+    _PRELOADED.append(problem)
+
+
 def load_run(run_dir: Path, run: str | None) -> tuple[Problem, str]:
     from dnpg.threads import single_thread_torch
     single_thread_torch()  # before any torch work (the Problem's init, the cores)
     cfg = run_dir / "config.toml"
     if not cfg.is_file():
         raise UserError(f"{run_dir}: not a run directory (no config.toml)")
-    problem = Problem(load_scenario(cfg))
+    scenario = load_scenario(cfg)
+    # the template's Problem when it is this one: its pages stay shared
+    problem = next((p for p in _PRELOADED if p.scenario == scenario), None) or Problem(scenario)
     if run is None:
         try:
             run = json.loads((run_dir / "run.json").read_text())["run"]

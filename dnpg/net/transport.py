@@ -26,12 +26,12 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import threading
-import time
 from typing import Any, Callable
 
 import zenoh
+
+from dnpg.net.local import free_port, wait_event, wait_until  # noqa: F401 (re-exported)
 
 __all__ = [
     "free_port", "router_config", "client_config", "open_session", "wait_until",
@@ -41,27 +41,31 @@ __all__ = [
 _log_initialised = False
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago (bind to port 0, read, close)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _insert(cfg: zenoh.Config, key: str, value: Any) -> None:
     cfg.insert_json5(key, json.dumps(value))
 
 
-def _common(cfg: zenoh.Config, mode: str, lease_ms: int | None, extra: dict[str, Any]) -> None:
+SHM_POOL_MIN, SHM_POOL_MAX = 2 << 20, 16 << 20  # Zenoh's default pool is the maximum
+
+
+def shm_pool_bytes(largest_message: int) -> int:
+    """The shared-memory pool a process needs: room for 6 of its largest messages in flight, 2 to 16 MB."""
+    return int(min(max(6 * largest_message, SHM_POOL_MIN), SHM_POOL_MAX))
+
+
+def _common(cfg: zenoh.Config, mode: str, lease_ms: int | None, extra: dict[str, Any],
+            shm_pool: int = SHM_POOL_MAX) -> None:
     _insert(cfg, "mode", mode)
     # No scouting at all: multicast would send to 224.0.0.224 on every interface, gossip
     # would let nodes learn each other's (possibly non-loopback) locators.
     _insert(cfg, "scouting/multicast/enabled", False)
     _insert(cfg, "scouting/gossip/enabled", False)
-    # Zenoh 1.x copies every message above 3 KB into a 16 MB /dev/shm pool per process, and the router
-    # maps every client's pool (16 MB x processes of RSS, shared). Raw ring A/B on this machine: SHM on is
-    # 0.9-2.1x the throughput of off, so it stays on; DNPG_ZENOH_SHM=0 turns it off (memory-bound hosts).
+    # Zenoh 1.x copies every message above 3 KB into a /dev/shm pool of its process (16 MB by default), and the
+    # router maps every client's pool. SHM stays on (raw ring A/B: 0.9-2.1x the throughput of off);
+    # DNPG_ZENOH_SHM=0 turns it off (memory-bound hosts).
     _insert(cfg, "transport/shared_memory/enabled", os.environ.get("DNPG_ZENOH_SHM", "1") != "0")
+    # its own pool, sized from the problem (shm_pool_bytes): every process that receives from it maps it too
+    _insert(cfg, "transport/shared_memory/transport_optimization/pool_size", int(shm_pool))
     if lease_ms is not None:
         # Frozen (SIGSTOP) peers are noticed only after this lease; a killed one at once.
         _insert(cfg, "transport/link/tx/lease", int(lease_ms))
@@ -69,7 +73,7 @@ def _common(cfg: zenoh.Config, mode: str, lease_ms: int | None, extra: dict[str,
         _insert(cfg, key, value)
 
 
-def router_config(listen: list[str], *, lease_ms: int | None = None,
+def router_config(listen: list[str], *, lease_ms: int | None = None, shm_pool: int = SHM_POOL_MIN,
                   **extra_json5: Any) -> zenoh.Config:
     """Config for the router: mode "router", listen on ``listen``, connect to nobody.
 
@@ -84,12 +88,12 @@ def router_config(listen: list[str], *, lease_ms: int | None = None,
     # With scouting off there is nothing to wait for: the default 500 ms delay only slows
     # opening (measured: 0.50 s -> 0.002 s).
     _insert(cfg, "scouting/delay", 0)
-    _common(cfg, "router", lease_ms, extra_json5)
+    _common(cfg, "router", lease_ms, extra_json5, shm_pool)  # it forwards its clients' buffers, allocates none
     return cfg
 
 
 def client_config(connect: list[str], *, lease_ms: int | None = None,
-                  open_timeout_ms: int = 10_000, retry_max_ms: int = 1_000,
+                  open_timeout_ms: int = 10_000, retry_max_ms: int = 1_000, shm_pool: int = SHM_POOL_MAX,
                   **extra_json5: Any) -> zenoh.Config:
     """Config for a client of the router at ``connect`` (e.g. ``["tcp/127.0.0.1:7447"]``).
 
@@ -105,7 +109,7 @@ def client_config(connect: list[str], *, lease_ms: int | None = None,
     _insert(cfg, "connect/retry", {"period_init_ms": 100, "period_max_ms": int(retry_max_ms),
                                    "period_increase_factor": 2})
     _insert(cfg, "listen/endpoints", [])
-    _common(cfg, "client", lease_ms, extra_json5)
+    _common(cfg, "client", lease_ms, extra_json5, shm_pool)
     return cfg
 
 
@@ -117,26 +121,6 @@ def open_session(cfg: zenoh.Config) -> zenoh.Session:
         zenoh.try_init_log_from_env()
         _log_initialised = True
     return zenoh.open(cfg)
-
-
-def wait_until(pred: Callable[[], bool], timeout: float, interval: float = 0.005,
-               what: str = "condition") -> None:
-    """Poll ``pred`` every ``interval`` s until true; raise ``TimeoutError(what)`` after
-    ``timeout`` s. ``pred`` is always checked once more at the deadline."""
-    deadline = time.monotonic() + timeout
-    while True:
-        if pred():
-            return
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise TimeoutError(f"timed out after {timeout:g} s waiting for {what}")
-        time.sleep(min(interval, left))
-
-
-def wait_event(event: threading.Event, timeout: float, what: str = "event") -> None:
-    """``event.wait(timeout)`` that raises ``TimeoutError(what)`` instead of returning False."""
-    if not event.wait(timeout):
-        raise TimeoutError(f"timed out after {timeout:g} s waiting for {what}")
 
 
 class Shell:

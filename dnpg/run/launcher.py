@@ -18,9 +18,10 @@ from typing import List, Optional
 import typer
 
 from dnpg.errors import UserError
+from dnpg.run import zygote
 from dnpg.run.supervisor import Supervisor, chaos_faults, spawn, stop_children
 from dnpg.net.security import TEST_CHANNEL_ENV, provision
-from dnpg.net.transport import free_port
+from dnpg.net.local import free_port
 
 ConnectOpt = typer.Option(..., "--connect", help="router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
 RunDirOpt = typer.Option(..., "--run-dir", help="run directory holding config.toml and run.json")
@@ -67,6 +68,8 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
         # per-process credentials + the router's ACL (dnpg.security); auth=False: an open router (--no-auth)
         sec = provision(rd.path, problem, run, test_channel=os.environ.get(TEST_CHANNEL_ENV) == "1") if auth else None
         secret = (lambda user: ["--secret", str(sec.secret(user))]) if sec else (lambda user: [])
+        if zygote.enabled():  # the template every other child is forked from (never Zenoh in this process)
+            zygote.warm(problem)
         router = spawn("router", 0, ["--listen", endpoint, "--ready-file", str(ready), *lease]
                        + (["--dictionary", str(sec.dictionary), "--acl", str(sec.acl)] if sec else []), rd.path)
         router.port = port

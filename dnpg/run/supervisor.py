@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dnpg.errors import UserError
+from dnpg.run import zygote
 from dnpg.threads import limit_env
 from dnpg.store.rundir import RunDir, atomic_write
 
@@ -34,7 +35,7 @@ ORDER = ["agent", "envserver", "coordinator", "recorder", "router"]
 class Child:
     role: str
     ident: int
-    proc: subprocess.Popen
+    proc: subprocess.Popen | zygote.Forked
     log_path: Path
     args: list[str] = field(default_factory=list)
     port: int | None = None
@@ -51,13 +52,16 @@ class Child:
 
 
 def spawn(role: str, ident: int, args: list[str], rd: Path) -> Child:
+    """Start ``dnpg ROLE ARGS`` as a child in its own session (a Ctrl-C on the terminal reaches ``dnpg run`` only,
+    which stops the children in order), output to logs/<role>-<id>.log: forked from the warm template
+    (dnpg.run.zygote), the router with subprocess."""
     log_path = rd / "logs" / f"{role}-{ident}.log"
-    logf = open(log_path, "ab")
-    cmd = [sys.executable, "-m", "dnpg.cli", role, *args]
-    # own process group: a Ctrl-C on the terminal reaches `dnpg run` only, which stops the children in order
     env = limit_env({**os.environ, "PYTHONUNBUFFERED": "1"})  # one OpenMP/BLAS thread per child
-    proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                            start_new_session=True, env=env)
+    if role != "router" and zygote.enabled():
+        return Child(role, ident, zygote.fork_role(role, list(args), log_path, env), log_path, list(args))
+    logf = open(log_path, "ab")
+    proc = subprocess.Popen([sys.executable, "-m", "dnpg.cli", role, *args], stdout=logf, stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL, start_new_session=True, env=env)
     logf.close()
     return Child(role, ident, proc, log_path, list(args))
 

@@ -1,0 +1,134 @@
+"""``dnpg run``'s children forked from a warm template: shared pages instead of N copies of torch.
+
+``import torch`` alone is about 220 MB of RSS, 145 MB of it private to each process that imports it. The
+launcher (``dnpg run``) therefore imports what every role needs -- torch, numpy, pydantic, msgpack, mcap, the
+model, the wire, the cores -- builds the run's Problem once, calls ``gc.freeze()`` (the collector never writes to
+what the template made, so those pages stay shared) and forks each agent, the envserver, the coordinator and the
+recorder from itself. The child runs its role's command and opens its own Zenoh session: the template never
+imports Zenoh (a process with a Zenoh session must not fork), which :func:`fork_role` checks. The router is
+started with ``subprocess`` as before (it needs none of this). ``DNPG_FORK=0`` starts every child with
+``subprocess`` instead.
+
+:class:`Forked` is the part of ``subprocess.Popen`` the supervisor uses (poll, wait, signals), for a forked child.
+"""
+from __future__ import annotations
+
+import gc
+import os
+import signal
+import subprocess
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Callable
+
+FORK_ENV = "DNPG_FORK"
+_command: Callable[[list[str]], int] | None = None  # runs one dnpg command in a child: set by dnpg.cli
+
+
+def set_command(run_command: Callable[[list[str]], int]) -> None:
+    global _command
+    _command = run_command
+
+
+def enabled() -> bool:
+    return _command is not None and os.environ.get(FORK_ENV, "1") != "0" and hasattr(os, "fork")
+
+
+class Forked:
+    """A forked child, with the ``subprocess.Popen`` methods the supervisor calls."""
+
+    def __init__(self, pid: int):
+        self.pid, self.returncode = pid, None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            try:
+                pid, status = os.waitpid(self.pid, os.WNOHANG)
+            except ChildProcessError:  # reaped elsewhere: it is gone, its status unknown
+                self.returncode = -1
+                return self.returncode
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            if deadline is not None and time.monotonic() >= deadline:
+                raise subprocess.TimeoutExpired(f"pid {self.pid}", timeout)
+            time.sleep(0.005)
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        if self.poll() is None:
+            os.kill(self.pid, sig)
+
+    def terminate(self) -> None:
+        self.send_signal(signal.SIGTERM)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+
+def warm(problem=None) -> None:
+    """Import what the roles need (not Zenoh), keep ``problem`` for the children's load_run, freeze the heap."""
+    import mcap.writer  # noqa: F401  (the recorder)
+    import msgpack  # noqa: F401
+    import numpy  # noqa: F401
+    import pydantic  # noqa: F401
+    import torch  # noqa: F401
+
+    import agent.core  # noqa: F401
+    import coordinator.core  # noqa: F401
+    import dnpg.msglog.recorder  # noqa: F401
+    import dnpg.store.checkpoint  # noqa: F401
+    import dnpg.store.summary  # noqa: F401
+    import envserver.core  # noqa: F401
+    from dnpg.net import process  # Zenoh-free: the process mains' common start
+    if problem is not None:
+        process.preload(problem)
+    gc.collect()
+    gc.freeze()
+
+
+def fork_role(role: str, args: list[str], log_path: Path, env: dict[str, str]) -> Forked:
+    """Fork a child that runs ``dnpg ROLE ARGS`` with stdout and stderr appended to ``log_path``, in its own session."""
+    if "zenoh" in sys.modules:
+        raise RuntimeError("dnpg run imported zenoh: it must not fork (start children with subprocess)")
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid:
+        return Forked(pid)
+    code = 1
+    try:  # the child: never returns into the launcher's code
+        os.setsid()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_DFL)
+        fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        null = os.open(os.devnull, os.O_RDONLY)
+        os.dup2(null, 0)
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
+        os.close(fd)
+        os.close(null)
+        os.environ.clear()
+        os.environ.update(env)
+        sys.stdout.reconfigure(line_buffering=True)
+        sys.stderr.reconfigure(line_buffering=True)
+        import logging
+        logging.getLogger().handlers.clear()  # the role sets up its own
+        code = _command([role, *args])
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else 1
+    except BaseException:  # noqa: BLE001 - a crash of the child is its log's business, never the launcher's
+        traceback.print_exc()
+        code = 1
+    finally:
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        finally:
+            os._exit(code if isinstance(code, int) else 1)
