@@ -45,10 +45,11 @@ def recorder_main(run_dir: Path, connect: list[str], run: str | None = None, rec
     check_record_options(record, every)
     if record == "off":
         return 0
-    from dnpg.net.node import join
+    from dnpg.net.node import check_connect, join
     from dnpg.net.security import client_auth
     problem, run = load_run(run_dir, run)
     auth = client_auth(secret)
+    check_connect(connect, auth, "recorder")
     setup_logging("recorder", 0)
     # Zenoh's thread must get the GIL at once to enqueue a sample: while it waits, the router's queue towards
     # this client fills and (CongestionControl.BLOCK) holds back the run's own messages. Short GIL slices.

@@ -33,14 +33,31 @@ log = logging.getLogger("dnpg.node")
 
 
 def join(cfg, who: str, connect: list[str], user: str | None) -> Shell:
-    """Open the Shell; a router that refuses us (wrong or missing credentials) or is not there is one line."""
+    """Open the Shell; a router that refuses us (wrong or missing credentials, over TLS also a CA or a
+    certificate that is not the run's) or is not there is one line."""
     try:
         return Shell(cfg)
     except Exception as e:  # zenoh.ZError after connect/timeout_ms: the router never accepted the session
         why = str(e).split(" at /")[0].split(". ")[-1]
+        tls = any(ep.startswith("tls/") for ep in connect)
         raise UserError(f"{who}: cannot join the router at {', '.join(connect)} as "
-                        f"{user or 'an unauthenticated client'} ({why}): wrong or missing --secret, "
+                        f"{user or 'an unauthenticated client'} ({why}): wrong or missing --secret"
+                        f"{' (a CA or certificate not of this run, or a router name its certificate lacks)' if tls else ''}, "
                         f"or no router there") from None
+
+
+USERS = {"agent": "agent-{}", "env": "envserver", "coord": "coordinator", "recorder": "recorder"}
+
+
+def check_connect(connect: list[str], auth: dict, role: str | None = None, ident: int | str = 0) -> None:
+    """Before joining (one line, exit 2 each): the --secret is this process's own (agent 1 with agent 2's
+    file would be refused every key by the router's ACL, silently); with a --tls secret every --connect
+    endpoint is tls/, without one none is."""
+    from dnpg.net.tls import TLS_KEY, check_endpoints
+    user, expected = auth.get("transport/auth/usrpwd/user"), USERS.get(role or "", "").format(ident)
+    if user is not None and expected and user != expected:
+        raise UserError(f"--secret: the file is {user}'s, not {expected}'s: every process needs its own secret file")
+    check_endpoints(connect, any(k.startswith(TLS_KEY) for k in auth), "--connect")
 
 
 class Node:
@@ -68,6 +85,7 @@ class Node:
         # agent's thread-wide torch inference mode; what it returns is kept alive with the thread
         self.per_thread, self._tls = per_thread, threading.local()
         user = (extra_json5 or {}).get("transport/auth/usrpwd/user")
+        check_connect(connect, extra_json5 or {}, core.role, core.ident)
         self.shell = join(client_config(connect, lease_ms=lease_ms, **(extra_json5 or {})),
                           f"{core.role} {core.ident}", connect, user)
         for expr in core.subscriptions():

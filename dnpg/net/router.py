@@ -1,6 +1,7 @@
 """The dnpg router process: a Zenoh router hosted in this Python process.
 
-    python -m dnpg.net.router --listen tcp/127.0.0.1:7447 [--ready-file F] [--lease-ms MS]
+    python -m dnpg.net.router --listen tcp/127.0.0.1:7447 (--dictionary F --acl F [--tls F] | --no-auth)
+                              [--ready-file F] [--lease-ms MS]
 
 Once the session is open (its listener is bound: opening fails at once if the port is
 taken), the ready file is written atomically (temp file + ``os.replace``) with
@@ -38,16 +39,27 @@ def write_ready_file(path: str, info: dict[str, Any]) -> None:
 
 
 def main(listen: str | list[str], ready_file: str | None = None, lease_ms: int | None = None,
-         dictionary: str | None = None, acl: str | None = None, **extra_json5: Any) -> int:
+         dictionary: str | None = None, acl: str | None = None, tls: str | None = None,
+         no_auth: bool = False, **extra_json5: Any) -> int:
     """Run the router until SIGINT/SIGTERM, listening on one or more endpoints (other hosts:
-    e.g. ``tcp/0.0.0.0:7447`` or an interface address). ``dictionary`` (``user:password`` lines) turns on
-    user/password authentication, ``acl`` (JSON, dnpg.security) access control; ``extra_json5``
-    goes to :func:`router_config`."""
+    e.g. ``tcp/0.0.0.0:7447`` or an interface address). ``dictionary`` (``user:password`` lines) and
+    ``acl`` (JSON, dnpg.security) turn on user/password authentication and access control: both are
+    required unless ``no_auth`` (an open router). ``tls`` (secrets/router.tls.json, dnpg.net.tls): listen
+    on ``tls/`` endpoints only, with the run's certificate, and require client certificates of the run's
+    CA. ``extra_json5`` goes to :func:`router_config`."""
     from dnpg.errors import UserError
     from dnpg.net.security import router_auth
+    from dnpg.net import tls as tlsmod
     listen = [listen] if isinstance(listen, str) else list(listen)
     try:
-        extra_json5 = {**router_auth(dictionary, acl), **extra_json5}
+        from dnpg.run.deploy import parse_endpoint
+        for ep in listen:
+            parse_endpoint(ep)
+        tlsmod.check_endpoints(listen, tls is not None, "--listen")
+        if tls is not None and no_auth:
+            raise UserError("--tls needs the run's users: give --dictionary and --acl, not --no-auth")
+        extra_json5 = {**router_auth(dictionary, acl, no_auth),
+                       **(tlsmod.router_json5(tlsmod.read_router_tls(tls)) if tls is not None else {}), **extra_json5}
     except UserError as e:
         print(f"dnpg router: {e}", file=sys.stderr)
         return 2
@@ -90,8 +102,9 @@ def child_env() -> dict[str, str]:
 def spawn_router(listen: str, ready_file: str | Path, *, lease_ms: int | None = None,
                  log: IO[bytes] | int | None = subprocess.DEVNULL,
                  timeout: float = 15.0, dictionary: str | Path | None = None,
-                 acl: str | Path | None = None) -> subprocess.Popen:
-    """Start ``python -m dnpg.net.router`` and return once its ready file exists.
+                 acl: str | Path | None = None, tls: str | Path | None = None) -> subprocess.Popen:
+    """Start ``python -m dnpg.net.router`` and return once its ready file exists (without ``dictionary``
+    and ``acl``: an open router, ``--no-auth``).
 
     Raises ``RuntimeError`` if it exits first, ``TimeoutError`` after ``timeout`` s; in
     both cases the child is already stopped. A stale ready file is removed first."""
@@ -102,6 +115,8 @@ def spawn_router(listen: str, ready_file: str | Path, *, lease_ms: int | None = 
         cmd += ["--lease-ms", str(lease_ms)]
     cmd += ["--dictionary", str(dictionary)] if dictionary is not None else []
     cmd += ["--acl", str(acl)] if acl is not None else []
+    cmd += ["--tls", str(tls)] if tls is not None else []
+    cmd += ["--no-auth"] if dictionary is None and acl is None else []  # tests and benches: open on purpose
     proc = subprocess.Popen(cmd, cwd=ROOT, env=child_env(), stdout=log, stderr=subprocess.STDOUT)
     try:
         wait_until(lambda: ready.exists() or proc.poll() is not None, timeout,
@@ -153,5 +168,8 @@ if __name__ == "__main__":
     ap.add_argument("--lease-ms", type=int, default=None, help="transport/link/tx/lease")
     ap.add_argument("--dictionary", default=None, help="user:password file (turns on authentication)")
     ap.add_argument("--acl", default=None, help="access_control JSON (dnpg.security)")
+    ap.add_argument("--tls", default=None, help="router.tls.json (dnpg.net.tls): tls/ endpoints, mutual TLS")
+    ap.add_argument("--no-auth", action="store_true", help="an open router: no authentication, no ACL")
     a = ap.parse_args()
-    sys.exit(main(a.listen or ["tcp/127.0.0.1:7447"], a.ready_file, a.lease_ms, a.dictionary, a.acl))
+    sys.exit(main(a.listen or ["tcp/127.0.0.1:7447"], a.ready_file, a.lease_ms, a.dictionary, a.acl, a.tls,
+                  a.no_auth))

@@ -46,10 +46,13 @@ TEST_CHANNEL_ENV = "DNPG_TEST_CHANNEL"
 class Credentials:
     user: str
     password: str
+    tls: dict | None = None  # {"ca", "cert", "key"} PEMs of a --tls run (dnpg.net.tls), checked on reading
 
     def client_json5(self) -> dict:
-        """Zenoh client config entries that authenticate as this user."""
-        return {"transport/auth/usrpwd/user": self.user, "transport/auth/usrpwd/password": self.password}
+        """Zenoh client config entries that authenticate as this user (and, with TLS, its certificate)."""
+        from dnpg.net.tls import client_json5
+        return {"transport/auth/usrpwd/user": self.user, "transport/auth/usrpwd/password": self.password,
+                **(client_json5(self.tls) if self.tls else {})}
 
 
 @dataclass(frozen=True)
@@ -58,6 +61,7 @@ class RunSecrets:
     files: dict[str, Path]  # user -> its secret file
     dictionary: Path
     acl: Path
+    tls: Path | None = None  # the router's certificate, key and the run's CA (--tls only)
 
     def secret(self, user: str) -> Path:
         return self.files[user]
@@ -102,7 +106,11 @@ def read_secret(path: str | Path) -> Credentials:
         raise UserError(f"--secret {path}: cannot read the secret file ({e.strerror or e})") from None
     except (ValueError, KeyError, TypeError):
         raise UserError(f"--secret {path}: not a dnpg secret file (JSON with user and password)") from None
-    return Credentials(user, password)
+    tls = data.get("tls")
+    if tls is not None:  # a --tls run: the certificate must be this user's, from the CA in the same file
+        from dnpg.net.tls import check_bundle
+        check_bundle(tls, user, f"--secret {path}")
+    return Credentials(user, password, tls)
 
 
 def client_auth(secret: str | Path | None) -> dict:
@@ -168,27 +176,46 @@ def access_control(perms: dict[str, dict[str, list[str]]]) -> dict:
 
 
 # ---- provisioning -----------------------------------------------------------------------------
-def provision(run_dir: Path, problem, run: str, test_channel: bool = False) -> RunSecrets:
-    """Fresh credentials for every process of this run, the router's dictionary and its ACL."""
+def provision(run_dir: Path, problem, run: str, test_channel: bool = False,
+              tls_names: list[str] | None = None) -> RunSecrets:
+    """Fresh credentials for every process of this run, the router's dictionary and its ACL; with
+    ``tls_names`` (the names clients reach the router by) also a per-run CA and certificates (dnpg.net.tls):
+    each user's certificate goes into its own secret file, the router's into router.tls.json."""
     sdir = _private_dir(Path(run_dir) / SECRETS_DIR)
     for old in sdir.iterdir():  # a previous run's secrets must not stay valid
         if old.is_file():
             old.unlink()
     perms = permissions(problem, run, test_channel)
     creds = {u: Credentials(u, secrets.token_urlsafe(24)) for u in perms}
+    control = access_control(perms)
+    bundles, tls_file = {}, None
+    if tls_names is not None:
+        from dnpg.net import tls
+        bundles, router_bundle = tls.provision_tls(list(perms), run, tls_names)
+        control = tls.bind_common_names(control)  # a certificate acts only together with its own user
+        tls_file = sdir / tls.ROUTER_TLS
+        _write_private(tls_file, json.dumps(router_bundle, indent=1))
     files = {}
     for u, c in creds.items():
         files[u] = sdir / f"{u}.secret"
-        _write_private(files[u], json.dumps({"user": c.user, "password": c.password, "run": run}))
+        extra = {"tls": bundles[u]} if u in bundles else {}
+        _write_private(files[u], json.dumps({"user": c.user, "password": c.password, "run": run, **extra}))
     dictionary = sdir / DICTIONARY
     _write_private(dictionary, "".join(f"{c.user}:{c.password}\n" for c in creds.values()))
     acl = sdir / ACL_FILE
-    _write_private(acl, json.dumps(access_control(perms), indent=1))
-    return RunSecrets(sdir, files, dictionary, acl)
+    _write_private(acl, json.dumps(control, indent=1))
+    return RunSecrets(sdir, files, dictionary, acl, tls_file)
 
 
-def router_auth(dictionary: str | Path | None, acl: str | Path | None) -> dict:
-    """Zenoh router config entries for ``--dictionary FILE --acl FILE``."""
+def router_auth(dictionary: str | Path | None, acl: str | Path | None, no_auth: bool = False) -> dict:
+    """Zenoh router config entries for ``--dictionary FILE --acl FILE``. Both are required, or neither
+    with an explicit ``no_auth`` (an open router is never a default)."""
+    if no_auth and (dictionary is not None or acl is not None):
+        raise UserError("--no-auth runs an open router: give it no --dictionary / --acl")
+    if not no_auth and (dictionary is None or acl is None):
+        missing = " and ".join(f for f, v in (("--dictionary", dictionary), ("--acl", acl)) if v is None)
+        raise UserError(f"no {missing}: the router enforces authentication and access control "
+                        f"(RUN_DIR/secrets/{DICTIONARY} and {ACL_FILE} from dnpg prepare); --no-auth for an open router")
     extra: dict = {}
     if dictionary is not None:
         if not os.access(dictionary, os.R_OK):

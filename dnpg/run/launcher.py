@@ -25,12 +25,13 @@ from dnpg.net.transport import free_port
 ConnectOpt = typer.Option(..., "--connect", help="router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
 RunDirOpt = typer.Option(..., "--run-dir", help="run directory holding config.toml and run.json")
 RunOpt = typer.Option(None, "--run", help="run id (default: from RUN_DIR/run.json)")
-SecretOpt = typer.Option(None, "--secret", help="credentials file (RUN_DIR/secrets/<user>.secret, written by dnpg run)")
+SecretOpt = typer.Option(None, "--secret", help="credentials file (RUN_DIR/secrets/<user>.secret, written by dnpg run / "
+                         "dnpg prepare; with --tls it holds the run's CA, this process's certificate and key)")
 
 
 def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = True,
            record: str = "off", record_every: int = 10, chaos: int | None = None, chaos_kills: int = 5,
-           auth: bool = True, listen: str | None = None) -> dict:
+           auth: bool = True, listen: str | None = None, tls: bool = False) -> dict:
     from dnpg.model.config import load_scenario
     from dnpg.model.problem import Problem
     from dnpg.run.progress import Progress
@@ -50,7 +51,11 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
         endpoint, connect = listen, local_connect(listen)
     else:
         port = free_port()
-        endpoint = connect = f"tcp/127.0.0.1:{port}"
+        endpoint = connect = f"{'tls' if tls else 'tcp'}/127.0.0.1:{port}"
+    if tls and not auth:
+        raise UserError("--tls needs the run's users and their certificates: not with --no-auth")
+    from dnpg.net.tls import check_endpoints, router_names
+    check_endpoints([endpoint], tls, "--listen")
     rd.write_json("run.json", {"run": run, "router": endpoint, "connect": connect, "scenario": str(scenario),
                                "launcher_pid": os.getpid()})
     faults = [f.model_dump() for f in sc.faults if f.action in ("kill", "restart")]
@@ -65,10 +70,13 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
         ready = rd.path / "logs" / "router.ready"
         ready.unlink(missing_ok=True)
         # per-process credentials + the router's ACL (dnpg.security); auth=False: an open router (--no-auth)
-        sec = provision(rd.path, problem, run, test_channel=os.environ.get(TEST_CHANNEL_ENV) == "1") if auth else None
+        # --tls: a per-run CA, every user's certificate in its secret file, the router's (dnpg.net.tls)
+        sec = provision(rd.path, problem, run, test_channel=os.environ.get(TEST_CHANNEL_ENV) == "1",
+                        tls_names=router_names([endpoint, connect]) if tls else None) if auth else None
         secret = (lambda user: ["--secret", str(sec.secret(user))]) if sec else (lambda user: [])
         router = spawn("router", 0, ["--listen", endpoint, "--ready-file", str(ready), *lease]
-                       + (["--dictionary", str(sec.dictionary), "--acl", str(sec.acl)] if sec else []), rd.path)
+                       + (["--dictionary", str(sec.dictionary), "--acl", str(sec.acl)] if sec else ["--no-auth"])
+                       + (["--tls", str(sec.tls)] if sec and sec.tls else []), rd.path)
         router.port = port
         sup.add(router)
         _wait(lambda: ready.exists() or router.proc.poll() is not None, 30, interrupted)
@@ -166,7 +174,9 @@ def register(app: typer.Typer) -> None:
             chaos_kills: int = typer.Option(5, "--chaos-kills", min=1, help="with --chaos: how many kills"),
             no_auth: bool = typer.Option(False, "--no-auth", help="no credentials and no access control (open router)"),
             listen: Optional[str] = typer.Option(None, "--listen", help="router endpoint, e.g. tcp/0.0.0.0:7447 "
-                                                 "(default: tcp/127.0.0.1:<free port>)")):
+                                                 "(default: tcp/127.0.0.1:<free port>)"),
+            tls: bool = typer.Option(False, "--tls", help="TLS with a per-run CA: every link encrypted, every "
+                                     "process presents its own certificate (default endpoint tls/127.0.0.1:<free port>)")):
         """Run Algorithm 1 with one OS process per agent, an envserver, a coordinator and a Zenoh router."""
         from dnpg.msglog.recorder import check_record_options
         check_record_options(record, record_every)
@@ -174,7 +184,7 @@ def register(app: typer.Typer) -> None:
             from dnpg.run.deploy import parse_endpoint
             parse_endpoint(listen)
         s = launch(scenario, out, set_ or [], progress=not quiet, record=record, record_every=record_every,
-                   chaos=chaos, chaos_kills=chaos_kills, auth=not no_auth, listen=listen)
+                   chaos=chaos, chaos_kills=chaos_kills, auth=not no_auth, listen=listen, tls=tls)
         print_summary(out, s)
 
     @app.command()
@@ -182,11 +192,15 @@ def register(app: typer.Typer) -> None:
                                                 help="endpoint to listen on (repeatable; other hosts: tcp/0.0.0.0:PORT)"),
                ready_file: Optional[str] = typer.Option(None, "--ready-file"),
                lease_ms: Optional[int] = typer.Option(None, "--lease-ms"),
-               dictionary: Optional[str] = typer.Option(None, "--dictionary", help="user:password file: require authentication"),
-               acl: Optional[str] = typer.Option(None, "--acl", help="access_control JSON (dnpg.security)")):
-        """A Zenoh router hosted in Python (every other process is its client)."""
+               dictionary: Optional[str] = typer.Option(None, "--dictionary", help="user:password file "
+                                                        "(RUN_DIR/secrets/router.dictionary): require authentication"),
+               acl: Optional[str] = typer.Option(None, "--acl", help="access_control JSON (RUN_DIR/secrets/router.acl.json)"),
+               tls: Optional[str] = typer.Option(None, "--tls", help="RUN_DIR/secrets/router.tls.json: tls/ endpoints, "
+                                                 "client certificates of the run's CA required"),
+               no_auth: bool = typer.Option(False, "--no-auth", help="an open router: no authentication, no ACL")):
+        """A Zenoh router hosted in Python (every other process is its client); --dictionary and --acl, or --no-auth."""
         from dnpg.net.router import main as router_main
-        raise typer.Exit(router_main(listen, ready_file, lease_ms, dictionary, acl))
+        raise typer.Exit(router_main(listen, ready_file, lease_ms, dictionary, acl, tls, no_auth))
 
     @app.command()
     def coordinator(connect: List[str] = ConnectOpt, run_dir: Path = RunDirOpt, run: Optional[str] = RunOpt,
