@@ -1,6 +1,7 @@
 """Consensus throughput: dnpg's critic-step loop against a raw Zenoh ring, side by side.
 
     python bench/consensus.py [--n 6 12] [--steps 2000] [--rounds 6] [--t-c 200] [--floor-parts] [--no-auth-too]
+                              [--tls-too]
 
 For each N, interleaved so that a change of load shows as a spread of the raw figures: (1) the raw ring
 of bench/raw_ring.py (N processes, each publishes its vector and waits for both neighbours' step-t
@@ -11,7 +12,8 @@ per step, the work no dnpg agent can skip -- decode and check both W_j(t) with d
 check, the critic step of agent.steps.CriticStep, the encoding of W_i(t+1) -- and nothing of the
 agent's protocol state machine; with ``--floor-parts`` (5, 6) the floor with only its codec, only its
 critic step; with ``--no-auth-too`` (7) the same ``dnpg run --no-auth`` (what authentication and access
-control cost). floor / raw is what the stack (torch, msgpack, the checks) costs; dnpg / floor is what
+control cost); with ``--tls-too`` (2b, right after (2)) the same ``dnpg run --tls`` (every link TLS
+with a per-run CA and client certificates: what encryption costs on top of auth + ACL). floor / raw is what the stack (torch, msgpack, the checks) costs; dnpg / floor is what
 dnpg's own glue costs. dnpg's steps/s is T_c / critic time of a round (median
 over rounds, round 0 excluded), read from the agents' reports; the ratio is against the mean of
 the two raw runs. RSS of every process is sampled while the run goes on. Prints one JSON object.
@@ -128,6 +130,7 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=6)
     ap.add_argument("--t-c", type=int, default=200)
     ap.add_argument("--no-auth-too", action="store_true", help="also run dnpg without authentication / ACL")
+    ap.add_argument("--tls-too", action="store_true", help="also run dnpg over TLS (dnpg run --tls)")
     ap.add_argument("--floor-parts", action="store_true", help="also the floor ring with only the codec and "
                     "only the critic step")
     a = ap.parse_args()
@@ -137,6 +140,7 @@ def main() -> int:
             scen, size = scenario_for(n, Path(td))
             raw1 = run_raw_ring(n=n, steps=a.steps, payload=size)
             dn = run_dnpg(n, a.rounds, a.t_c, Path(td))
+            tls = run_dnpg(n, a.rounds, a.t_c, Path(td), ("--tls",)) if a.tls_too else None
             raw2 = run_raw_ring(n=n, steps=a.steps, payload=size)
             floor = run_raw_ring(n=n, steps=a.steps, payload=size, floor_scenario=scen)
             raw = (raw1["steps_per_s"] + raw2["steps_per_s"]) / 2
@@ -153,6 +157,9 @@ def main() -> int:
                     got = run_raw_ring(n=n, steps=a.steps, payload=size, floor_scenario=scen, floor_parts=(part,))
                     res[str(n)][f"floor_{part}_only_steps_per_s"] = got["steps_per_s"]
                     res[str(n)][f"floor_{part}_only_ratio"] = got["steps_per_s"] / raw
+            if tls is not None:
+                res[str(n)].update(dnpg_tls_steps_per_s=tls["steps_per_s"], ratio_tls=tls["steps_per_s"] / raw,
+                                   tls_vs_tcp=tls["steps_per_s"] / dn["steps_per_s"], dnpg_tls=tls)
             if a.no_auth_too:
                 na = run_dnpg(n, a.rounds, a.t_c, Path(td), ("--no-auth",))
                 res[str(n)].update(dnpg_no_auth_steps_per_s=na["steps_per_s"], ratio_no_auth=na["steps_per_s"] / raw)

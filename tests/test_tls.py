@@ -154,3 +154,16 @@ def test_dnpg_run_tls_on_loopback_equals_sim(tmp_path):
     assert run["mode"] == "distributed" and run["digests"] == sim["digests"]
     info = json.loads((tmp_path / "run" / "run.json").read_text())
     assert info["router"].startswith("tls/127.0.0.1:") and (tmp_path / "run" / "secrets" / tls.ROUTER_TLS).exists()
+
+
+def test_check_bundle_refuses_another_ca_key_or_garbage():
+    from dnpg.errors import UserError
+    mine, _ = tls.provision_tls(["agent-1"], RUN, ["h"])
+    other, _ = tls.provision_tls(["agent-1"], RUN, ["h"])  # same names, another CA
+    tls.check_bundle(mine["agent-1"], "agent-1", "f")
+    for bad, text in [({"ca": other["agent-1"]["ca"]}, "not signed by the CA"),
+                      ({"key": other["agent-1"]["key"]}, "not the key of"), ({"cert": "junk"}, "not a CA certificate")]:
+        with pytest.raises(UserError, match=text):
+            tls.check_bundle({**mine["agent-1"], **bad}, "agent-1", "f")
+    with pytest.raises(UserError, match="for agent-1, not agent-2"):
+        tls.check_bundle(mine["agent-1"], "agent-2", "f")

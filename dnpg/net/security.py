@@ -21,6 +21,11 @@ Zenoh's ACL matches a rule only when its key expression includes the message's),
 delivered to a client only on a key that client may receive, so ``env/reward/1`` never reaches
 agent 2 whatever it subscribes to.
 
+With ``tls_names`` (``dnpg run --tls``, ``dnpg prepare --tls``) ``provision`` also makes a per-run CA and one
+certificate per user (dnpg.net.tls): each goes into that user's own secret file, the router's into
+router.tls.json, and the ACL's subjects are bound to their certificates' common names (the ACL itself is
+built here as without TLS). ``router_auth`` refuses a router without dictionary and ACL unless ``no_auth``.
+
 The optional test channel (``provision(..., test_channel=True)``; ``dnpg run`` does it only when
 DNPG_TEST_CHANNEL=1 is set) adds a user ``tester`` that may publish on every key of the run: the
 fuzz tests use it to reach the cores' validation through a live run.

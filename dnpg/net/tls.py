@@ -150,9 +150,10 @@ def check_bundle(bundle: dict, user: str, where: str) -> None:
     if cns != [user]:
         raise UserError(f"{where}: the certificate is for {', '.join(map(str, cns)) or 'nobody'}, not {user}: "
                         f"every process needs its own secret file")
+    from cryptography.exceptions import InvalidSignature
     try:
         cert.verify_directly_issued_by(ca)
-    except (ValueError, TypeError, Exception) as e:  # InvalidSignature has no common base but Exception
+    except (ValueError, TypeError, InvalidSignature) as e:  # another issuer, key type or signature
         raise UserError(f"{where}: the certificate of {user} is not signed by the CA in the file ({type(e).__name__})") from None
     pub = serialization.PublicFormat.SubjectPublicKeyInfo
     enc = serialization.Encoding.DER

@@ -87,7 +87,8 @@ def copy_plan(out: Path, sec, n: int) -> list[str]:
     return [f"every host: {out}/config.toml, {out}/run.json",
             f"router host: {router}",
             f"coordinator / envserver / agent I host: only its own {s}/coordinator.secret, envserver.secret, "
-            f"agent-I.secret (I = 1..{n}); cli.secret for dnpg isolate / heal / stop"]
+            f"agent-I.secret (I = 1..{n}); recorder.secret only where a recorder runs; "
+            f"cli.secret nowhere (dnpg isolate / heal / stop act on a dnpg run directory only)"]
 
 
 def register(app: typer.Typer) -> None:
