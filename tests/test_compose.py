@@ -45,7 +45,10 @@ def docker_missing() -> str | None:
     for tool in ("docker", "docker-compose"):
         if shutil.which(tool) is None:
             return f"no {tool} command"
-    p = _run("docker", "info", "--format", "{{.ServerVersion}}", timeout=30, check=False)
+    try:
+        p = _run("docker", "info", "--format", "{{.ServerVersion}}", timeout=30, check=False)
+    except subprocess.TimeoutExpired:
+        return f"no Docker engine answers within 30 s (DOCKER_HOST={os.environ.get('DOCKER_HOST', 'default')})"
     if p.returncode != 0:
         last = (p.stderr.strip().splitlines() or ["no answer"])[-1]
         return f"no Docker engine answers ({last})"

@@ -36,6 +36,11 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
     from dnpg.model.problem import Problem
     from dnpg.run.progress import Progress
     from dnpg.store.rundir import RunDir
+    from dnpg.net.tls import check_endpoints, router_names
+    if tls and not auth:
+        raise UserError("--tls needs the run's users and their certificates: not with --no-auth")
+    if listen is not None:
+        check_endpoints([listen], tls, "--listen")
     problem = Problem(load_scenario(scenario, overrides))
     _ = problem.d, problem.schedule
     sc = problem.scenario
@@ -52,10 +57,6 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
     else:
         port = free_port()
         endpoint = connect = f"{'tls' if tls else 'tcp'}/127.0.0.1:{port}"
-    if tls and not auth:
-        raise UserError("--tls needs the run's users and their certificates: not with --no-auth")
-    from dnpg.net.tls import check_endpoints, router_names
-    check_endpoints([endpoint], tls, "--listen")
     rd.write_json("run.json", {"run": run, "router": endpoint, "connect": connect, "scenario": str(scenario),
                                "launcher_pid": os.getpid()})
     faults = [f.model_dump() for f in sc.faults if f.action in ("kill", "restart")]
