@@ -47,6 +47,7 @@ wheelhouse: venv
 	mkdir -p $(BUILD)/wheelhouse
 	# every dependency as a wheel for this Python (the base image's is 3.11 too), and setuptools to build dnpg
 	nice -n 10 $(BIN)/pip wheel -q --wheel-dir $(BUILD)/wheelhouse torch==2.13.0 setuptools wheel .
+	rm -rf $(BUILD)/lib $(BUILD)/bdist.*   # setuptools' in-tree build of dnpg: never reused stale
 
 image: image-base wheelhouse
 	nice -n 10 docker build -t $(IMAGE) --build-arg BASE_IMAGE=$(BASE_IMAGE) \

@@ -52,7 +52,7 @@ def main(listen: str | list[str], ready_file: str | None = None, lease_ms: int |
     from dnpg.net import tls as tlsmod
     listen = [listen] if isinstance(listen, str) else list(listen)
     try:
-        from dnpg.run.deploy import parse_endpoint
+        from dnpg.net.endpoints import parse_endpoint
         for ep in listen:
             parse_endpoint(ep)
         tlsmod.check_endpoints(listen, tls is not None, "--listen")

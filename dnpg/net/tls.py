@@ -118,7 +118,7 @@ class _CA:
 def router_names(endpoints: list[str], extra: list[str] | None = None) -> list[str]:
     """The names the router's certificate is valid for: the hosts of ``endpoints`` (not wildcards),
     ``extra`` and loopback."""
-    from dnpg.run.deploy import parse_endpoint
+    from dnpg.net.endpoints import parse_endpoint
     names = []
     for ep in endpoints:
         host = parse_endpoint(ep)[1].strip("[]")

@@ -50,7 +50,7 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
         (rd.path / stale).unlink(missing_ok=True)
     shutil.rmtree(rd.path / "checkpoints", ignore_errors=True)  # a new run never resumes an old one's state
     shutil.rmtree(rd.path / "control", ignore_errors=True)
-    from dnpg.run.deploy import local_connect, parse_endpoint
+    from dnpg.net.endpoints import local_connect, parse_endpoint
     if listen is not None:  # several hosts: the router listens there; local children connect through it
         port = parse_endpoint(listen)[2]
         endpoint, connect = listen, local_connect(listen)
@@ -182,7 +182,7 @@ def register(app: typer.Typer) -> None:
         from dnpg.msglog.recorder import check_record_options
         check_record_options(record, record_every)
         if listen is not None:
-            from dnpg.run.deploy import parse_endpoint
+            from dnpg.net.endpoints import parse_endpoint
             parse_endpoint(listen)
         s = launch(scenario, out, set_ or [], progress=not quiet, record=record, record_every=record_every,
                    chaos=chaos, chaos_kills=chaos_kills, auth=not no_auth, listen=listen, tls=tls)
