@@ -20,7 +20,8 @@ from dnpg.net.transport import Shell, client_config, free_port, wait_until
 from dnpg.model.config import load_scenario
 from dnpg.model.problem import Problem
 from dnpg.store.rundir import RunDir
-from dnpg.wire import protocol as pr
+from dnpg.model.problem import agent_phase_neighbours
+from dnpg.wire import routes
 from tests.e2e import DNPG, ROOT, dnpg
 from tests.test_security import Inbox
 
@@ -65,41 +66,44 @@ def _creds(data: dict, **tls_override) -> dict:
     return sec.Credentials(data["user"], data["password"], {**data["tls"], **tls_override}).client_json5()
 
 
-def test_own_reward_arrives_over_tls_and_mixed_certificate_gets_nothing(secured):
+def test_own_reward_arrives_over_tls_and_mixed_certificate_gets_nothing(secured, problem):
     endpoint, secrets, _, _ = secured
-    k = pr.Keys(RUN)
-    a1, a2 = _bundle(secrets, "agent-1"), _bundle(secrets, "agent-2")
+    k = routes.Keys(RUN)
+    phase, a = agent_phase_neighbours(problem, 2)[0]  # agent 2 mixes agent a's W in this phase: it may receive it
+    ua = f"agent-{a}"
+    da, d2 = _bundle(secrets, ua), _bundle(secrets, "agent-2")
     env = _open(endpoint, sec.client_auth(secrets.secret("envserver")))
-    good = _open(endpoint, sec.client_auth(secrets.secret("agent-1")))
-    nb = _open(endpoint, sec.client_auth(secrets.secret("agent-2")))  # agent 1's neighbour: receives agent/1/W
-    # agent 1's password with agent 2's certificate and key: Zenoh opens the session (both factors are
+    good = _open(endpoint, sec.client_auth(secrets.secret(ua)))
+    nb = _open(endpoint, sec.client_auth(secrets.secret("agent-2")))  # agent a's neighbour: receives its W
+    # agent a's password with agent 2's certificate and key: Zenoh opens the session (both factors are
     # valid on their own), the ACL matches no subject (username AND common name), default deny
-    mixed = _open(endpoint, _creds(a1, cert=a2["tls"]["cert"], key=a2["tls"]["key"]))
+    mixed = _open(endpoint, _creds(da, cert=d2["tls"]["cert"], key=d2["tls"]["key"]))
     try:
         own, spy, w_seen = Inbox(), Inbox(), Inbox()
-        good.subscribe(k.reward(1), own)
-        for key in (k.reward(1), k.reward(2), f"{k.root}/**"):
+        good.subscribe(k.reward(a), own)
+        for key in (k.reward(a), k.reward(2), k.all):
             mixed.subscribe(key, spy)
-        nb.subscribe(k.W(1), w_seen)
+        nb.subscribe(k.W(a, phase), w_seen)
         n = 0
 
         def delivered() -> bool:
             nonlocal n
             n += 1
-            env.put(k.reward(1), b"r1-%d" % n)
+            env.put(k.reward(a), b"ra-%d" % n)
             env.put(k.reward(2), b"r2-%d" % n)
-            mixed.put(k.W(1), b"forged-%d" % n)
-            good.put(k.W(1), b"W1-%d" % n)
-            return any(own.has(k.reward(1), b"r1-%d" % j) for j in range(1, n + 1)) and \
-                any(w_seen.has(k.W(1), b"W1-%d" % j) for j in range(1, n + 1))
+            mixed.put(k.W(a, phase), b"forged-%d" % n)
+            good.put(k.W(a, phase), b"Wa-%d" % n)
+            return any(own.has(k.reward(a), b"ra-%d" % j) for j in range(1, n + 1)) and \
+                any(w_seen.has(k.W(a, phase), b"Wa-%d" % j) for j in range(1, n + 1))
 
-        wait_until(delivered, 30, interval=0.05, what="agent 1's reward and W over TLS")
+        wait_until(delivered, 30, interval=0.05, what=f"agent {a}'s reward and W over TLS")
         for i in range(20):
-            env.put(k.reward(1), b"late-%d" % i)
-            mixed.put(k.W(1), b"late-forged-%d" % i)
-        good.put(k.W(1), b"fence")
-        wait_until(lambda: own.has(k.reward(1), b"late-19") and w_seen.has(k.W(1), b"fence"), 20, what="the fence")
-        assert [key for key in spy.keys() if not key.startswith(f"{k.root}/agent/1/")] == []  # no reward, nothing
+            env.put(k.reward(a), b"late-%d" % i)
+            mixed.put(k.W(a, phase), b"late-forged-%d" % i)
+        good.put(k.W(a, phase), b"fence")
+        wait_until(lambda: own.has(k.reward(a), b"late-19") and w_seen.has(k.W(a, phase), b"fence"), 20,
+                   what="the fence")
+        assert [key for key in spy.keys() if not key.startswith(f"{k.root}/agent/{a}/")] == []  # no reward, nothing
         assert not any(p.startswith(b"forged") or p.startswith(b"late-forged") for _, p in w_seen.items)
     finally:
         for s in (mixed, nb, good, env):
