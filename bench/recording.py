@@ -183,6 +183,8 @@ def serial(scenario: str, rounds: int, t_c: int, td: Path) -> dict:
                      "file_mb": round(log.stat().st_size / 2**20, 2) if log.exists() else 0}
     for mode in ("sample", "all"):
         out[mode]["cost"] = round(out[mode]["wall_s"] / out["off"]["wall_s"] - 1, 4)
+        out[mode]["mb_per_1000_rounds"] = round(1000 * out[mode]["file_mb"] / rounds, 1)  # MiB; round 0 and the
+        # last rounds keep their theta vectors, so a short run over-states it a little
     out["rounds"], out["T_c"] = rounds, t_c
     return out
 
@@ -213,7 +215,7 @@ def main() -> int:
     ap.add_argument("--cycles", type=int, default=2)
     ap.add_argument("--modes", nargs="+", default=["sample", "all"], choices=["null", "sample", "all"],
                     help="null: a plain subscriber that drops every sample (the Zenoh fan-out alone)")
-    ap.add_argument("--sim-rounds", type=int, default=20)
+    ap.add_argument("--sim-rounds", type=int, default=60)
     ap.add_argument("--no-serial", action="store_true")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="dnpg-rec-") as td:
@@ -222,8 +224,13 @@ def main() -> int:
         if not a.no_serial:
             res["serial"] = serial(a.scenario, a.sim_rounds, a.t_c, Path(td))
     costs = [res["distributed"][m]["cost"] for m in a.modes if m != "null"]
-    res["target"] = "recording costs at most 15% of consensus steps/s"
-    res["target_met"] = {m: res["distributed"][m]["cost"] <= 0.15 for m in a.modes if m != "null"}
+    res["target"] = ("--record sample costs at most 5% of consensus steps/s (and of the run's CPU per step) and "
+                     "writes at most 100 MB per 1000 rounds")
+    res["target_met"] = {m: res["distributed"][m]["cost"] <= 0.05 for m in a.modes if m != "null"}
+    if "serial" in res and "sample" in a.modes:
+        d = res["distributed"]["sample"]
+        res["target_met"]["sample"] = (d["cost"] <= 0.05 and d["cpu_cost"] <= 0.05
+                                       and res["serial"]["sample"]["mb_per_1000_rounds"] <= 100)
     res["max_cost"] = max(costs)
     print(json.dumps(res, indent=2))
     return 0

@@ -241,7 +241,7 @@ def test_live_run_survives_fuzz(tmp_path):
     every key: it finishes with the serial run's digests, no process crashes, the agents count what they
     rejected."""
     t0 = time.monotonic()
-    res = live_fuzz(tmp_path, per_type=10_000, rounds=60)
+    res = live_fuzz(tmp_path, per_type=10_000, rounds=300)  # rounds: outlast the flood (~8 s)
     assert all(n >= 10_000 for n in res["sent"]["by_kind"].values()), res["sent"]
     assert sum(res["agents_rejected"].values()) > 0
     print(json.dumps({**res, "seconds": round(time.monotonic() - t0, 1)}))

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from xxhash import xxh3_128_hexdigest
+
 from tests.e2e import alive, dnpg, kill_all, metrics_rows, pids, start, wait_for
 
 pytestmark = pytest.mark.e2e
@@ -70,7 +72,7 @@ def test_distributed_log_equals_serial_bit_for_bit(runs):
     assert run_W.keys() == sim_W.keys()
     for k, r in run_W.items():
         assert r.vectors["W"].tobytes() == sim_W[k].vectors["W"].tobytes(), k
-        assert r.doc["W"]["sha256"] == sim_W[k].doc["W"]["sha256"]
+        assert r.doc["W"]["xxh3_128"] == sim_W[k].doc["W"]["xxh3_128"] == xxh3_128_hexdigest(r.vectors["W"].tobytes())
     # the final round's theta messages carry theta_i(K) and W_i: their digests are the run's summary digests
     summary = json.loads((runs["run"] / "summary.json").read_text())
     final = {int(key.split("/")[1]): r for key, r in records(runs["run"], "agent/*/theta") if r.doc["round"] == ROUNDS}
@@ -92,9 +94,16 @@ def test_isolated_agents_publish_no_W(runs):
                 for i in range(1, N + 1) if i not in iso and sched.graph_at(k * T_C + t, iso).degree(i) > 0}
     W = W_by_step(runs["iso"])
     assert set(W) == expected and len(expected) == 2 * ROUNDS * T_C  # 3-4 at even steps, 1-6 at odd steps
-    # --record sample, every 10: full vectors in round 0 and the last round (K-1 = 2), digests only in round 1
-    for (key, k, t), r in W.items():
-        assert r.doc["W"]["stored"] == (k != 1) and ("W" in r.vectors) == (k != 1)
+    # --record sample: a per-step W_i(t) keeps its digest and norm, never its vector
+    assert all(not r.doc["W"]["stored"] and "W" not in r.vectors and len(r.doc["W"]["xxh3_128"]) == 32
+               for r in W.values())
+    # ... theta messages (theta_i(k), W_i(k)), every 10 rounds: full vectors in round 0 and the last rounds (K-1 = 2
+    # and the final evaluation K), digests only in round 1
+    thetas = records(runs["iso"], "agent/*/theta")
+    assert {r.doc["round"] for _, r in thetas} == set(range(ROUNDS + 1))
+    for _, r in thetas:
+        k = r.doc["round"]
+        assert r.doc["W"]["stored"] == r.doc["theta"]["stored"] == (k != 1) and ("W" in r.vectors) == (k != 1)
 
 
 def test_mcap_summary_is_valid(runs):
@@ -133,7 +142,7 @@ def test_cli_info_echo_stats(runs):
     assert sum(int(l[2]) for l in per_phase) == len(logged) >= ROUNDS * T_C
     assert len({(r.doc["round"], r.doc["step"]) for r in logged}) == ROUNDS * T_C
     echo = dnpg("logs", "echo", rd, "agent/1/W/*", "--once", "-l", "3").stdout
-    assert echo.count("---") == 1 and "sender: agent/1" in echo and "'...'" in echo and "sha256:" in echo
+    assert echo.count("---") == 1 and "sender: agent/1" in echo and "'...'" in echo and "xxh3_128:" in echo
     norms = dnpg("logs", "echo", rd, "agent/*/W/*", "--round", "1:1", "--agent", "3", "--field", "W.norm").stdout
     vals = [l for l in norms.splitlines() if l != "---"]
     assert len(vals) == T_C and all(float(v) > 0 for v in vals)
@@ -200,7 +209,7 @@ def test_sigint_finishes_the_log(tmp_path):
         kill_all(run_dir, proc)
     assert (run_dir / "messages.mcap").exists() and not (run_dir / "messages.mcap.partial").exists()
     W = W_by_step(run_dir)
-    assert len({k for _, k, _ in W}) >= 2 and all(r.doc["W"]["sha256"] for r in W.values())
+    assert len({k for _, k, _ in W}) >= 2 and all(r.doc["W"]["xxh3_128"] for r in W.values())
 
 
 def test_every_message_kind_is_logged_with_its_schema(tmp_path):

@@ -4,9 +4,9 @@ The file format and the writer (:class:`~dnpg.recorder.McapLog`) are in :mod:`dn
 """
 from __future__ import annotations
 
+import gc
 import logging
 import os
-import queue
 import resource
 import sys
 import threading
@@ -21,10 +21,10 @@ from dnpg.msglog.recorder import DRAIN_S, LOG_NAME, STOP_MAX_S, STOP_QUIET_S, SW
     check_record_options
 
 log = logging.getLogger("dnpg.recorder")
-# Uncompressed chunks: LZ4 of float64 parameter vectors saves little space and costs the recorder's CPU on every
-# vector (measured in bench/recording.py: with --record all about a third of the recorder's time), which it
-# takes from the agents on a small machine.
-COMPRESSION = "none"
+# --record all: uncompressed chunks (LZ4 of float64 parameter vectors saves little space and costs the recorder's
+# CPU on every vector: measured in bench/recording.py, about a third of the recorder's time). --record sample
+# stores few vectors: LZ4 shrinks its JSON documents ~8x for ~1 us a message (bench/recording.py).
+COMPRESSION = {"all": "none", "sample": "lz4"}
 # The writer (main) thread runs at a lower priority while its backlog is small, so that decoding, hashing and
 # writing take the CPU the run leaves idle instead of the agents' (Zenoh's intake threads keep theirs: the router
 # is never held back). Above BACKLOG_HIGH bytes queued it gets its own priority back until the backlog is under
@@ -55,9 +55,13 @@ def recorder_main(run_dir: Path, connect: list[str], run: str | None = None, rec
     # this client fills and (CongestionControl.BLOCK) holds back the run's own messages. Short GIL slices.
     # (Not niced either: a starved recorder slows the router the same way; measured in bench/recording.py.)
     sys.setswitchinterval(SWITCH_INTERVAL_S)
+    # what start-up made (the Problem, torch's modules) out of the collector's way: the queued samples are tuples,
+    # and full collections over a heap of torch objects were ~5% of the writer's time (py-spy, live)
+    gc.collect()
+    gc.freeze()
     keys = routes.Keys(run)
     mlog = McapLog(out or Path(run_dir) / LOG_NAME, run=run, mode="distributed", record=record, every=every,
-                   rounds=problem.scenario.train.rounds, compression=COMPRESSION,
+                   rounds=problem.scenario.train.rounds, compression=COMPRESSION[record],
                    publish_time="zenoh sample timestamp (router HLC at ingress unless the publisher stamps "
                                 "its own); log_time if absent")
     untimed = 0
@@ -72,7 +76,7 @@ def recorder_main(run_dir: Path, connect: list[str], run: str | None = None, rec
 
     shell, intake, prio, stopped_by = None, None, None, "error"
     try:
-        shell = join(client_config(connect, **auth), "recorder", connect, auth.get("transport/auth/usrpwd/user"))
+        shell = join(client_config(connect, **auth, **{"transport/shared_memory/enabled": False}), "recorder", connect, auth.get("transport/auth/usrpwd/user"))
         intake = _Intake(shell, keys.all)
         prio = Background(threading.get_native_id())  # after the session opened: its threads keep their priority
         shell.token(keys.alive("recorder", 0))
@@ -157,20 +161,28 @@ def _may_raise_to(nice: int) -> bool:
 
 
 class _Intake:
-    """Samples via a Python callback on Zenoh's thread (log_time = arrival) into a queue; the main
-    thread takes them in batches, every DRAIN_S when idle (one wake-up per batch, not per message:
-    measured ~20% less CPU than a blocking get per message)."""
+    """Samples through a Zenoh FIFO channel: Zenoh's thread queues them on the Rust side without taking the GIL
+    (a Python callback per sample cost the GIL hand-off of every message of the run); the main thread drains the
+    channel in batches, every DRAIN_S when idle. log_time is when the writer took the sample (publish_time, the
+    router's timestamp, is exact). A full channel holds Zenoh's thread: nothing is dropped, memory stays bounded."""
+
+    CAPACITY = 4096  # samples
 
     def __init__(self, shell, expr: str):
-        self.q: queue.SimpleQueue = queue.SimpleQueue()
+        import zenoh
         self.batch: deque = deque()
-        self.added = self.taken = self.max_backlog = 0  # payload bytes (each counter has one writing thread)
-        self.sub = shell.session.declare_subscriber(expr, self._on_sample)
+        self.added = self.taken = self.max_backlog = 0  # payload bytes (the writer thread counts both)
+        self.sub = shell.session.declare_subscriber(expr, zenoh.handlers.FifoChannel(self.CAPACITY))
 
-    def _on_sample(self, sample) -> None:  # Zenoh thread: enqueue only
-        payload = sample.payload.to_bytes()
-        self.q.put((str(sample.key_expr), payload, time.time_ns(), sample.timestamp))
-        self.added += len(payload)
+    def _drain(self) -> None:
+        now = time.time_ns()
+        while True:
+            sample = self.sub.try_recv()
+            if sample is None:
+                return
+            payload = sample.payload.to_bytes()
+            self.batch.append((str(sample.key_expr), payload, now, sample.timestamp))
+            self.added += len(payload)
 
     def backlog(self) -> int:
         """Payload bytes received and not yet taken by the writer."""
@@ -182,11 +194,7 @@ class _Intake:
         """The next sample, or None after ``timeout`` s without one."""
         deadline = time.monotonic() + timeout
         while not self.batch:
-            try:
-                while True:
-                    self.batch.append(self.q.get_nowait())
-            except queue.Empty:
-                pass
+            self._drain()
             if self.batch:
                 break
             if time.monotonic() >= deadline:
@@ -197,14 +205,11 @@ class _Intake:
         return item
 
     def close(self) -> list:
+        self._drain()  # what arrived before the subscriber goes away
         try:
             self.sub.undeclare()
         except Exception:
             pass
         out = list(self.batch)
-        while True:
-            try:
-                out.append(self.q.get_nowait())
-            except queue.Empty:
-                return out
-
+        self.batch.clear()
+        return out

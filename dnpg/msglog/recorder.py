@@ -4,7 +4,7 @@ Two writers share :class:`McapLog`: the recorder process of ``dnpg run`` (a trus
 of the router, ``dnpg recorder --connect EP --run-dir DIR``) and the in-memory bus tap of
 ``dnpg sim`` (:class:`BusTap`), so that logs of the two modes can be compared message by message.
 
-File layout (MCAP, chunked — LZ4 in serial mode, uncompressed from the recorder process — with a summary
+File layout (MCAP, chunked, LZ4; ``--record all`` from the recorder process uncompressed; with a summary
 section; opens in Foxglove):
 
 * **One JSON channel per key**: topic = the full key (``dnpg/v1/<run>/agent/3/W``), message
@@ -17,14 +17,20 @@ section; opens in Foxglove):
 * Small tensors (the envserver's batch, the private rewards) are kept in the JSON as ``values``
   (nested lists in the tensor's shape) next to their digest and norm.
 * **Parameter vectors** (``W`` of W messages, ``theta`` and ``W`` of theta messages) appear in the
-  JSON as digest (sha256 of the raw little-endian float64 bytes: ``agent.core.digest``) + L2 norm
-  + ``stored``. When stored, the raw bytes go, right after the JSON message, to a second channel
+  JSON as digest + L2 norm + ``stored``. The digest of a theta message's vectors is ``sha256`` of the
+  raw little-endian float64 bytes (as in summary.json: ``dnpg.model.networks.digest``); that of the
+  per-step W_i(t) of a W message, the bulk of the traffic, is ``xxh3_128`` of the same bytes (128-bit,
+  non-cryptographic, ~20x cheaper: it identifies the vector, e.g. to compare a distributed log with a
+  serial one message by message). When stored, the raw bytes go, right after the JSON message, to a second channel
   per key and field: topic ``<key>#<field>`` (``#`` never occurs in a Zenoh key), message
   encoding ``raw-f64le``, no schema, channel metadata ``{key, field, dtype, shape}``; same
   log time and sequence as its JSON message. Foxglove lists but does not decode these channels.
-* What is stored: ``--record all``: every vector. ``--record sample`` (default): rounds k with
-  ``k % every == 0``, plus the last training round and the final evaluation round (k >= K-1);
-  other rounds keep the digest and norm only.
+* What is stored: ``--record all``: every vector. ``--record sample`` (the default of ``dnpg run``
+  and ``dnpg sim``): the vectors of the theta messages (theta_i(k), W_i(k) at the end of round k) of rounds
+  with ``k % every == 0``, plus the last training round and the final evaluation round (k >= K-1);
+  the per-step W_i(t) of the consensus loop (T_c per agent per round: almost all the traffic) and the
+  other rounds keep the digest and norm only. About 60-80 MB per 1000 rounds of the shipped 3-2-1
+  (bench/recording.py reports MB per round).
 * **Rejected messages** (fail :func:`dnpg.protocol.decode` or :func:`dnpg.protocol.check`) go to
   topic ``<key>#rejected``, schema ``dnpg.rejected``: reason, detail, wire_bytes, the payload
   (base64, at most 64 KiB) and the header fields it claimed, if any. This is the protocol's
@@ -63,6 +69,7 @@ from typing import Any
 
 import msgpack
 import numpy as np
+from xxhash import xxh3_128_hexdigest
 
 from dnpg.wire import protocol as pr
 
@@ -87,11 +94,13 @@ _TENSOR_SCHEMA = {
         "dtype": {"type": "string", "enum": ["<f8", "<i8"]},
         "shape": {"type": "array", "items": {"type": "integer", "minimum": 0}},
         "norm": {"type": "number", "description": "L2 norm of all entries"},
-        "sha256": {"type": "string", "description": "sha256 of the raw little-endian bytes (C order)"},
+        "sha256": {"type": "string", "description": "sha256 of the raw little-endian bytes (C order); every tensor "
+                                                   "but the per-step W_i(t) of W messages"},
+        "xxh3_128": {"type": "string", "description": "W messages: xxh3-128 of the raw little-endian bytes (C order)"},
         "stored": {"type": "boolean", "description": "parameter vector: raw bytes kept on <key>#<field>"},
         "values": {"type": "array", "description": "small tensors only: the entries, nested in shape order"},
     },
-    "required": ["dtype", "shape", "norm", "sha256"],
+    "required": ["dtype", "shape", "norm"],
 }
 _REJECTED_SCHEMA = {
     "title": "dnpg.rejected", "type": "object",
@@ -182,6 +191,7 @@ class McapLog:
             "publish_time": publish_time})
         self._schemas: dict[str, int] = {}
         self._channels: dict[tuple, int] = {}
+        self._W_head: dict[tuple, str] = {}  # (sender, shape) -> the constant start of its W documents
         self.totals: dict[str, dict[str, int]] = defaultdict(lambda: {"count": 0, "bytes": 0, "rejected": 0,
                                                                      "rejected_bytes": 0, "stored": 0, "kind": ""})
         self.count = 0
@@ -218,7 +228,7 @@ class McapLog:
 
     # -- messages ------------------------------------------------------------------------
     def full(self, rnd: int) -> bool:
-        """Keep full parameter vectors of this round?"""
+        """Keep the full parameter vectors (theta_i, W_i) of this round's theta messages?"""
         if self.record == "all" or rnd % self.every == 0:
             return True
         return self.rounds is not None and rnd >= self.rounds - 1
@@ -256,17 +266,23 @@ class McapLog:
         self.count += 1
 
     def _add_W(self, key: str, msg: pr.WMsg, size: int, log_ns: int, pub_ns: int) -> None:
-        """``add`` for a W message (most of the traffic): the same JSON document, built directly."""
+        """``add`` for a W message (almost all the traffic: T_c per agent per round), as cheap as it can be: the
+        JSON document from a template, the digest xxh3-128 (a 46 KB W_i(t) in ~3 us; sha256 takes ~30 us, which
+        made the recorder cost a quarter of the run's CPU)."""
         t = msg.W
-        keep = self.full(msg.round)
+        keep = self.record == "all"  # sample: a per-step W_i(t) keeps its digest and norm, never its vector
         arr = np.frombuffer(t.data, "<f8")
-        doc = {"v": msg.v, "run": msg.run, "sender": msg.sender, "round": msg.round, "step": msg.step, "seq": msg.seq,
-               "kind": "W", "W": {"dtype": t.dtype, "shape": list(t.shape), "norm": math.sqrt(float(arr.dot(arr))),
-                                  "sha256": hashlib.sha256(t.data).hexdigest(), "stored": keep},
-               "wire_bytes": size}
+        norm = math.sqrt(float(arr.dot(arr)))
+        head = self._W_head.get((msg.sender, tuple(t.shape)))
+        if head is None:
+            head = self._W_head[(msg.sender, tuple(t.shape))] = (
+                f'{{"v":{msg.v},"run":{json.dumps(msg.run)},"sender":{json.dumps(msg.sender)},"kind":"W",'
+                f'"W":{{"dtype":"<f8","shape":{json.dumps(list(t.shape))},')
+        doc = (f'{head}"norm":{norm if math.isfinite(norm) else "null"},"xxh3_128":"{xxh3_128_hexdigest(t.data)}",'
+               f'"stored":{"true" if keep else "false"}}},"round":{msg.round},"step":{msg.step},"seq":{msg.seq},'
+               f'"wire_bytes":{size}}}')
         seq = msg.seq & 0xFFFFFFFF
-        self._w.add_message(self._json_channel(key, "W"), log_ns, json.dumps(doc, separators=(",", ":")).encode(),
-                            pub_ns, seq)
+        self._w.add_message(self._json_channel(key, "W"), log_ns, doc.encode(), pub_ns, seq)
         tot = self.totals[key]
         tot["count"] += 1
         tot["bytes"] += size
