@@ -76,7 +76,11 @@ def recorder_main(run_dir: Path, connect: list[str], run: str | None = None, rec
 
     shell, intake, prio, stopped_by = None, None, None, "error"
     try:
-        shell = join(client_config(connect, **auth, **{"transport/shared_memory/enabled": False}), "recorder", connect, auth.get("transport/auth/usrpwd/user"))
+        # No shared memory for this session: a sample queued in the FIFO channel would keep a reference into the
+        # publisher's pool; with it on, ~0.25% of the queued W frames were overwritten before they were read
+        # (rejected as "msgpack"; seen in a 135-round 3-2-1 run, never in the agents, which copy at once).
+        no_shm = {"transport/shared_memory/enabled": False}
+        shell = join(client_config(connect, **auth, **no_shm), "recorder", connect, auth.get("transport/auth/usrpwd/user"))
         intake = _Intake(shell, keys.all)
         prio = Background(threading.get_native_id())  # after the session opened: its threads keep their priority
         shell.token(keys.alive("recorder", 0))
