@@ -22,6 +22,35 @@ def limit_env(env: dict | None = None) -> dict:
     return env
 
 
+# glibc malloc for the processes of a dnpg run: a fixed mmap threshold (glibc raises it to the size of every large
+# block freed, after which blocks of W_i's size stay in the heap and are never given back: 1.8 MB per W_i at N = 48)
+# and two arenas (one per thread by default: the Zenoh callback thread and the main thread each kept their own).
+# bench/scale.py at N = 48: agent USS 181 -> 75 MB (median), every process's PSS 10.5 -> 4.7 GB.
+MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": "131072", "MALLOC_ARENA_MAX": "2"}
+_M_MMAP_THRESHOLD, _M_ARENA_MAX = -3, -8  # mallopt parameters (malloc.h)
+
+
+def malloc_env(env: dict) -> dict:
+    """Set every MALLOC_ENV variable that is not already set in ``env`` (a child's environment: glibc reads it at
+    start-up)."""
+    for k, v in MALLOC_ENV.items():
+        env.setdefault(k, v)
+    return env
+
+
+def compact_malloc() -> None:
+    """The same settings for this process, now (mallopt): the template that run processes are forked from."""
+    import ctypes
+    import ctypes.util
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc: nothing to tune
+        return
+    mallopt(_M_MMAP_THRESHOLD, int(os.environ.get("MALLOC_MMAP_THRESHOLD_", MALLOC_ENV["MALLOC_MMAP_THRESHOLD_"])))
+    mallopt(_M_ARENA_MAX, int(os.environ.get("MALLOC_ARENA_MAX", MALLOC_ENV["MALLOC_ARENA_MAX"])))
+
+
 def single_thread_torch() -> None:
     import torch
     torch.set_num_threads(1)
