@@ -10,7 +10,7 @@ Round k (Algorithm 1), as seen by agent i:
                              checkpoint, then publish Report(k)                          (to the coordinator)
 
 A neighbour whose W_j(t) does not come within ``runtime.step_timeout_s`` (checked on Tick) or that dies (Live)
-is mixed out of step t: its weight stays on the diagonal, on both ends (DESIGN.md, failure rules).
+is mixed out of step t: its weight stays on the diagonal, on both ends (docs/robustness.md).
 The same object runs inside ``dnpg sim`` (in-memory bus) and ``dnpg agent`` (Zenoh shell).
 """
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Which agents are isolated in round k: ``topology.isolate`` (whole run), ``[[faults]]`` isolate /
 heal entries and live ``dnpg isolate`` / ``dnpg heal`` requests, as per-agent round intervals.
 
-An isolated agent keeps training on its own samples with no consensus link (ALGORITHM.md's
+An isolated agent keeps training on its own samples with no consensus link (the paper's
 isolation experiment): the coordinator names it in RoundStart.isolated and every agent drops
 its edges for that round.
 """

@@ -36,7 +36,7 @@ def _done(out: Path, summary: dict) -> None:
 @app.command()
 def sim(scenario: Path, out: Path = typer.Option(..., "--out", help="run directory to write"),
         set_: Optional[List[str]] = SetOpt, quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
-        # message log (dnpg.recorder): RUN_DIR/messages.mcap from the in-memory bus
+        # message log (dnpg.msglog.recorder): RUN_DIR/messages.mcap from the in-memory bus
         record: str = typer.Option("off", "--record", help="message log RUN_DIR/messages.mcap: sample | all | off"),
         record_every: int = typer.Option(10, "--record-every", help="with --record sample: full vectors every R-th round")):
     """Run Algorithm 1 in one process: the agents', envserver's and coordinator's cores on an in-memory bus."""

@@ -1,4 +1,4 @@
-"""Samplers of Algorithm 1 (ALGORITHM.md section 3, "Sampling").
+"""Samplers of Algorithm 1 (the sampling the paper assumes, made concrete).
 
 Critic: the restart chain over z = (s, a): from z' continue with probability gamma, else
 restart from zeta; its stationary law is the discounted visitation nu_pi x pi, so the chain is

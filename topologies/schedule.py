@@ -9,7 +9,7 @@ which makes every matrix symmetric and doubly stochastic with every nonzero weig
 Run-time changes, both keeping W symmetric and doubly stochastic: *isolated* agents lose every
 edge before the weights are computed (they keep ``a_ii = 1``); *missing* edges (a failed message)
 are removed after, their weight moved to both endpoints' diagonals (other agents are unaffected).
-The default (``matchings``, ALGORITHM.md section 3) alternates two matchings whose union is the ring.
+The default (``matchings``) alternates two matchings whose union is the ring.
 
 Topology files (TOML)::
 

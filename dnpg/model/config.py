@@ -21,7 +21,7 @@ class _Section(BaseModel):
 
 
 class EnvConfig(_Section):
-    """The path network (ALGORITHM.md section 1). Exactly these keys."""
+    """The path network (the paper, Section VI-A). Exactly these keys."""
 
     nodes: list[str] = Field(description="node names of the directed acyclic path network")
     edges: list[tuple[str, str]] = Field(
@@ -105,7 +105,7 @@ class ModelConfig(_Section):
     m: int = Field(16, ge=1, description="neurons per block (the critic has m*N, each actor m)")
     p: float = Field(0.55, description="output scale exponent, (mN)^-p, with 1/2 < p < 1")
     B: float = Field(200.0, gt=0, description="projection radius; every block stays within B/sqrt(N) of its init")
-    features: str = Field("onehot", description="feature map phi_i(s, a_i) (registry in dnpg.features)")
+    features: str = Field("onehot", description="feature map phi_i(s, a_i) (registry in dnpg.model.features)")
 
     @field_validator("p")
     @classmethod

@@ -1,4 +1,4 @@
-"""The path-network world (ALGORITHM.md section 1; paper Section VI-A).
+"""The path-network world (paper Section VI-A).
 
 Robots 1..N sit on nodes of a DAG. Local action 0 = stay, k = take the k-th outgoing edge (in
 the order declared). All robots move at once, deterministically. Everything here is

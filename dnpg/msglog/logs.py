@@ -1,4 +1,4 @@
-"""``dnpg logs info | echo | stats``: read a run's message log (RUN_DIR/messages.mcap, see dnpg.recorder).
+"""``dnpg logs info | echo | stats``: read a run's message log (RUN_DIR/messages.mcap, see dnpg.msglog.recorder).
 
 * ``info RUN_DIR`` (like ``ros2 bag info``): file, size, duration, start/end, message count, then
   one line per key: type, count, bytes on the wire, encoding.

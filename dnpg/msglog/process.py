@@ -1,6 +1,6 @@
 """The recorder process of ``dnpg run``: a trusted Zenoh client writing RUN_DIR/messages.mcap.
 
-The file format and the writer (:class:`~dnpg.recorder.McapLog`) are in :mod:`dnpg.recorder`.
+The file format and the writer (:class:`~dnpg.msglog.recorder.McapLog`) are in :mod:`dnpg.msglog.recorder`.
 """
 from __future__ import annotations
 

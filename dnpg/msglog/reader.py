@@ -1,4 +1,4 @@
-"""Reading a run's message log (RUN_DIR/messages.mcap, written by dnpg.recorder): records and channels."""
+"""Reading a run's message log (RUN_DIR/messages.mcap, written by dnpg.msglog.recorder): records and channels."""
 from __future__ import annotations
 
 import json

@@ -25,13 +25,12 @@ section; opens in Foxglove):
   per key and field: topic ``<key>#<field>`` (``#`` never occurs in a Zenoh key), message
   encoding ``raw-f64le``, no schema, channel metadata ``{key, field, dtype, shape}``; same
   log time and sequence as its JSON message. Foxglove lists but does not decode these channels.
-* What is stored: ``--record all``: every vector. ``--record sample`` (the default of ``dnpg run``
-  and ``dnpg sim``): the vectors of the theta messages (theta_i(k), W_i(k) at the end of round k) of rounds
-  with ``k % every == 0``, plus the last training round and the final evaluation round (k >= K-1);
+* What is stored: ``--record all``: every vector. ``--record sample``: the vectors of the theta messages
+  (theta_i(k), W_i(k) at the end of round k) of rounds with ``k % every == 0``, plus the last training round and the final evaluation round (k >= K-1);
   the per-step W_i(t) of the consensus loop (T_c per agent per round: almost all the traffic) and the
   other rounds keep the digest and norm only. About 60-80 MB per 1000 rounds of the shipped 3-2-1
   (bench/recording.py reports MB per round).
-* **Rejected messages** (fail :func:`dnpg.protocol.decode` or :func:`dnpg.protocol.check`) go to
+* **Rejected messages** (fail :func:`dnpg.wire.protocol.decode` or :func:`dnpg.wire.routes.check`) go to
   topic ``<key>#rejected``, schema ``dnpg.rejected``: reason, detail, wire_bytes, the payload
   (base64, at most 64 KiB) and the header fields it claimed, if any. This is the protocol's
   check only: a well-formed message that a core later rejects (wrong shape for the run, stale
@@ -104,7 +103,7 @@ _TENSOR_SCHEMA = {
 }
 _REJECTED_SCHEMA = {
     "title": "dnpg.rejected", "type": "object",
-    "description": "a payload on this key that failed decoding or validation (dnpg.protocol.decode / check)",
+    "description": "a payload on this key that failed decoding or validation (dnpg.wire.protocol.decode / dnpg.wire.routes.check)",
     "properties": {
         "reason": {"type": "string", "description": "ProtocolError reason: msgpack, version, schema, shape, "
                                                    "nonfinite, size, run, sender"},

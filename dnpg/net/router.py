@@ -167,7 +167,7 @@ if __name__ == "__main__":
     ap.add_argument("--ready-file", default=None, help="JSON file written once listening")
     ap.add_argument("--lease-ms", type=int, default=None, help="transport/link/tx/lease")
     ap.add_argument("--dictionary", default=None, help="user:password file (turns on authentication)")
-    ap.add_argument("--acl", default=None, help="access_control JSON (dnpg.security)")
+    ap.add_argument("--acl", default=None, help="access_control JSON (dnpg.net.security)")
     ap.add_argument("--tls", default=None, help="router.tls.json (dnpg.net.tls): tls/ endpoints, mutual TLS")
     ap.add_argument("--no-auth", action="store_true", help="an open router: no authentication, no ACL")
     a = ap.parse_args()

@@ -5,7 +5,7 @@ Zenoh *clients* of it. The configs built here are loopback-only by construction 
 caller's endpoints (``tcp/127.0.0.1:PORT``), and they switch off multicast and gossip
 scouting so that nothing is ever sent to a non-loopback address.
 
-Facts that shape this module (eclipse-zenoh 1.10.2, see ../shared/DESIGN.md):
+Facts that shape this module (eclipse-zenoh 1.10.2):
 
 * Publishers default to congestion control DROP, which silently loses messages under load;
   :class:`Shell` declares every publisher with ``CongestionControl.BLOCK``.

@@ -71,7 +71,7 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
     try:
         ready = rd.path / "logs" / "router.ready"
         ready.unlink(missing_ok=True)
-        # per-process credentials + the router's ACL (dnpg.security); auth=False: an open router (--no-auth)
+        # per-process credentials + the router's ACL (dnpg.net.security); auth=False: an open router (--no-auth)
         # --tls: a per-run CA, every user's certificate in its secret file, the router's (dnpg.net.tls)
         sec = provision(rd.path, problem, run, test_channel=os.environ.get(TEST_CHANNEL_ENV) == "1",
                         tls_names=router_names([endpoint, connect]) if tls else None) if auth else None
@@ -87,7 +87,7 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
         if router.proc.poll() is not None:
             raise UserError(f"router exited with status {router.proc.returncode} (see {router.log_path})")
         common = ["--connect", connect, "--run-dir", str(rd.path), "--run", run]
-        # message log (dnpg.recorder): the recorder starts first and the coordinator (which starts round 0) only
+        # message log (dnpg.msglog.recorder): the recorder starts first and the coordinator (which starts round 0) only
         # once the recorder's subscriber is declared (logs/recorder.ready), so the log holds round 0;
         # envserver and agents start meanwhile
         recorder = None
@@ -170,7 +170,7 @@ def register(app: typer.Typer) -> None:
     def run(scenario: Path, out: Path = typer.Option(..., "--out", help="run directory to write"),
             set_: Optional[List[str]] = typer.Option(None, "--set", help="override: section.key=value"),
             quiet: bool = typer.Option(False, "--quiet", help="no progress line"),
-            # message log (dnpg.recorder): a recorder process writes RUN_DIR/messages.mcap
+            # message log (dnpg.msglog.recorder): a recorder process writes RUN_DIR/messages.mcap
             record: str = typer.Option("off", "--record", help="message log RUN_DIR/messages.mcap: sample | all | off"),
             record_every: int = typer.Option(10, "--record-every",
                                              help="with --record sample: full vectors every R-th round"),
@@ -220,7 +220,7 @@ def register(app: typer.Typer) -> None:
         from envserver.shell import envserver_main
         raise typer.Exit(envserver_main(run_dir, connect, run, secret))
 
-    # message log (dnpg.recorder, dnpg.logs): the recorder process and `dnpg logs info/echo/stats`
+    # message log (dnpg.msglog): the recorder process and `dnpg logs info/echo/stats`
     @app.command(hidden=True)
     def recorder(connect: List[str] = ConnectOpt, run_dir: Path = RunDirOpt, run: Optional[str] = RunOpt,
                  record: str = typer.Option("sample", "--record", help="sample | all"),

@@ -120,7 +120,7 @@ class Live(Header):
 
 class Resend(Header):
     """coordinator -> all: round k stalled (a process restarted, the router came back): publish again
-    everything you published for rounds >= k - 1 (of the W_i(t) stream, the last few steps: dnpg.node).
+    everything you published for rounds >= k - 1 (of the W_i(t) stream, the last few steps: dnpg.net.node).
     Receivers drop what they already have."""
     kind: Literal["resend"] = "resend"
 
