@@ -121,8 +121,8 @@ def ball_distance(data, W0: np.ndarray, buf: np.ndarray | None = None) -> float:
     ``buf`` (its shape) saves the allocation of W - W(0)."""
     diff = np.subtract(np.frombuffer(data, "<f8").reshape(W0.shape), W0, out=buf)
     flat = diff.reshape(W0.shape[0], -1)
-    with np.errstate(over="ignore", invalid="ignore"):  # 1e300**2 = inf; NaN: max is NaN
-        d2 = float(np.einsum("ji,ji->j", flat, flat).max())
+    # einsum sets no floating-point flags (1e300**2 = inf, NaN stays NaN: no warning), so no np.errstate (4 us)
+    d2 = float(np.einsum("ji,ji->j", flat, flat).max())
     return math.sqrt(d2) if d2 <= math.inf else math.inf
 
 
