@@ -22,33 +22,40 @@ def limit_env(env: dict | None = None) -> dict:
     return env
 
 
-# glibc malloc for the processes of a dnpg run: a fixed mmap threshold (glibc raises it to the size of every large
-# block freed, after which blocks of W_i's size stay in the heap and are never given back: 1.8 MB per W_i at N = 48)
-# and two arenas (one per thread by default: the Zenoh callback thread and the main thread each kept their own).
-# bench/scale.py at N = 48: agent USS 181 -> 75 MB (median), every process's PSS 10.5 -> 4.7 GB.
+# glibc malloc for the processes of a run with a large W_i: a fixed mmap threshold (glibc raises it to the size of
+# every large block freed, after which blocks of W_i's size stay in the heap and are never given back: 1.8 MB per
+# W_i at N = 48) and two arenas (one per thread by default: the Zenoh callback thread and the main thread each kept
+# their own). bench/scale.py at N = 48: agent USS 181 -> 84 MB (median), every process's PSS 10.5 -> 4.9 GB.
+# Below COMPACT_MALLOC_MIN_BYTES glibc's defaults stay: the same settings cost 3-8% of the round time of the
+# shipped 3-2-1 (W_i 46 KB; bench/modes.py, interleaved A/B), where they save nothing that matters.
 MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": "131072", "MALLOC_ARENA_MAX": "2"}
+COMPACT_MALLOC_MIN_BYTES = 256 << 10
 _M_MMAP_THRESHOLD, _M_ARENA_MAX = -3, -8  # mallopt parameters (malloc.h)
 
 
-def malloc_env(env: dict) -> dict:
-    """Set every MALLOC_ENV variable that is not already set in ``env`` (a child's environment: glibc reads it at
-    start-up)."""
+def compact_malloc_wanted(W_bytes: int) -> bool:
+    """The rule: compact malloc when W_i has at least COMPACT_MALLOC_MIN_BYTES; DNPG_MALLOC=0 / 1 decides instead."""
+    forced = os.environ.get("DNPG_MALLOC")
+    return forced == "1" if forced in ("0", "1") else W_bytes >= COMPACT_MALLOC_MIN_BYTES
+
+
+def compact_malloc(W_bytes: int) -> bool:
+    """Apply the rule to this process (mallopt, now: the template that run processes are forked from) and to the
+    children it spawns (MALLOC_ENV in os.environ: glibc reads it at their start). Returns whether it applied."""
+    if not compact_malloc_wanted(W_bytes):
+        return False
     for k, v in MALLOC_ENV.items():
-        env.setdefault(k, v)
-    return env
-
-
-def compact_malloc() -> None:
-    """The same settings for this process, now (mallopt): the template that run processes are forked from."""
+        os.environ.setdefault(k, v)
     import ctypes
     import ctypes.util
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
         mallopt = libc.mallopt
-    except (OSError, AttributeError):  # not glibc: nothing to tune
-        return
-    mallopt(_M_MMAP_THRESHOLD, int(os.environ.get("MALLOC_MMAP_THRESHOLD_", MALLOC_ENV["MALLOC_MMAP_THRESHOLD_"])))
-    mallopt(_M_ARENA_MAX, int(os.environ.get("MALLOC_ARENA_MAX", MALLOC_ENV["MALLOC_ARENA_MAX"])))
+    except (OSError, AttributeError):  # not glibc: the environment variables are harmless
+        return True
+    mallopt(_M_MMAP_THRESHOLD, int(os.environ["MALLOC_MMAP_THRESHOLD_"]))
+    mallopt(_M_ARENA_MAX, int(os.environ["MALLOC_ARENA_MAX"]))
+    return True
 
 
 def single_thread_torch() -> None:

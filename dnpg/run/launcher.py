@@ -38,6 +38,7 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
     from dnpg.run.progress import Progress
     from dnpg.store.rundir import RunDir
     from dnpg.net.tls import check_endpoints, router_names
+    from dnpg.threads import compact_malloc
     if tls and not auth:
         raise UserError("--tls needs the run's users and their certificates: not with --no-auth")
     if listen is not None:
@@ -76,6 +77,7 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
         sec = provision(rd.path, problem, run, test_channel=os.environ.get(TEST_CHANNEL_ENV) == "1",
                         tls_names=router_names([endpoint, connect]) if tls else None) if auth else None
         secret = (lambda user: ["--secret", str(sec.secret(user))]) if sec else (lambda user: [])
+        compact_malloc(problem.init.W0.numel() * 8)  # a rule from W_i's size (dnpg.threads), before any child
         if zygote.enabled():  # the template every other child is forked from (never Zenoh in this process)
             zygote.warm(problem)
         router = spawn("router", 0, ["--listen", endpoint, "--ready-file", str(ready), *lease]

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from dnpg.errors import UserError
 from dnpg.run import zygote
-from dnpg.threads import limit_env, malloc_env
+from dnpg.threads import limit_env
 from dnpg.store.rundir import RunDir, atomic_write
 
 ORDER = ["agent", "envserver", "coordinator", "recorder", "router"]
@@ -56,7 +56,7 @@ def spawn(role: str, ident: int, args: list[str], rd: Path) -> Child:
     which stops the children in order), output to logs/<role>-<id>.log: forked from the warm template
     (dnpg.run.zygote), the router with subprocess."""
     log_path = rd / "logs" / f"{role}-{ident}.log"
-    env = malloc_env(limit_env({**os.environ, "PYTHONUNBUFFERED": "1"}))  # one OpenMP/BLAS thread per child
+    env = limit_env({**os.environ, "PYTHONUNBUFFERED": "1"})  # one OpenMP/BLAS thread per child
     if role != "router" and zygote.enabled():
         return Child(role, ident, zygote.fork_role(role, list(args), log_path, env), log_path, list(args))
     logf = open(log_path, "ab")

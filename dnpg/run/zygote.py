@@ -87,8 +87,6 @@ def warm(problem=None) -> None:
     import dnpg.store.summary  # noqa: F401
     import envserver.core  # noqa: F401
     from dnpg.net import process  # Zenoh-free: the process mains' common start
-    from dnpg.threads import compact_malloc
-    compact_malloc()  # the forked roles inherit it (dnpg.threads.MALLOC_ENV)
     if problem is not None:
         process.preload(problem)
     gc.collect()
