@@ -93,6 +93,15 @@ def warm(problem=None) -> None:
     gc.freeze()
 
 
+def _name(title: str) -> None:
+    """The thread name ps, top and /proc/PID/comm show (15 bytes): a forked child keeps the launcher's command line."""
+    try:
+        import ctypes
+        ctypes.CDLL(None).prctl(15, title.encode()[:15], 0, 0, 0)  # PR_SET_NAME
+    except (OSError, AttributeError):
+        pass
+
+
 def fork_role(role: str, args: list[str], log_path: Path, env: dict[str, str]) -> Forked:
     """Fork a child that runs ``dnpg ROLE ARGS`` with stdout and stderr appended to ``log_path``, in its own session."""
     if "zenoh" in sys.modules:
@@ -118,6 +127,7 @@ def fork_role(role: str, args: list[str], log_path: Path, env: dict[str, str]) -
         os.environ.update(env)
         sys.stdout.reconfigure(line_buffering=True)
         sys.stderr.reconfigure(line_buffering=True)
+        _name(f"dnpg {role}-{args[args.index('--id') + 1] if '--id' in args else 0}")
         import logging
         logging.getLogger().handlers.clear()  # the role sets up its own
         code = _command([role, *args])
