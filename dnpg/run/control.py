@@ -155,75 +155,94 @@ def send_control(h: RunHandle, action: str, agents: list[int], first: int | None
     return got
 
 
+def kill_process(h: RunHandle, who: str) -> str:
+    """SIGKILL one process of the run (its PID from processes.json); the answer ``dnpg kill`` prints."""
+    h.procs = json.loads((h.path / "processes.json").read_text())  # a restart may have changed the PIDs
+    key = h.who(who)
+    p = h.current(key)
+    if p is None or not _pid_alive(p["pid"]) or not _is_dnpg(p["pid"]):
+        raise UserError(f"{key} is not running")
+    os.kill(p["pid"], signal.SIGKILL)
+    return f"killed {key} (pid {p['pid']}) in round {h.status().get('round', '?')}"
+
+
+def request_restart(h: RunHandle, who: str, timeout: float = 10.0) -> str:
+    """Ask the supervising ``dnpg run`` (RUN_DIR/control/) to start a dead process again; its answer."""
+    key = h.who(who)
+    if not h.supervised():
+        raise UserError(f"{h.path}: no dnpg run is supervising this run any more")
+    ctl = h.path / "control"
+    req = ctl / f"{uuid.uuid4().hex[:12]}.req"
+    tmp = ctl / f".{req.name}.tmp"
+    tmp.write_text(json.dumps({"process": key}))
+    os.replace(tmp, req)
+    done = req.with_suffix(".done")
+    deadline = time.monotonic() + timeout
+    while not done.exists():
+        if time.monotonic() > deadline:
+            req.unlink(missing_ok=True)
+            raise UserError(f"dnpg run did not answer within {timeout:.0f} s")
+        time.sleep(0.05)
+    result = json.loads(done.read_text())
+    done.unlink(missing_ok=True)
+    if not result.get("ok"):
+        raise UserError(result.get("detail", "restart refused"))
+    return result["detail"]
+
+
+def isolate_agents(h: RunHandle, agents: list[str | int], rounds: str | None = None) -> str:
+    """Control(isolate) to the coordinator, acknowledged; the answer ``dnpg isolate`` prints."""
+    ids = sorted({h.agent(a) for a in agents})
+    first, last = parse_rounds(rounds)
+    ack = send_control(h, "isolate", ids, first, last)
+    if not ack["ok"]:
+        raise UserError(ack["detail"])
+    until = f" until round {last}" if last is not None else " until healed"
+    return f"isolated agents {', '.join(map(str, ids))} from round {ack['first']}{until}"
+
+
+def heal_agents(h: RunHandle, agents: list[str | int]) -> str:
+    ids = sorted({h.agent(a) for a in agents})
+    ack = send_control(h, "heal", ids, None, None)
+    if not ack["ok"]:
+        raise UserError(ack["detail"])
+    return f"healed agents {', '.join(map(str, ids))} from round {ack['first']}"
+
+
+def stop_run(h: RunHandle) -> str:
+    ack = send_control(h, "stop", [], None, None)
+    return f"stopping after round {ack['first'] - 1}: {ack['first']} rounds"
+
+
 def register(app: typer.Typer) -> None:
     RunArg = typer.Argument(..., help="run directory of a dnpg run")
 
     @app.command()
     def kill(run_dir: Path = RunArg, who: str = typer.Argument(..., help="agent id, router, coordinator or envserver")):
         """SIGKILL one process of a running dnpg run (its PID from processes.json)."""
-        h = RunHandle(run_dir)
-        key = h.who(who)
-        p = h.current(key)
-        if p is None or not _pid_alive(p["pid"]) or not _is_dnpg(p["pid"]):
-            raise UserError(f"{key} is not running")
-        os.kill(p["pid"], signal.SIGKILL)
-        typer.echo(f"killed {key} (pid {p['pid']}) in round {h.status().get('round', '?')}")
+        typer.echo(kill_process(RunHandle(run_dir), who))
 
     @app.command()
     def restart(run_dir: Path = RunArg, who: str = typer.Argument(..., help="agent id, router, coordinator or envserver"),
                 timeout: float = typer.Option(10.0, "--timeout", help="seconds to wait for dnpg run")):
         """Start a dead process again; it resumes from its checkpoint at the next round boundary."""
-        h = RunHandle(run_dir)
-        key = h.who(who)
-        if not h.supervised():
-            raise UserError(f"{run_dir}: no dnpg run is supervising this run any more")
-        ctl = h.path / "control"
-        req = ctl / f"{uuid.uuid4().hex[:12]}.req"
-        tmp = ctl / f".{req.name}.tmp"
-        tmp.write_text(json.dumps({"process": key}))
-        os.replace(tmp, req)
-        done = req.with_suffix(".done")
-        deadline = time.monotonic() + timeout
-        while not done.exists():
-            if time.monotonic() > deadline:
-                req.unlink(missing_ok=True)
-                raise UserError(f"dnpg run did not answer within {timeout:.0f} s")
-            time.sleep(0.05)
-        result = json.loads(done.read_text())
-        done.unlink(missing_ok=True)
-        if not result.get("ok"):
-            raise UserError(result.get("detail", "restart refused"))
-        typer.echo(result["detail"])
+        typer.echo(request_restart(RunHandle(run_dir), who, timeout))
 
     @app.command()
     def isolate(run_dir: Path = RunArg, agents: List[str] = typer.Argument(..., help="agent ids"),
                 rounds: Optional[str] = typer.Option(None, "--rounds", help="A:B = rounds A..B-1 (default: from the next round until healed)")):
         """Cut agents from every graph from the next round boundary (consensus without them)."""
-        h = RunHandle(run_dir)
-        ids = sorted({h.agent(a) for a in agents})
-        first, last = parse_rounds(rounds)
-        ack = send_control(h, "isolate", ids, first, last)
-        if not ack["ok"]:
-            raise UserError(ack["detail"])
-        until = f" until round {last}" if last is not None else " until healed"
-        typer.echo(f"isolated agents {', '.join(map(str, ids))} from round {ack['first']}{until}")
+        typer.echo(isolate_agents(RunHandle(run_dir), agents, rounds))
 
     @app.command()
     def heal(run_dir: Path = RunArg, agents: List[str] = typer.Argument(..., help="agent ids")):
         """Link isolated agents again from the next round boundary."""
-        h = RunHandle(run_dir)
-        ids = sorted({h.agent(a) for a in agents})
-        ack = send_control(h, "heal", ids, None, None)
-        if not ack["ok"]:
-            raise UserError(ack["detail"])
-        typer.echo(f"healed agents {', '.join(map(str, ids))} from round {ack['first']}")
+        typer.echo(heal_agents(RunHandle(run_dir), agents))
 
     @app.command()
     def stop(run_dir: Path = RunArg):
         """Finish a run early: the current round is the last one trained; everything written so far is kept."""
-        h = RunHandle(run_dir)
-        ack = send_control(h, "stop", [], None, None)
-        typer.echo(f"stopping after round {ack['first'] - 1}: {ack['first']} rounds")
+        typer.echo(stop_run(RunHandle(run_dir)))
 
     @app.command()
     def status(run_dir: Path = RunArg, as_json: bool = typer.Option(False, "--json", help="print JSON")):
