@@ -191,7 +191,7 @@ class CoordCore(CoreBase):
     def status(self) -> dict:
         """What ``dnpg status`` shows (RUN_DIR/status.json; the shell adds the wall-clock time)."""
         return {"run": self.keys.run, "round": self.round, "rows": self.written + 1, "rounds": self.K,
-                "finished": self.finished, "last_J": self.last_J, "alive": sorted(self.alive),
+                "finished": self.finished, "last_J": self.last_J, "J_star": self.J_star, "alive": sorted(self.alive),
                 "live": self.round_live.get(self.round, []), "isolated": self.round_iso.get(self.round, []),
                 "resends": sum(1 for e in self.events if e["event"] == "resend"), "max_stall_s": self.max_stall,
                 "events": self.events[-20:]}

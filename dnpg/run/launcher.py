@@ -32,7 +32,8 @@ SecretOpt = typer.Option(None, "--secret", help="credentials file (RUN_DIR/secre
 
 def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = True,
            record: str = "off", record_every: int = 10, chaos: int | None = None, chaos_kills: int = 5,
-           auth: bool = True, listen: str | None = None, tls: bool = False) -> dict:
+           auth: bool = True, listen: str | None = None, tls: bool = False,
+           dashboard: tuple[str, int] | None = None) -> dict:
     from dnpg.model.config import load_scenario
     from dnpg.model.problem import Problem
     from dnpg.run.progress import Progress
@@ -48,7 +49,7 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
     sc = problem.scenario
     run = f"run-{uuid.uuid4().hex[:8]}"
     rd = RunDir(out).create(sc)
-    for stale in ("summary.json", "status.json", "messages.mcap"):
+    for stale in ("summary.json", "status.json", "messages.mcap", "process_events.jsonl"):
         (rd.path / stale).unlink(missing_ok=True)
     shutil.rmtree(rd.path / "checkpoints", ignore_errors=True)  # a new run never resumes an old one's state
     shutil.rmtree(rd.path / "control", ignore_errors=True)
@@ -65,6 +66,7 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
     if chaos is not None:
         faults += chaos_faults(chaos, problem.n, sc.train.rounds, chaos_kills)
     sup = Supervisor(rd, problem.n, faults, sc.runtime.dead_timeout_s)
+    board = start_dashboard(rd.path, *dashboard) if dashboard else None  # dnpg dashboard, its own process
     lease = ["--lease-ms", str(int(sc.runtime.lease_s * 1000))]
     interrupted = {"flag": False}
     old = signal.signal(signal.SIGINT, lambda *_: interrupted.__setitem__("flag", True))
@@ -141,6 +143,9 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
     finally:
         stop_children(sup.children)
         sup.write_processes()
+        if board is not None:
+            board.terminate()
+            board.wait(5)
         signal.signal(signal.SIGINT, old)
         signal.signal(signal.SIGTERM, old_term)
 
@@ -153,6 +158,34 @@ def _wait(pred, timeout: float, interrupted: dict, what: str = "the router") -> 
         if time.monotonic() > deadline:
             raise UserError(f"timed out after {timeout:.0f} s waiting for {what}")
         time.sleep(0.02)
+
+
+def start_dashboard(run_dir: Path, host: str, port: int, timeout: float = 60.0):
+    """``dnpg run --dashboard``: ``dnpg dashboard RUN_DIR`` as a subprocess (it opens Zenoh sessions for its controls,
+    which this process must never do: it forks), output to logs/dashboard.log (mode 0600: it holds the token);
+    prints its URL once it listens. Bad input (a port in use) is its one line, exit 2."""
+    import subprocess
+    import sys
+    log = run_dir / "logs" / "dashboard.log"
+    log.unlink(missing_ok=True)
+    fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+    proc = subprocess.Popen([sys.executable, "-m", "dnpg.cli", "dashboard", str(run_dir), "--host", host, "--port",
+                             str(port), "--watch-pid", str(os.getpid())], stdout=fd, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                            start_new_session=True)
+    os.close(fd)
+    deadline = time.monotonic() + timeout
+    try:
+        while "?token=" not in (text := log.read_text()):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise UserError(f"dnpg dashboard did not start: "
+                                f"{text.strip().splitlines()[-1] if text.strip() else 'no answer'}")
+            time.sleep(0.05)
+    except BaseException:
+        proc.kill()
+        proc.wait(5)
+        raise
+    typer.echo(next(line for line in text.splitlines() if "?token=" in line).strip(), err=True)
+    return proc
 
 
 def print_summary(out: Path, s: dict) -> None:
@@ -182,7 +215,10 @@ def register(app: typer.Typer) -> None:
             listen: Optional[str] = typer.Option(None, "--listen", help="router endpoint, e.g. tcp/0.0.0.0:7447 "
                                                  "(default: tcp/127.0.0.1:<free port>)"),
             tls: bool = typer.Option(False, "--tls", help="TLS with a per-run CA: every link encrypted, every "
-                                     "process presents its own certificate (default endpoint tls/127.0.0.1:<free port>)")):
+                                     "process presents its own certificate (default endpoint tls/127.0.0.1:<free port>)"),
+            dashboard: bool = typer.Option(False, "--dashboard", help="a live web page of the run (dnpg dashboard)"),
+            dashboard_port: int = typer.Option(0, "--dashboard-port", help="with --dashboard (0: a free port)"),
+            dashboard_host: str = typer.Option("127.0.0.1", "--dashboard-host", help="with --dashboard")):
         """Run Algorithm 1 with one OS process per agent, an envserver, a coordinator and a Zenoh router."""
         from dnpg.msglog.recorder import check_record_options
         check_record_options(record, record_every)
@@ -190,7 +226,8 @@ def register(app: typer.Typer) -> None:
             from dnpg.net.endpoints import parse_endpoint
             parse_endpoint(listen)
         s = launch(scenario, out, set_ or [], progress=not quiet, record=record, record_every=record_every,
-                   chaos=chaos, chaos_kills=chaos_kills, auth=not no_auth, listen=listen, tls=tls)
+                   chaos=chaos, chaos_kills=chaos_kills, auth=not no_auth, listen=listen, tls=tls,
+                   dashboard=(dashboard_host, dashboard_port) if dashboard else None)
         print_summary(out, s)
 
     @app.command()

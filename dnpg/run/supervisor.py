@@ -152,6 +152,8 @@ class Supervisor:
     def _event(self, event: str, who: str, **fields) -> None:
         self.events.append({"round": self.k, "event": event, "process": who, **fields,
                             "at": round(time.time(), 3)})
+        with open(self.rd.path / "process_events.jsonl", "a") as f:  # live (summary.json has them at the end)
+            f.write(json.dumps(self.events[-1]) + "\n")
 
     # ---- what happens every tick --------------------------------------------------------------
     def poll(self, finished: bool) -> None:
