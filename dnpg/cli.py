@@ -101,6 +101,8 @@ def _register() -> None:
     _register_extras()
     from dnpg.experiments.scenario_gen import register as register_scenario  # dnpg scenario layered
     register_scenario(app)
+    from dnpg.dashboard.commands import register as register_dashboard  # dnpg dashboard, dnpg export tensorboard
+    register_dashboard(app)
 
 
 def run_command(args: list[str] | None = None) -> int:

@@ -41,6 +41,7 @@ def test_the_contracts_hold():
     ("dnpg/experiments/plan.py", "import dnpg.experiments.runner", "no import cycles"),
     ("envserver/sampler.py", "import coordinator.isolation", "never import each other"),
     ("dnpg/wire/routes.py", "import zenoh", "never touch the network"),
+    ("dnpg/run/launcher.py", "import dnpg.dashboard.state", "layers"),       # dnpg run starts it as a command
 ])
 def test_a_forbidden_import_breaks_its_contract(tree, module, line, contract):
     path = tree / module
