@@ -1,7 +1,7 @@
 """Consensus throughput: dnpg's critic-step loop against a raw Zenoh ring, side by side.
 
     python bench/consensus.py [--n 6 12] [--steps 2000] [--rounds 6] [--t-c 200] [--floor-parts] [--no-auth-too]
-                              [--tls-too]
+                              [--tls-too] [--dashboard-too]
 
 For each N, interleaved so that a change of load shows as a spread of the raw figures: (1) the raw ring
 of bench/raw_ring.py (N processes, each publishes its vector and waits for both neighbours' step-t
@@ -13,7 +13,8 @@ check, the critic step of agent.steps.CriticStep, the encoding of W_i(t+1) -- an
 agent's protocol state machine; with ``--floor-parts`` (5, 6) the floor with only its codec, only its
 critic step; with ``--no-auth-too`` (7) the same ``dnpg run --no-auth`` (what authentication and access
 control cost); with ``--tls-too`` (2b, right after (2)) the same ``dnpg run --tls`` (every link TLS
-with a per-run CA and client certificates: what encryption costs on top of auth + ACL). floor / raw is what the stack (torch, msgpack, the checks) costs; dnpg / floor is what
+with a per-run CA and client certificates: what encryption costs on top of auth + ACL); with ``--dashboard-too``
+(2c) the same ``dnpg run --dashboard`` with an SSE client reading its page's events (what watching costs). floor / raw is what the stack (torch, msgpack, the checks) costs; dnpg / floor is what
 dnpg's own glue costs. dnpg's steps/s is T_c / critic time of a round (median
 over rounds, round 0 excluded), read from the agents' reports; the ratio is against the mean of
 the two raw runs. RSS of every process is sampled while the run goes on. Prints one JSON object.
@@ -102,9 +103,12 @@ def cpu_per_step(cpu: dict, t_c: int) -> dict:
 def run_dnpg(n: int, rounds: int, t_c: int, tmp: Path, extra: tuple[str, ...] = ()) -> dict:
     scen, size = scenario_for(n, tmp)
     out = tmp / ("-".join([f"run-{n}", *(x.strip("-") for x in extra)]))
-    stop, peaks, cpu = threading.Event(), {}, {}
+    stop, peaks, cpu, sse = threading.Event(), {}, {}, {}
     th = threading.Thread(target=sample_rss, args=(out, stop, peaks, cpu, rounds), daemon=True)
     th.start()
+    if "--dashboard" in extra:  # --dashboard-too: a page open on the run's dashboard (bench/_dashboard_client.py)
+        from _dashboard_client import watch
+        threading.Thread(target=watch, args=(out, stop, sse), daemon=True).start()
     t0 = time.monotonic()
     try:
         p = subprocess.run([sys.executable, "-m", "dnpg.cli", "run", str(scen), "--out", str(out), "--quiet",
@@ -120,7 +124,7 @@ def run_dnpg(n: int, rounds: int, t_c: int, tmp: Path, extra: tuple[str, ...] = 
     rates = [t_c / r["critic_s"] for r in rows[1:] if r.get("critic_s")]
     return {"steps_per_s": statistics.median(rates), "rounds": rounds, "T_c": t_c, "payload_floats": size,
             "wall_s": time.monotonic() - t0, "rss_mb": {k: round(v, 1) for k, v in peaks.items()},
-            "cpu_ms_per_step": cpu_per_step(cpu, t_c)}
+            "cpu_ms_per_step": cpu_per_step(cpu, t_c), **({"dashboard_sse": sse} if sse else {})}
 
 
 def main() -> int:
@@ -131,6 +135,8 @@ def main() -> int:
     ap.add_argument("--t-c", type=int, default=200)
     ap.add_argument("--no-auth-too", action="store_true", help="also run dnpg without authentication / ACL")
     ap.add_argument("--tls-too", action="store_true", help="also run dnpg over TLS (dnpg run --tls)")
+    ap.add_argument("--dashboard-too", action="store_true", help="also run dnpg with its dashboard open "
+                    "(dnpg run --dashboard and an SSE client reading it)")
     ap.add_argument("--floor-parts", action="store_true", help="also the floor ring with only the codec and "
                     "only the critic step")
     a = ap.parse_args()
@@ -141,6 +147,8 @@ def main() -> int:
             raw1 = run_raw_ring(n=n, steps=a.steps, payload=size)
             dn = run_dnpg(n, a.rounds, a.t_c, Path(td))
             tls = run_dnpg(n, a.rounds, a.t_c, Path(td), ("--tls",)) if a.tls_too else None
+            board = run_dnpg(n, a.rounds, a.t_c, Path(td), ("--dashboard", "--dashboard-port", "0")) \
+                if a.dashboard_too else None
             raw2 = run_raw_ring(n=n, steps=a.steps, payload=size)
             floor = run_raw_ring(n=n, steps=a.steps, payload=size, floor_scenario=scen)
             raw = (raw1["steps_per_s"] + raw2["steps_per_s"]) / 2
@@ -160,6 +168,9 @@ def main() -> int:
             if tls is not None:
                 res[str(n)].update(dnpg_tls_steps_per_s=tls["steps_per_s"], ratio_tls=tls["steps_per_s"] / raw,
                                    tls_vs_tcp=tls["steps_per_s"] / dn["steps_per_s"], dnpg_tls=tls)
+            if board is not None:
+                res[str(n)].update(dnpg_dashboard_steps_per_s=board["steps_per_s"], ratio_dashboard=board["steps_per_s"] / raw,
+                                   dashboard_vs_plain=board["steps_per_s"] / dn["steps_per_s"], dnpg_dashboard=board)
             if a.no_auth_too:
                 na = run_dnpg(n, a.rounds, a.t_c, Path(td), ("--no-auth",))
                 res[str(n)].update(dnpg_no_auth_steps_per_s=na["steps_per_s"], ratio_no_auth=na["steps_per_s"] / raw)
