@@ -1,7 +1,8 @@
 """bench/consensus.py --dashboard-too: an SSE client on the dashboard of a ``dnpg run --dashboard``.
 
 :func:`watch` waits for RUN_DIR/logs/dashboard.log (the URL with its token), loads the page once, then reads
-/events until ``stop`` is set, counting events and bytes and sampling the dashboard process's CPU time.
+/events until ``stop`` is set, counting events and bytes and sampling the dashboard process's CPU time (in
+total, and since the page connected: its start-up happens before ``dnpg run`` starts any other process).
 """
 from __future__ import annotations
 
@@ -40,5 +41,7 @@ def watch(run_dir: Path, stop: threading.Event, got: dict) -> None:
                     got["cpu_s"] = sum(proc.cpu_times()[:2])
                 except psutil.Error:
                     pass
+                got.setdefault("cpu_s_at_connect", got["cpu_s"])  # start-up (imports, first read) before this
+                got["cpu_s_after_connect"] = round(got["cpu_s"] - got["cpu_s_at_connect"], 3)
     except (OSError, psutil.Error) as e:  # the run ended and the dashboard with it
         got.setdefault("ended", type(e).__name__)
