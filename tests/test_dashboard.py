@@ -247,10 +247,12 @@ def chrome(size: str = "1400,1700"):
     return webdriver.Chrome(options=o, service=Service(shutil.which("chromedriver") or "/usr/bin/chromedriver"))
 
 
-def dashboard_url(run_dir: Path, timeout: float = 60) -> tuple[str, int]:
+def dashboard_url(run_dir: Path, proc: subprocess.Popen, timeout: float = 60) -> tuple[str, int]:
     """The URL and pid that dnpg run --dashboard's dashboard wrote to RUN_DIR/logs/dashboard.log."""
     log = run_dir / "logs" / "dashboard.log"
-    wait_for(lambda: log.exists() and "?token=" in log.read_text(), timeout, "the dashboard's URL", interval=0.1)
+    wait_for(lambda: proc.poll() is not None or (log.exists() and "?token=" in log.read_text()), timeout,
+             "the dashboard's URL", interval=0.1)
+    assert proc.poll() is None, f"dnpg run exited {proc.returncode}: {proc.stderr.read()[-2000:]}"
     m = re.search(r"\(pid (\d+)\).*?(http://\S+)", log.read_text())
     assert oct(log.stat().st_mode & 0o777) == "0o600"  # it holds the token
     return m.group(2), int(m.group(1))
@@ -266,7 +268,7 @@ def test_live_run_in_chromium_kill_and_restart_agent_3(tmp_path):
     proc = start("run", str(SCENARIO), "--out", str(run_dir), "--set", "train.rounds=100000", "--set", "critic.T_c=20",
                  "--set", "runtime.resend_s=1.0", "--quiet", "--dashboard", "--dashboard-port", "0")
     try:
-        url, board = dashboard_url(run_dir)
+        url, board = dashboard_url(run_dir, proc)
         wait_for(lambda: metrics_rows(run_dir) >= 3, 120, "three rounds")
         base = url.split("/?token=")[0]
         assert _get(base + "/")[0] == 403 and _get(base + "/events")[0] == 403
