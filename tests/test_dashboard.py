@@ -289,6 +289,14 @@ def test_live_run_in_chromium_kill_and_restart_agent_3(tmp_path):
         wait(lambda: "restarted agent 3" in text("answers"), 20, "the restart's answer")
         wait(lambda: text("state-3") == "live" and text("live-count") == "6", 60, "agent 3 back, 6 live")
         wait(lambda: "rejoins" in text("timeline"), 30, "the rejoin in the timeline")
+        for i in (2, 5):  # isolate 2 and 5 from the page (until healed), then heal them
+            driver.find_element(By.ID, f"sel-{i}").click()
+        driver.find_element(By.ID, "isolate").click()
+        wait(lambda: "isolated agents 2, 5 from round" in text("answers"), 20, "the isolation's answer")
+        wait(lambda: text("state-2") == text("state-5") == "isolated", 30, "agents 2 and 5 isolated")
+        driver.find_element(By.ID, "heal").click()
+        wait(lambda: "healed agents 2, 5 from round" in text("answers"), 20, "the heal's answer")
+        wait(lambda: text("state-2") == text("state-5") == "live", 30, "agents 2 and 5 linked again")
         shot = tmp_path / "dashboard-live.png"
         driver.save_screenshot(str(shot))
         assert shot.stat().st_size > 10000
