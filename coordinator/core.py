@@ -118,7 +118,10 @@ class CoordCore(CoreBase):
         return k in self.round_live and set(self.round_live[k]) <= self.reports.get(k, {}).keys()
 
     def _maybe_next(self, now: float) -> list[Instruction]:
-        if self.round < self.K and self.pending_start is None and self._complete(self.round):
+        """Round k+1 starts once every Report(k) and Eval(k) are in: an Eval lost with a killed envserver stalls the
+        round, so it is re-requested (Resend), instead of leaving row k-1 unwritten while later rounds run on."""
+        k = self.round
+        if k < self.K and self.pending_start is None and self._complete(k) and (k in self.evals or k <= self.written):
             t = self.round_t[self.round]
             t[1] = now
             return self._start_round(self.round + 1, now)
@@ -158,7 +161,7 @@ class CoordCore(CoreBase):
         if msg.J is not None:
             self.last_J = msg.J
         self._progress(now)
-        return []
+        return self._maybe_next(now)
 
     def _conclude(self, out: list[Instruction], now: float) -> list[Instruction]:
         """Rows, then (at a round boundary or a fault event) Checkpoint and Status, the messages, then Finished + Stop."""

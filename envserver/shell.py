@@ -21,9 +21,11 @@ def envserver_main(run_dir: Path, connect: list[str], run: str | None = None, se
     setup_logging("envserver", 0)
     core = EnvCore(problem, run)
     ckpt = Checkpoints(run_dir, run, "envserver")
-    # the checkpoint holds what was published (after it was put): a restarted envserver can answer a Resend
+    # the checkpoint holds what it publishes, written before it is put (write-ahead): a restarted envserver resends
+    # what a Resend asks for even when it died between its checkpoint and its put
     node = Node(core, connect, run, max_bytes=pr.message_cap(problem), lease_ms=lease_ms(problem), extra_json5=auth,
-                on={Checkpoint: lambda ins: ckpt.write({"core": ins.state, "replay": node.replay})}, replay=True)
+                on={Checkpoint: lambda ins: ckpt.write({"core": ins.state, "replay": node.replay})}, replay=True,
+                write_ahead=True)
     state = ckpt.load()
     if state is not None:
         core.restore(state["core"])

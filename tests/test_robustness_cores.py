@@ -40,10 +40,15 @@ def kinds(outs):
     return [type(o.msg).__name__ for o in pubs(outs)]
 
 
+def evaluation(k: int) -> pr.Eval:
+    return pr.Eval(run=RUN, sender="env", round=k, J=-0.15, consensus_error=0.0, forward_prob=[0.5] * 6)
+
+
 def started(problem) -> tuple[CoordCore, Publish]:
-    """A coordinator to which every process has announced itself: round 0 is out."""
+    """A coordinator to which every process has announced itself: round 0 is out, and its Eval(0) is in."""
     c = CoordCore(problem, RUN)
     (start,) = pubs(announce(c, 0.0))
+    assert kinds(c.handle(evaluation(0), 0.0)) == []
     return c, start
 
 
@@ -56,6 +61,7 @@ def test_coordinator_drops_a_dead_agent_mid_round_and_rejoins_it_at_the_boundary
     assert kinds(out) == ["Live", "RoundStart"]
     assert out[0].msg.live == [1, 2, 4, 5, 6] and out[1].msg.round == 1 and out[1].msg.live == [1, 2, 4, 5, 6]
     assert kinds(c.agent_up(3, 0.3)) == []  # rejoins at the next boundary, not in round 1
+    c.handle(evaluation(1), 0.35)
     for i in (1, 2, 4, 5, 6):
         out = c.handle(report(i, 1), 0.4)
     assert kinds(out) == ["RoundStart"] and pubs(out)[0].msg.live == [1, 2, 3, 4, 5, 6]
@@ -150,6 +156,7 @@ def test_coordinator_isolate_heal_and_bad_requests(problem):
         out = pubs(c.handle(report(i, 0), 0.2))
     assert out[-1].msg.isolated == [2, 5]
     (ack,) = ctl("heal", [5])
+    c.handle(evaluation(1), 0.25)
     for i in range(1, 7):
         out = pubs(c.handle(report(i, 1), 0.3))
     assert out[-1].msg.round == 2 and out[-1].msg.isolated == [2]
@@ -261,7 +268,7 @@ def test_node_resend_republishes_the_rounds_messages_and_only_the_last_W(problem
             self.puts.append((key, pr.decode(payload)))
 
     node = Node.__new__(Node)  # no session: only the replay logic is under test
-    node.shell, node.replay, node.replay_W, node.resent = FakeShell(), [], deque(maxlen=3), 0
+    node.shell, node.replay, node.replay_W, node.resent, node.write_ahead = FakeShell(), [], deque(maxlen=3), 0, False
     keys = routes.Keys(RUN)
     W = problem.init.W0.numpy().tobytes()
     for k in range(3):
@@ -276,3 +283,46 @@ def test_node_resend_republishes_the_rounds_messages_and_only_the_last_W(problem
     got = [(m.kind, m.round, m.step) for _, m in node.shell.puts]
     assert got == [("theta", 1, 0), ("theta", 2, 0), ("W", 2, 47), ("W", 2, 48), ("W", 2, 49)]
     assert node.resent == 5
+
+
+def test_coordinator_starts_no_round_before_the_last_ones_evaluation(problem):
+    """Round k+1 waits for Eval(k) as well as every Report(k): an Eval lost with a killed envserver stalls the
+    round (and is re-requested) instead of leaving its row unwritten while later rounds run on."""
+    c = CoordCore(problem, RUN)
+    announce(c, 0.0)
+    for i in range(1, 7):
+        assert kinds(c.handle(report(i, 0), 0.1)) == []  # every report of round 0, no Eval(0) yet
+    out = c.handle(evaluation(0), 0.2)
+    assert kinds(out) == ["RoundStart"] and pubs(out)[0].msg.round == 1
+    for i in range(1, 7):
+        c.handle(report(i, 1), 0.3)
+    assert c.round == 1  # Eval(1) lost: round 2 waits ...
+    assert "Resend" in kinds(c.handle(Tick(), 0.3 + 10 * max(c.resend_s, 1.0)))  # ... and it is re-requested
+    assert pubs(c.handle(evaluation(1), 30.0))[-1].msg.round == 2
+
+
+def test_node_write_ahead_checkpoints_what_it_publishes_before_putting_it(problem):
+    """The envserver's node (write_ahead): the Publishes before a Checkpoint are in the replay it checkpoints, and
+    are put only after the checkpoint is written; a node without it puts at once."""
+    from collections import deque
+
+    from dnpg.net.node import Node
+
+    events = []
+
+    class FakeShell:
+        def put(self, key, payload):
+            events.append(("put", pr.decode(payload).kind))
+
+    for write_ahead in (True, False):
+        events.clear()
+        node = Node.__new__(Node)
+        node.shell, node.replay, node.replay_W, node.resent = FakeShell(), [], deque(maxlen=3), 0
+        node.write_ahead, node.core = write_ahead, None
+        node.on = {Checkpoint: lambda ins: events.append(("checkpoint", [k for k, _, _ in node.replay]))}
+        node._run([Publish(routes.Keys(RUN).eval, evaluation(3)), Checkpoint({}), Publish(routes.Keys(RUN).eval,
+                                                                                     evaluation(4))])
+        if write_ahead:
+            assert events == [("checkpoint", [3]), ("put", "eval"), ("put", "eval")]
+        else:
+            assert events == [("put", "eval"), ("checkpoint", [3]), ("put", "eval")]

@@ -27,7 +27,7 @@ from dnpg.errors import UserError
 from dnpg.net.transport import Shell, client_config, shm_pool_bytes
 from dnpg.wire import protocol as pr
 from dnpg.wire import routes
-from dnpg.wire.machine import Core, Defer, Finished, Instruction, Link, Malformed, Notice, Publish, Rejected, Tick, Token
+from dnpg.wire.machine import Checkpoint, Core, Defer, Finished, Instruction, Link, Malformed, Notice, Publish, Rejected, Tick, Token
 
 log = logging.getLogger("dnpg.node")
 
@@ -63,7 +63,7 @@ def check_connect(connect: list[str], auth: dict, role: str | None = None, ident
 class Node:
     def __init__(self, core: Core, connect: list[str], run: str, *, max_bytes: int = pr.MAX_MESSAGE_BYTES,
                  lease_ms: int | None = None, extra_json5: dict | None = None,
-                 on: dict[type, Callable] | None = None, replay: bool = False, w_keep: int = 2,
+                 on: dict[type, Callable] | None = None, replay: bool = False, w_keep: int = 2, write_ahead: bool = False,
                  watch_tokens: bool = False, tick_s: float = 0.1, per_thread: Callable[[], object] | None = None):
         torch.set_num_threads(1)
         # Zenoh delivers on its own threads, which need the GIL to hand a sample over: a short switch
@@ -79,6 +79,7 @@ class Node:
         self.done = threading.Event()
         self.replay: list[tuple[int, str, bytes]] | None = [] if replay else None  # (round, key, payload), no W
         self.replay_W: deque[tuple[int, str, bytes]] = deque(maxlen=max(1, w_keep))  # the last W_i(t) messages
+        self.write_ahead = write_ahead
         self.resent = 0
         self.link_up: bool | None = None
         # once in every thread that calls the core (Zenoh's delivery threads, the main thread's ticks), e.g. the
@@ -136,12 +137,27 @@ class Node:
                 self.pending.append(ev)
 
     def _run(self, instructions: list[Instruction]) -> None:
-        for ins in instructions:
+        # write-ahead (a role whose checkpoint keeps its replay): what comes before a Checkpoint is remembered, the
+        # checkpoint written, and only then put: a process killed in between resumes with it and resends it
+        last_ckpt = max((n for n, i in enumerate(instructions) if type(i) is Checkpoint), default=-1) \
+            if self.write_ahead else -1
+        held: list[tuple[str, bytes]] = []
+        for idx, ins in enumerate(instructions):
             if type(ins) is Publish:
                 payload = pr.encode(ins.msg)
-                self.shell.put(ins.key, payload)
                 if self.replay is not None:
                     self._remember(ins.msg.round, ins.key, payload, ins.msg.kind == "W")
+                if idx < last_ckpt:
+                    held.append((ins.key, payload))
+                else:
+                    self.shell.put(ins.key, payload)
+            elif type(ins) is Checkpoint and held:
+                handler = self.on.get(Checkpoint)
+                if handler is not None:
+                    handler(ins)
+                for key, payload in held:
+                    self.shell.put(key, payload)
+                held.clear()
             elif type(ins) is Rejected:
                 n = self.core.rejected.get(ins.reason, 0)
                 if n <= 20 or n % 1000 == 0:
