@@ -119,3 +119,32 @@ def actor_step(theta: torch.Tensor, theta0: torch.Tensor, grad: torch.Tensor, et
                radius: float) -> torch.Tensor:
     """theta_i(k+1) = Proj_{S_i,B^theta}(theta_i(k) + eta_a grad) (eq. 31)."""
     return nw.project_ball(theta + eta_a * grad, theta0, radius)
+
+
+
+# ---- exploration: an extension of the paper's actor step (tau_0 = 0: eq. theupdateofpolicyparameter exactly) -------
+def entropy_temperature(k: int, tau0: float, rounds: int) -> float:
+    """tau_k = tau_0 max(0, 1 - k / rounds): the temperature of round k, annealed linearly to 0 at round ``rounds``
+    (the entropy-regularised optimum tends to the unregularised one as tau -> 0, Mei et al. 2020)."""
+    if tau0 == 0.0 or k >= rounds:
+        return 0.0
+    return tau0 * (1.0 - k / rounds)
+
+
+def entropy_gradient(theta: torch.Tensor, Xa: torch.Tensor, valid: torch.Tensor, b_i: torch.Tensor,
+                     scale: float) -> torch.Tensor:
+    """(1/|B|) sum_b grad_theta_i H(pi_i(.|s_b)), H(pi_i(.|s)) = -sum_a pi_i(a|s) log pi_i(a|s), over the states of
+    the actor's batch: the gradient of agent i's own policy entropy (the entropy bonus of Williams & Peng 1991 and
+    Mnih et al. 2016), which the actor step adds with weight tau_k to its estimate of eq. (thesetimationofJpiTheta).
+
+    grad H = -sum_a pi_a (log pi_a + H) psi_i(s, a), from grad log pi_a = psi_i(s, a) - E_pi[psi_i] (eq.
+    theresultofnablalogpii) and sum_a pi_a grad log pi_a = 0; zero at the uniform policy. Only robot i's valid
+    actions count. Xa (B, A, d): robot i's features x_i(s_b, a') for every local action a'; valid (B, A).
+    Returns (m, d), the shape of theta_i.
+    """
+    f = nw.actor_logits(theta, Xa, b_i, scale)
+    logp = torch.log_softmax(f.masked_fill(~valid, -torch.inf), dim=-1).masked_fill(~valid, 0.0)
+    pi = logp.exp() * valid
+    H = -(pi * logp).sum(-1, keepdim=True)
+    w = -pi * (logp + H)  # (B, A): d H / d f_a, 0 on invalid actions
+    return torch.einsum("ba,bard->rd", w, nw.psi(theta, Xa, b_i, scale)) / Xa.shape[0]

@@ -105,7 +105,8 @@ class ModelConfig(_Section):
     m: int = Field(16, ge=1, description="neurons per block (the critic has m*N, each actor m)")
     p: float = Field(0.55, description="output scale exponent, (mN)^-p, with 1/2 < p < 1")
     B: float = Field(200.0, gt=0, description="projection radius; every block stays within B/sqrt(N) of its init")
-    features: str = Field("onehot", description="feature map phi_i(s, a_i) (registry in dnpg.model.features)")
+    features: str = Field("auto", description="feature map phi_i(s, a_i) (registry in dnpg.model.features); auto: "
+                          "onehot-centered while the critic's W_i (N x m x d floats) fits in 1 MiB, else onehot")
 
     @field_validator("p")
     @classmethod
@@ -133,6 +134,9 @@ class ActorConfig(_Section):
     warmup: int = Field(20, ge=0, description="rounds at the start with the critic step only (theta unchanged)")
     estimator: Literal["paper", "baseline"] = Field(
         "baseline", description="paper: Q_i * grad log pi_i; baseline: subtract E_{a_i'~pi_i} Q_i(s, a_i', a_-i)")
+    entropy: float = Field(0.01, ge=0, description="tau_0, initial temperature of the entropy bonus tau_k grad H(pi_i) "
+                           "added to the actor gradient (0: the paper's actor step exactly; docs/learning.md)")
+    entropy_rounds: int = Field(300, ge=1, description="rounds over which tau_k anneals linearly from tau_0 to 0")
 
 
 class TopologyConfig(_Section):
