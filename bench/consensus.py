@@ -41,13 +41,18 @@ from raw_ring import run_raw_ring  # noqa: E402
 
 
 def scenario_for(n: int, tmp: Path) -> tuple[Path, int]:
-    """The paper's 3-2-1 network with n robots (starts b1 b2 b3 repeated); returns (file, |W_i|)."""
+    """The paper's 3-2-1 network with n robots (starts b1 b2 b3 repeated); returns (file, |W_i|).
+
+    A throughput bench: the feature map is pinned to ``onehot`` (d = 6n + 3), the payload its history was measured
+    with; the built-in ``auto`` would pick ``onehot-centered`` up to n = 24 (larger W_i) and ``onehot`` at 48."""
     starts = [["b1", "b2", "b3"][k % 3] for k in range(n)]
     text = f"""[env]
 nodes = ["b1", "b2", "b3", "c1", "c2", "d"]
 edges = [["b1", "c1"], ["b2", "c1"], ["b2", "c2"], ["b3", "c2"], ["c1", "d"], ["c2", "d"]]
 destination = "d"
 starts = {json.dumps(starts)}
+[model]
+features = "onehot"
 [topology]
 kind = "ring"
 """

@@ -62,3 +62,43 @@ def test_onehot_centered_keeps_an_active_actor_neuron_at_every_state(problem):
     assert (Xs @ theta.T <= 0).all()
     f = nw.actor_logits(theta, Xs, q.init.b[0], q.init.scale)
     assert (f == 0).all()
+
+
+def _layered_321(n: int, m: int = 16, features: str | None = None):
+    """The 3-2-1 network with n robots (starts b1 b2 b3 repeated: bench/consensus.py and bench/scale.py's world),
+    only [env] (and model.m) as a user would write it."""
+    from dnpg.model.config import scenario_from_dict
+    from dnpg.model.problem import Problem
+    env = {"nodes": ["b1", "b2", "b3", "c1", "c2", "d"],
+           "edges": [["b1", "c1"], ["b2", "c1"], ["b2", "c2"], ["b3", "c2"], ["c1", "d"], ["c2", "d"]],
+           "destination": "d", "starts": [["b1", "b2", "b3"][k % 3] for k in range(n)]}
+    model = {"m": m} | ({"features": features} if features else {})
+    return Problem(scenario_from_dict({"env": env, "model": model}, "test"))
+
+
+def test_auto_features_rule_from_the_worlds_size(problem):
+    """model.features = "auto" (the default): onehot-centered while W_i = N x m x d_centered floats fits in 1 MiB
+    (2^17 floats), else onehot. The shipped networks get onehot-centered; the 48-robot world of bench/scale.py gets
+    onehot (48 x 16 x 480 = 368,640 centered floats would not fit); the bound is inclusive and m counts."""
+    from dnpg.model.features import AUTO_MAX_W_FLOATS
+    assert AUTO_MAX_W_FLOATS == 2 ** 17
+    for name in ("path-1-1", "path-3-2-1", "path-4-3-1"):
+        p = problem(name)
+        assert p.scenario.model.features == "auto" and p.feature_name == "onehot-centered", name
+    for n, want in ((6, "onehot-centered"), (12, "onehot-centered"), (24, "onehot-centered"), (48, "onehot")):
+        p = _layered_321(n)
+        assert p.feature_name == want, n
+        assert p.d == feature_dim(want, p.world)
+    d_c = feature_dim("onehot-centered", _layered_321(6).world)  # 60
+    m_max = AUTO_MAX_W_FLOATS // (6 * d_c)  # 364: 6 x 364 x 60 = 131,040 floats
+    assert _layered_321(6, m_max).feature_name == "onehot-centered"
+    assert _layered_321(6, m_max + 1).feature_name == "onehot"
+    assert _layered_321(48, features="onehot-centered").feature_name == "onehot-centered"  # a named map is kept
+
+
+def test_unknown_feature_map_is_one_line_exit_2(tmp_path):
+    from tests.e2e import dnpg
+    p = dnpg("sim", "scenarios/path-1-1.toml", "--out", str(tmp_path / "x"), "--set", "model.features=fancy",
+             check=False, timeout=60)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and len(lines) == 1 and "fancy" in lines[0] and "auto" in lines[0]

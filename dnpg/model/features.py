@@ -105,6 +105,21 @@ def onehot_centered(world: World, states: np.ndarray, actions: np.ndarray) -> np
     return x.reshape(b, n, n_pairs * a_max)
 
 
+AUTO = "auto"
+AUTO_MAX_W_FLOATS = 2 ** 17  # 1 MiB of float64: the largest critic parameter W_i for which "auto" is onehot-centered
+
+
+def resolve(name: str, world: World, m: int) -> str:
+    """The feature map a scenario's ``model.features`` names; ``"auto"`` is decided from the world's size:
+    ``onehot-centered`` while its critic parameter W_i (N x m x d floats) is at most ``AUTO_MAX_W_FLOATS``
+    (1 MiB), else ``onehot``, whose d = N|V| + A_max grows slower (the 48-robot runs of bench/scale.py
+    only fit with it)."""
+    if name != AUTO:
+        return name
+    return "onehot-centered" if world.n_agents * m * feature_dim("onehot-centered", world) <= AUTO_MAX_W_FLOATS \
+        else "onehot"
+
+
 def features(name: str, world: World, states: np.ndarray, actions: np.ndarray) -> torch.Tensor:
     """(B, N, d) float64 torch tensor of phi_j(s_b, a_b,j) for every robot j."""
     try:

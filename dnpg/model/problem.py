@@ -6,7 +6,7 @@ from functools import cached_property
 
 from dnpg.model import networks as nw
 from dnpg.model.config import Scenario
-from dnpg.model.features import feature_dim, names
+from dnpg.model.features import AUTO, feature_dim, names, resolve
 from dnpg.errors import UserError
 from dnpg.model.rng import stream
 from dnpg.model.world import PathNetwork
@@ -24,14 +24,16 @@ class Problem:
     def n(self) -> int:
         return self.scenario.n_agents
 
-    @property
+    @cached_property
     def feature_name(self) -> str:
-        return self.scenario.model.features
+        """The feature map in use: ``model.features``, with ``"auto"`` resolved from the world's size."""
+        name = self.scenario.model.features
+        if name != AUTO and name not in names():
+            raise UserError(f"model.features: unknown feature map {name!r} (known: {AUTO}, {', '.join(names())})")
+        return resolve(name, self.world, self.scenario.model.m)
 
     @cached_property
     def d(self) -> int:
-        if self.feature_name not in names():
-            raise UserError(f"model.features: unknown feature map {self.feature_name!r} (known: {', '.join(names())})")
         return feature_dim(self.feature_name, self.world)
 
     @cached_property
