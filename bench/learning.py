@@ -1,17 +1,25 @@
-"""Learning benchmark: DNPG (both actor estimators) and the centralized baseline, JSON out.
+"""Learning benchmark: DNPG with the built-in defaults, the paper's algorithm and the centralized baseline, JSON out.
 
-    python bench/learning.py [--seeds 5] [--jobs 2] [--scenarios path-1-1 path-3-2-1]
-                             [--estimators baseline paper] [--set section.key=value ...]
+    python bench/learning.py [--seeds 10] [--first-seed 0] [--jobs 2] [--scenarios path-1-1 path-3-2-1 FILE ...]
+                             [--methods dnpg paper central] [--set section.key=value ...]
 
-Every run is a real ``dnpg sim`` / ``dnpg baseline`` subprocess with the scenario file's own
-defaults (plus any --set), ``--jobs`` at a time. Reports per scenario and estimator the gap
-(J* - J_final)/(J* - J_initial) of every seed, their median, J_final and wall time, and the
-baseline's gap and wall time; ``target_met`` is median gap <= 5% and every run under 120 s.
+Every run is a real ``dnpg sim`` / ``dnpg baseline`` subprocess (``nice -n --nice``), ``--jobs`` at a time, on
+the scenario file as it is (the shipped files carry no learning settings: every run gets the built-in defaults),
+plus any --set. Methods:
+
+* ``dnpg``: the built-in defaults, exploration included (actor.entropy, docs/learning.md);
+* ``paper``: the same defaults with the exploration off (``actor.entropy = 0``): the paper's actor step;
+* ``central``: ``dnpg baseline``, the centralized exact softmax PG (deterministic: one run per scenario).
+
+Per scenario and method: the gap (J* - J_final)/(J* - J_initial) of every seed, their median and worst, J_final,
+the wall time of every run, the gap after every 250 rounds, and ``target_met`` = worst gap <= 2% and median gap
+<= 0.5% and every run under 120 s. While /tmp/dnpg-quiet exists (someone is benchmarking) no new run starts.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -21,11 +29,16 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+QUIET = Path("/tmp/dnpg-quiet")
+TARGET = {"worst_gap": 0.02, "median_gap": 0.005, "wall_s": 120.0}
+PAPER = ["actor.entropy=0"]  # the paper's actor step (eq. 31): no exploration term
 
 
-def _run(cmd: list[str], out: Path) -> dict:
-    p = subprocess.run([sys.executable, "-m", "dnpg.cli", *cmd, "--out", str(out), "--quiet"], cwd=ROOT,
-                       capture_output=True, text=True, timeout=3600)
+def _run(cmd: list[str], out: Path, nice: int) -> dict:
+    while QUIET.exists():  # the lead is benchmarking: start nothing new
+        time.sleep(60)
+    p = subprocess.run(["nice", "-n", str(nice), sys.executable, "-m", "dnpg.cli", *cmd, "--out", str(out), "--quiet"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=3600)
     if p.returncode != 0:
         return {"error": p.stderr.strip()[-500:]}
     s = json.loads((out / "summary.json").read_text())
@@ -33,58 +46,82 @@ def _run(cmd: list[str], out: Path) -> dict:
     return s
 
 
-def _gap_at(out: Path, s: dict) -> dict:
-    """The gap after every 500 rounds (from the J column of metrics.jsonl; J after round k is row k's)."""
+def _gap_at(out: Path, s: dict, every: int = 250) -> dict:
+    """The gap after every ``every`` rounds (from the J column of metrics.jsonl; J after round k is row k's)."""
     J0, Js = s.get("J_initial"), s.get("J_star")
     if J0 is None or Js is None or Js == J0:
         return {}
     got = {}
     for line in open(out / "metrics.jsonl"):
         r = json.loads(line)
-        if (r["round"] + 1) % 500 == 0 and r.get("J") is not None:
+        if (r["round"] + 1) % every == 0 and r.get("J") is not None:
             got[str(r["round"] + 1)] = (Js - r["J"]) / (Js - J0)
     return got
 
 
+def _scenario_file(name: str) -> Path:
+    f = Path(name)
+    return f if f.suffix == ".toml" else ROOT / "scenarios" / f"{name}.toml"
+
+
+def _entry(runs: list[dict], seeds: list[int]) -> dict:
+    ok = [(s, r) for s, r in zip(seeds, runs) if "error" not in r and r.get("gap") is not None]
+    gaps = [r["gap"] for _, r in ok]
+    walls = [r["wall_s"] for _, r in ok]
+    med, worst = (statistics.median(gaps), max(gaps)) if gaps else (None, None)
+    return {
+        "rounds": ok[0][1]["rounds"] if ok else None, "seeds": [s for s, _ in ok],
+        "gaps": gaps, "median_gap": med, "worst_gap": worst,
+        "J_final": [r["J_final"] for _, r in ok], "wall_s": walls, "max_wall_s": max(walls, default=None),
+        "gap_at": [r.get("gap_at", {}) for _, r in ok],
+        "errors": [r["error"] for r in runs if "error" in r],
+        "target_met": bool(gaps) and len(ok) == len(runs) and worst <= TARGET["worst_gap"]
+        and med <= TARGET["median_gap"] and max(walls) < TARGET["wall_s"],
+    }
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--scenarios", nargs="+", default=["path-1-1", "path-3-2-1"])
-    ap.add_argument("--estimators", nargs="+", default=["baseline", "paper"])
+    ap.add_argument("--nice", type=int, default=15)
+    ap.add_argument("--scenarios", nargs="+", default=["path-1-1", "path-3-2-1"],
+                    help="shipped scenario names or scenario files")
+    ap.add_argument("--methods", nargs="+", default=["dnpg", "paper", "central"], choices=["dnpg", "paper", "central"])
     ap.add_argument("--set", dest="sets", action="append", default=[])
     a = ap.parse_args()
     extra = [x for s in a.sets for x in ("--set", s)]
+    seeds = list(range(a.first_seed, a.first_seed + a.seeds))
     t0 = time.monotonic()
+    load0 = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="dnpg-learn-") as td:
         jobs = {}
         with ThreadPoolExecutor(a.jobs) as pool:
             for sc in a.scenarios:
-                f = f"scenarios/{sc}.toml"
-                jobs[(sc, "central", 0)] = pool.submit(_run, ["baseline", f, *extra], Path(td, f"{sc}-central"))
-                for est in a.estimators:
-                    for seed in range(a.seeds):
-                        cmd = ["sim", f, "--set", f"train.seed={seed}", "--set", f"actor.estimator={est}", *extra]
-                        jobs[(sc, est, seed)] = pool.submit(_run, cmd, Path(td, f"{sc}-{est}-{seed}"))
+                f = str(_scenario_file(sc))
+                if "central" in a.methods:
+                    jobs[(sc, "central", 0)] = pool.submit(_run, ["baseline", f, *extra], Path(td, f"{Path(f).stem}-c"),
+                                                           a.nice)
+                for method in [m for m in a.methods if m != "central"]:
+                    for seed in seeds:
+                        sets = [x for s in (PAPER if method == "paper" else []) for x in ("--set", s)]
+                        cmd = ["sim", f, "--set", f"train.seed={seed}", *extra, *sets]
+                        jobs[(sc, method, seed)] = pool.submit(_run, cmd, Path(td, f"{Path(f).stem}-{method}-{seed}"),
+                                                               a.nice)
         res = {k: v.result() for k, v in jobs.items()}
-    out: dict = {"seeds": a.seeds, "overrides": a.sets, "wall_s": time.monotonic() - t0, "scenarios": {}}
+    out: dict = {"seeds": seeds, "overrides": a.sets, "jobs": a.jobs, "target": TARGET, "wall_s": time.monotonic() - t0,
+                 "load_average_start": load0, "load_average_end": os.getloadavg(), "scenarios": {}}
     for sc in a.scenarios:
-        c = res[(sc, "central", 0)]
-        entry = {"J_star": c.get("J_star"), "centralized": {k: c.get(k) for k in ("gap", "J_final", "wall_s", "rounds")}}
-        for est in a.estimators:
-            runs = [res[(sc, est, s)] for s in range(a.seeds)]
-            ok = [r for r in runs if "error" not in r]
-            gaps = [r["gap"] for r in ok]
-            walls = [r["wall_s"] for r in ok]
-            entry[est] = {
-                "rounds": ok[0]["rounds"] if ok else None,
-                "gaps": gaps, "median_gap": statistics.median(gaps) if gaps else None,
-                "J_final": [r["J_final"] for r in ok], "wall_s": walls, "max_wall_s": max(walls, default=None),
-                "gap_at": [r.get("gap_at", {}) for r in ok],
-                "errors": [r["error"] for r in runs if "error" in r],
-                "target_met": bool(gaps) and len(ok) == len(runs) and statistics.median(gaps) <= 0.05
-                and max(walls) < 120,
-            }
+        entry: dict = {}
+        for method in a.methods:
+            if method == "central":
+                c = res[(sc, "central", 0)]
+                entry["central"] = {**_entry([c], [0]), "seeds": "deterministic (one run)"}
+            else:
+                entry[method] = _entry([res[(sc, method, s)] for s in seeds], seeds)
+        got = [r for (s, _, _), r in res.items() if s == sc and "error" not in r]
+        entry["J_star"] = got[0].get("J_star") if got else None
         out["scenarios"][sc] = entry
     print(json.dumps(out, indent=2))
     return 0
