@@ -1,6 +1,6 @@
 """``dnpg experiment paper`` at a tiny budget and ``dnpg plot``: files exist, are complete, bad input is one line.
 
-The experiment runs once per module (--quick --rounds 2 --seeds 1: 12 real subprocess runs, two at
+The experiment runs once per module (--quick --rounds 2 --seeds 1: 14 real subprocess runs, two at
 a time); the plot tests draw its run directories, so no extra simulation is started.
 """
 from __future__ import annotations
@@ -25,7 +25,7 @@ if not DNPG.exists():
 FIGURES = ["fig-1-1-dnpg-vs-central.png", "fig-1-1-forward-prob.png", "fig-1-1-batch.png",
            "fig-3-2-1-dnpg-vs-central.png", "fig-3-2-1-forward-prob.png", "fig-3-2-1-batch.png",
            "fig-3-2-1-isolation.png"]
-CONFIG_LABELS = 12  # 2 centralized + 2 DNPG + 3 + 3 |B| ablations + 2 isolations
+CONFIG_LABELS = 14  # 2 centralized + 2 DNPG (paper) + 2 exploring DNPG + 3 + 3 |B| ablations + 2 isolations
 
 
 def dnpg(args: list[str], timeout: float = 600) -> subprocess.CompletedProcess:
@@ -86,7 +86,15 @@ def test_experiment_writes_every_figure_and_the_table(tiny):
     assert len(res["configs"]) == CONFIG_LABELS and all(c["runs"] == 1 for c in res["configs"])
     assert all(c["rounds"] == 2 and len(c["J_final"]) == 1 for c in res["configs"])
     assert {"batch_1-1", "batch_3-2-1", "isolation_3-2-1"} <= set(res["claims"])
-    assert res["meta"]["finished"] == res["meta"]["planned"] == 12
+    assert res["meta"]["finished"] == res["meta"]["planned"] == 14
+    assert "DNPG + exploration (built-in defaults)" in md
+    # the paper's figures and rows run the paper's actor step; the exploring DNPG the built-in defaults as they are
+    import tomllib
+    for net in ("path-1-1", "path-3-2-1"):
+        for tag, want in (("dnpg-K2", 0.0), ("dnpg-explore-K2", 0.01), ("dnpg-B8-K2", 0.0)):
+            d = out / net / tag / "seed0"
+            if d.exists():
+                assert tomllib.loads((d / "config.toml").read_text())["actor"]["entropy"] == want, (net, tag)
     # every run is its own directory with a complete summary, made by the real subprocess
     for c in res["configs"]:
         assert c["J_final"][0] is not None and c["J_star"] is not None
@@ -99,7 +107,7 @@ def test_experiment_reuses_finished_runs(tiny):
     before = summary.stat().st_mtime_ns
     p = dnpg(args)
     assert p.returncode == 0, p.stderr[-2000:]
-    assert "12 already finished (reused), 0 to run" in p.stdout
+    assert "14 already finished (reused), 0 to run" in p.stdout
     assert summary.stat().st_mtime_ns == before
 
 
@@ -163,7 +171,8 @@ def test_experiment_only_main_runs_the_headline_configurations(tmp_path):
              timeout=600)
     assert p.returncode == 0, p.stderr
     runs = sorted(str(d.relative_to(out)) for d in out.glob("path-*/*") if d.is_dir())
-    assert runs == ["path-1-1/central-K2", "path-1-1/dnpg-K2", "path-3-2-1/central-K2", "path-3-2-1/dnpg-K2"]
+    assert runs == ["path-1-1/central-K2", "path-1-1/dnpg-K2", "path-1-1/dnpg-explore-K2", "path-3-2-1/central-K2",
+                    "path-3-2-1/dnpg-K2", "path-3-2-1/dnpg-explore-K2"]
     assert (out / "results.md").stat().st_size > 0 and json.loads((out / "plan.json").read_text())["only"] == "main"
     bad = tmp_path / "bad"
     p = dnpg(["experiment", "paper", "--only", "ablations", "--out", bad], timeout=60)

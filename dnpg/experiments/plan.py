@@ -5,12 +5,14 @@
 The configurations (``paper_configs``), each over seeds 0..N-1 (the centralized baseline is
 deterministic: one run):
 
-* path-1-1 and path-3-2-1: DNPG with the scenario file's settings against the centralized exact
-  softmax policy gradient (Mei et al. 2020) -- J and ||grad J|| versus running time, and the
-  forward-move probabilities at the start nodes at iterations 0, K/4, K/2, 3K/4, K (K = 4000:
-  0, 1000, ..., 4000 as in the paper);
-* |B| = actor.batch ablations: 4, 6, 8 on 1-1; 8, 10, 20 on 3-2-1;
-* isolated agents {1,4} and {2,5} on 3-2-1 (topology.isolate), against no isolation.
+* path-1-1 and path-3-2-1: DNPG (the paper's algorithm: the built-in defaults with the exploration
+  term off, ``actor.entropy = 0``) against the centralized exact softmax policy gradient (Mei et al.
+  2020) -- J and ||grad J|| versus running time, and the forward-move probabilities at the start
+  nodes at iterations 0, K/4, K/2, 3K/4, K (K = 4000: 0, 1000, ..., 4000 as in the paper); the
+  exploring DNPG (the built-in defaults as they are, docs/learning.md) is an extra curve and table
+  row of this headline comparison;
+* |B| = actor.batch ablations: 4, 6, 8 on 1-1; 8, 10, 20 on 3-2-1 (the paper's algorithm);
+* isolated agents {1,4} and {2,5} on 3-2-1 (topology.isolate), against no isolation (the paper's algorithm).
 
 Every run is a ``dnpg sim`` (``dnpg run`` with --distributed) or ``dnpg baseline`` subprocess in
 its own directory DIR/<scenario>/<config>-K<rounds>/seed<s>, at most --jobs at a time. A run
@@ -46,6 +48,7 @@ class Config:
     label: str
     batch: int | None = None      # actor.batch override (None: the scenario file's |B|)
     isolate: tuple[int, ...] = ()
+    explore: bool = False         # keep the defaults' exploration term (False: actor.entropy = 0, the paper's step)
 
     @property
     def headline(self) -> bool:
@@ -56,15 +59,17 @@ class Config:
     def tag(self) -> str:
         if self.method == "central":
             return "central"
-        return "dnpg" + (f"-B{self.batch}" if self.batch else "") + \
+        return "dnpg" + ("-explore" if self.explore else "") + (f"-B{self.batch}" if self.batch else "") + \
             (f"-iso{'-'.join(map(str, self.isolate))}" if self.isolate else "")
 
 
 def paper_configs() -> list[Config]:
     c = [Config("p11-central", "path-1-1", "central", "centralized exact PG"),
-         Config("p11-dnpg", "path-1-1", "dnpg", "DNPG (scenario |B|)"),
+         Config("p11-dnpg", "path-1-1", "dnpg", "DNPG, paper's actor step"),
+         Config("p11-explore", "path-1-1", "dnpg", "DNPG + exploration (built-in defaults)", explore=True),
          Config("p321-central", "path-3-2-1", "central", "centralized exact PG"),
-         Config("p321-dnpg", "path-3-2-1", "dnpg", "DNPG (scenario |B|)")]
+         Config("p321-dnpg", "path-3-2-1", "dnpg", "DNPG, paper's actor step"),
+         Config("p321-explore", "path-3-2-1", "dnpg", "DNPG + exploration (built-in defaults)", explore=True)]
     c += [Config(f"p11-B{b}", "path-1-1", "dnpg", f"DNPG |B|={b}", batch=b) for b in (4, 6, 8)]
     c += [Config(f"p321-B{b}", "path-3-2-1", "dnpg", f"DNPG |B|={b}", batch=b) for b in (8, 10, 20)]
     c += [Config("p321-iso14", "path-3-2-1", "dnpg", "DNPG, agents {1,4} isolated", isolate=(1, 4)),
@@ -97,6 +102,8 @@ class Job:
                 "--out", str(out / self.rel), "--quiet", "--set", f"train.rounds={self.rounds}"]
         if c.method == "dnpg":
             args += ["--set", f"train.seed={self.seed}"]
+            if not c.explore:
+                args += ["--set", "actor.entropy=0"]  # the paper's actor step (eq. 31)
         if c.batch is not None:
             args += ["--set", f"actor.batch={c.batch}"]
         if c.isolate:

@@ -141,13 +141,15 @@ def summarize(configs: list[Config], runs: dict[str, list[RunData]], rounds: int
 
 # ---------------------------------------------------------------- figures
 
-def fig_vs_central(plt, runs, dnpg: Config, central: Config, path: Path) -> bool:
+def fig_vs_central(plt, runs, dnpg: Config, central: Config, path: Path, explore: Config | None = None) -> bool:
     d, c = runs[dnpg.key], runs[central.key]
-    if not d and not c:
+    e = runs[explore.key] if explore is not None else []
+    if not d and not c and not e:
         return False
     fig, (aT, aG, aI) = plt.subplots(1, 3, figsize=(15, 4.6), dpi=DPI, layout="constrained")
-    star = (d or c)[0].J_star
-    for rs, colour, label in ((d, "C0", "DNPG"), (c, "C3", "centralized exact PG")):
+    star = (d or c or e)[0].J_star
+    for rs, colour, label in ((d, "C0", "DNPG (paper)"), (e, "C2", "DNPG + exploration"),
+                              (c, "C3", "centralized exact PG")):
         if not rs:
             continue
         it, wall, J = _stack(rs)
@@ -244,7 +246,7 @@ def figures(out: Path, configs: list[Config], runs, rounds: int) -> list[Path]:
     made = []
     for net, p in (("1-1", "p11"), ("3-2-1", "p321")):
         d, c = by[f"{p}-dnpg"], by[f"{p}-central"]
-        if fig_vs_central(plt, runs, d, c, fd / f"fig-{net}-dnpg-vs-central.png"):
+        if fig_vs_central(plt, runs, d, c, fd / f"fig-{net}-dnpg-vs-central.png", by.get(f"{p}-explore")):
             made.append(fd / f"fig-{net}-dnpg-vs-central.png")
         if fig_policy(plt, runs, d, c, rounds, fd / f"fig-{net}-forward-prob.png"):
             made.append(fd / f"fig-{net}-forward-prob.png")

@@ -185,8 +185,8 @@ def paper(out: Path = typer.Option(..., "--out", help="experiment directory (run
                                                f"{FULL_ROUNDS}; --quick: {QUICK_ROUNDS}); tests use a tiny one"),
           report_only: bool = typer.Option(False, "--report-only", help="run nothing: figures and tables from the "
                                            "runs that finished so far"),
-          only: str = typer.Option("all", "--only", help="all, or main: only the centralized baseline and DNPG with "
-                                   "the scenario files' settings (the headline comparison and the forward "
+          only: str = typer.Option("all", "--only", help="all, or main: only the centralized baseline, DNPG (the paper's "
+                                   "actor step) and the exploring DNPG (the headline comparison and the forward "
                                    "probabilities; no |B| ablation, no isolation)"),
           progress_every: float = typer.Option(30.0, "--progress-every", min=0.5, help="seconds between progress lines")):
     """The paper's Section VI: DNPG vs centralized, forward probabilities, |B| ablations, isolated agents."""

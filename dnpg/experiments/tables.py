@@ -68,11 +68,14 @@ def claims(rows: list[dict], rounds: int) -> dict:
     by = {r["key"]: r for r in rows}
     out = {}
     for net, p in (("1-1", "p11"), ("3-2-1", "p321")):
-        d, c = by.get(f"{p}-dnpg"), by.get(f"{p}-central")
+        d, c, e = by.get(f"{p}-dnpg"), by.get(f"{p}-central"), by.get(f"{p}-explore")
         if not d or not c:
             continue
         out[f"near_centralized_{net}"] = {
             "dnpg_median_gap": _med(d["gap"]), "central_gap": _med(c["gap"]),
+            "explore_median_gap": _med(e["gap"]) if e else None,
+            "explore_worst_gap": max((g for g in e["gap"] if g is not None), default=None) if e else None,
+            "dnpg_worst_gap": max((g for g in d["gap"] if g is not None), default=None),
             "dnpg_mean_J_final": _mean(d["J_final"]), "central_J_final": _med(c["J_final"]),
             "target_median_gap_le_5pct": (_med(d["gap"]) is not None and _med(d["gap"]) <= 0.05),
             "dnpg_runs": d["runs"]}
@@ -101,7 +104,9 @@ def _claim_lines(cl: dict, fwd: dict) -> list[str]:
         L.append(f"* **{net}, DNPG ends close to the centralized value**: DNPG median gap {_f(a['dnpg_median_gap'], '{:.2%}')} "
                  f"(mean final J {_f(a['dnpg_mean_J_final'])}, {a['dnpg_runs']} runs) vs centralized gap "
                  f"{_f(a['central_gap'], '{:.2%}')} (J {_f(a['central_J_final'])}); target median gap <= 5%: "
-                 f"**{'met' if a['target_median_gap_le_5pct'] else 'not met'}**.")
+                 f"**{'met' if a['target_median_gap_le_5pct'] else 'not met'}**. Worst seed: "
+                 f"{_f(a['dnpg_worst_gap'], '{:.2%}')}; the exploring DNPG (docs/learning.md): median "
+                 f"{_f(a['explore_median_gap'], '{:.2%}')}, worst {_f(a['explore_worst_gap'], '{:.2%}')}.")
         L.append(f"* **{net}, DNPG is faster per iteration**: {_f(s['dnpg_s'], '{:.4f}')} s/iteration (DNPG) vs "
                  f"{_f(s['central_s'], '{:.4f}')} s (centralized): **{'yes' if s['dnpg_faster_per_iteration'] else 'no'}**. "
                  f"Time to 95% of the centralized improvement: DNPG median {_f(t['dnpg_median_s'], '{:.1f} s')} "
