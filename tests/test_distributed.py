@@ -36,6 +36,22 @@ def test_run_equals_sim_bitwise(tmp_path, scenario):
     assert all(not alive(p["pid"]) for p in procs)
 
 
+def test_run_equals_sim_bitwise_while_exploring(tmp_path):
+    """With the actor stepping from round 2 and the entropy bonus on (the defaults' exploration, tau_k > 0), dnpg run
+    equals dnpg sim bit for bit (the term uses only theta_i and the round's batch); the term changes the result."""
+    sets = ["--set", "train.rounds=8", "--set", "actor.warmup=2", "--set", "critic.T_c=20"]
+    run_dir, sim_dir, off_dir = tmp_path / "run", tmp_path / "sim", tmp_path / "off"
+    try:
+        dnpg("run", "scenarios/path-3-2-1.toml", "--out", str(run_dir), *sets, "--quiet")
+    finally:
+        kill_all(run_dir)
+    dnpg("sim", "scenarios/path-3-2-1.toml", "--out", str(sim_dir), *sets, "--quiet")
+    dnpg("sim", "scenarios/path-3-2-1.toml", "--out", str(off_dir), *sets, "--set", "actor.entropy=0", "--quiet")
+    run_s, sim_s, off_s = (json.loads((d / "summary.json").read_text()) for d in (run_dir, sim_dir, off_dir))
+    assert run_s["digests"] == sim_s["digests"] and run_s["J_final"] == sim_s["J_final"]
+    assert all(sim_s["digests"][i]["theta"] != off_s["digests"][i]["theta"] for i in sim_s["digests"])
+
+
 def test_sigint_mid_round_leaves_no_process(tmp_path):
     """SIGINT on dnpg run mid-run stops every child within 5 s; none of its PIDs survive."""
     run_dir = tmp_path / "run"
