@@ -367,7 +367,8 @@ class AgentCore(CoreBase):
         g = steps.actor_gradient(self.i, self.theta, W_out, X, Xa, valid, torch.from_numpy(ba), self.init,
                                  sc.actor.estimator)
         if rs.k >= sc.actor.warmup:  # warm-up rounds evaluate the initial policy only
-            tau = steps.entropy_temperature(rs.k, sc.actor.entropy, sc.actor.entropy_rounds)
+            tau = steps.entropy_temperature(rs.k, sc.actor.entropy,
+                                            steps.entropy_rounds(sc.train.rounds, sc.actor.entropy_anneal))
             if tau > 0.0:  # the exploration term (an extension; 0 = eq. 31 exactly): theta_i and the batch only
                 g = g + tau * steps.entropy_gradient(self.theta, Xa[:, self.i - 1], valid[:, self.i - 1],
                                                      self.init.b[self.i - 1], self.init.scale)

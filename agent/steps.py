@@ -131,6 +131,12 @@ def entropy_temperature(k: int, tau0: float, rounds: int) -> float:
     return tau0 * (1.0 - k / rounds)
 
 
+def entropy_rounds(rounds: int, fraction: float) -> int:
+    """K_tau = round(fraction * K), at least 1: the annealing length is a fixed fraction of the run's K = train.rounds
+    rounds (a longer run anneals more slowly; the same fraction of it is left for the paper's step alone)."""
+    return max(1, round(fraction * rounds))
+
+
 def entropy_gradient(theta: torch.Tensor, Xa: torch.Tensor, valid: torch.Tensor, b_i: torch.Tensor,
                      scale: float) -> torch.Tensor:
     """(1/|B|) sum_b grad_theta_i H(pi_i(.|s_b)), H(pi_i(.|s)) = -sum_a pi_i(a|s) log pi_i(a|s), over the states of

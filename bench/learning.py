@@ -1,7 +1,7 @@
 """Learning benchmark: DNPG with the built-in defaults, the paper's algorithm and the centralized baseline, JSON out.
 
     python bench/learning.py [--seeds 10] [--first-seed 0] [--jobs 2] [--scenarios path-1-1 path-3-2-1 FILE ...]
-                             [--methods dnpg paper central] [--set section.key=value ...]
+                             [--methods dnpg paper central] [--set section.key=value ...] [--runs DIR]
 
 Every run is a real ``dnpg sim`` / ``dnpg baseline`` subprocess (``nice -n --nice``), ``--jobs`` at a time, on
 the scenario file as it is (the shipped files carry no learning settings: every run gets the built-in defaults),
@@ -18,8 +18,10 @@ the wall time of every run, the gap after every 250 rounds, and ``target_met`` =
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -35,12 +37,20 @@ PAPER = ["actor.entropy=0"]  # the paper's actor step (eq. 31): no exploration t
 
 
 def _run(cmd: list[str], out: Path, nice: int) -> dict:
+    """One run in ``out``; a finished run there with the same command (--runs) is reused, not run again."""
+    if (out / "summary.json").exists() and (out / "bench-cmd.json").exists() \
+            and json.loads((out / "bench-cmd.json").read_text()) == cmd:
+        s = json.loads((out / "summary.json").read_text())
+        return {**s, "gap_at": _gap_at(out, s), "reused": True}
+    if out.exists():
+        shutil.rmtree(out)
     while QUIET.exists():  # the lead is benchmarking: start nothing new
         time.sleep(60)
     p = subprocess.run(["nice", "-n", str(nice), sys.executable, "-m", "dnpg.cli", *cmd, "--out", str(out), "--quiet"],
                        cwd=ROOT, capture_output=True, text=True, timeout=3600)
     if p.returncode != 0:
         return {"error": p.stderr.strip()[-500:]}
+    (out / "bench-cmd.json").write_text(json.dumps(cmd))
     s = json.loads((out / "summary.json").read_text())
     s["gap_at"] = _gap_at(out, s)
     return s
@@ -75,6 +85,7 @@ def _entry(runs: list[dict], seeds: list[int]) -> dict:
         "J_final": [r["J_final"] for _, r in ok], "wall_s": walls, "max_wall_s": max(walls, default=None),
         "gap_at": [r.get("gap_at", {}) for _, r in ok],
         "errors": [r["error"] for r in runs if "error" in r],
+        "reused": sum(1 for _, r in ok if r.get("reused")),
         "target_met": bool(gaps) and len(ok) == len(runs) and worst <= TARGET["worst_gap"]
         and med <= TARGET["median_gap"] and max(walls) < TARGET["wall_s"],
     }
@@ -90,20 +101,25 @@ def main() -> int:
                     help="shipped scenario names or scenario files")
     ap.add_argument("--methods", nargs="+", default=["dnpg", "paper", "central"], choices=["dnpg", "paper", "central"])
     ap.add_argument("--set", dest="sets", action="append", default=[])
+    ap.add_argument("--runs", type=Path, default=None, help="keep the run directories here (default: a temporary "
+                    "directory); a finished run with the same command is reused")
     a = ap.parse_args()
     extra = [x for s in a.sets for x in ("--set", s)]
     seeds = list(range(a.first_seed, a.first_seed + a.seeds))
     t0 = time.monotonic()
     load0 = os.getloadavg()
-    with tempfile.TemporaryDirectory(prefix="dnpg-learn-") as td:
+    if a.runs:
+        a.runs.mkdir(parents=True, exist_ok=True)
+    with (contextlib.nullcontext(str(a.runs)) if a.runs else tempfile.TemporaryDirectory(prefix="dnpg-learn-")) as td:
         jobs = {}
         with ThreadPoolExecutor(a.jobs) as pool:
-            for sc in a.scenarios:
+            for sc in a.scenarios if "central" in a.methods else []:  # first: one short run per scenario
                 f = str(_scenario_file(sc))
-                if "central" in a.methods:
-                    jobs[(sc, "central", 0)] = pool.submit(_run, ["baseline", f, *extra], Path(td, f"{Path(f).stem}-c"),
-                                                           a.nice)
-                for method in [m for m in a.methods if m != "central"]:
+                jobs[(sc, "central", 0)] = pool.submit(_run, ["baseline", f, *extra], Path(td, f"{Path(f).stem}-c"),
+                                                       a.nice)
+            for method in [m for m in a.methods if m != "central"]:  # then method by method, every scenario
+                for sc in a.scenarios:
+                    f = str(_scenario_file(sc))
                     for seed in seeds:
                         sets = [x for s in (PAPER if method == "paper" else []) for x in ("--set", s)]
                         cmd = ["sim", f, "--set", f"train.seed={seed}", *extra, *sets]

@@ -70,6 +70,12 @@ def test_entropy_gradient_vanishes_at_the_uniform_policy(problem):
     assert float(g.abs().max()) <= 1e-17
 
 
+def test_entropy_rounds_is_a_fraction_of_the_run():
+    assert steps.entropy_rounds(1000, 0.3) == 300 and steps.entropy_rounds(1000, 0.6) == 600
+    assert steps.entropy_rounds(4000, 0.6) == 2400 and steps.entropy_rounds(8, 0.6) == 5
+    assert steps.entropy_rounds(0, 0.6) == 1 == steps.entropy_rounds(1, 0.3)
+
+
 def test_entropy_temperature_anneals_linearly_to_zero():
     assert steps.entropy_temperature(0, 0.01, 300) == 0.01
     assert steps.entropy_temperature(150, 0.01, 300) == pytest.approx(0.005, rel=1e-15)
@@ -80,7 +86,7 @@ def test_entropy_temperature_anneals_linearly_to_zero():
     assert all(a >= b for a, b in zip(taus, taus[1:])) and taus[0] == 0.02
 
 
-@pytest.mark.parametrize("override,word", [("actor.entropy=-0.01", "entropy"), ("actor.entropy_rounds=0", "entropy_rounds"),
+@pytest.mark.parametrize("override,word", [("actor.entropy=-0.01", "entropy"), ("actor.entropy_anneal=0", "entropy_anneal"),
                                            ("actor.entropy=hot", "entropy")])
 def test_bad_exploration_config_is_one_line_exit_2(tmp_path, override, word):
     p = dnpg("sim", "scenarios/path-1-1.toml", "--out", str(tmp_path / "x"), "--set", override, check=False, timeout=60)

@@ -136,7 +136,8 @@ class ActorConfig(_Section):
         "baseline", description="paper: Q_i * grad log pi_i; baseline: subtract E_{a_i'~pi_i} Q_i(s, a_i', a_-i)")
     entropy: float = Field(0.01, ge=0, description="tau_0, initial temperature of the entropy bonus tau_k grad H(pi_i) "
                            "added to the actor gradient (0: the paper's actor step exactly; docs/learning.md)")
-    entropy_rounds: int = Field(300, ge=1, description="rounds over which tau_k anneals linearly from tau_0 to 0")
+    entropy_anneal: float = Field(0.6, gt=0, le=1, description="K_tau as a fraction of train.rounds: tau_k anneals "
+                                  "linearly from tau_0 to 0 over the first round(entropy_anneal * train.rounds) rounds")
 
 
 class TopologyConfig(_Section):
