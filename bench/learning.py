@@ -36,12 +36,14 @@ TARGET = {"worst_gap": 0.02, "median_gap": 0.005, "wall_s": 120.0}
 PAPER = ["actor.entropy=0"]  # the paper's actor step (eq. 31): no exploration term
 
 
-def _run(cmd: list[str], out: Path, nice: int) -> dict:
+def _run(cmd: list[str], out: Path, nice: int, reuse_only: bool = False) -> dict:
     """One run in ``out``; a finished run there with the same command (--runs) is reused, not run again."""
     if (out / "summary.json").exists() and (out / "bench-cmd.json").exists() \
             and json.loads((out / "bench-cmd.json").read_text()) == cmd:
         s = json.loads((out / "summary.json").read_text())
         return {**s, "gap_at": _gap_at(out, s), "reused": True}
+    if reuse_only:
+        return {"error": f"{out.name}: not run (--reuse-only)"}
     if out.exists():
         shutil.rmtree(out)
     while QUIET.exists():  # the lead is benchmarking: start nothing new
@@ -103,6 +105,8 @@ def main() -> int:
     ap.add_argument("--set", dest="sets", action="append", default=[])
     ap.add_argument("--runs", type=Path, default=None, help="keep the run directories here (default: a temporary "
                     "directory); a finished run with the same command is reused")
+    ap.add_argument("--reuse-only", action="store_true", help="with --runs: start nothing, report the finished runs "
+                    "(every other run counts as an error: target_met is false for its method)")
     a = ap.parse_args()
     extra = [x for s in a.sets for x in ("--set", s)]
     seeds = list(range(a.first_seed, a.first_seed + a.seeds))
@@ -116,7 +120,7 @@ def main() -> int:
             for sc in a.scenarios if "central" in a.methods else []:  # first: one short run per scenario
                 f = str(_scenario_file(sc))
                 jobs[(sc, "central", 0)] = pool.submit(_run, ["baseline", f, *extra], Path(td, f"{Path(f).stem}-c"),
-                                                       a.nice)
+                                                       a.nice, a.reuse_only)
             for method in [m for m in a.methods if m != "central"]:  # then method by method, every scenario
                 for sc in a.scenarios:
                     f = str(_scenario_file(sc))
@@ -124,7 +128,7 @@ def main() -> int:
                         sets = [x for s in (PAPER if method == "paper" else []) for x in ("--set", s)]
                         cmd = ["sim", f, "--set", f"train.seed={seed}", *extra, *sets]
                         jobs[(sc, method, seed)] = pool.submit(_run, cmd, Path(td, f"{Path(f).stem}-{method}-{seed}"),
-                                                               a.nice)
+                                                               a.nice, a.reuse_only)
         res = {k: v.result() for k, v in jobs.items()}
     out: dict = {"seeds": seeds, "overrides": a.sets, "jobs": a.jobs, "target": TARGET, "wall_s": time.monotonic() - t0,
                  "load_average_start": load0, "load_average_end": os.getloadavg(), "scenarios": {}}
