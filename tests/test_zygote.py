@@ -13,13 +13,13 @@ import pytest
 from tests.e2e import DNPG, ROOT, dnpg, kill_all, wait_for
 
 pytestmark = pytest.mark.e2e
-SHORT = ["--set", "train.rounds=3", "--set", "critic.T_c=10", "--quiet"]
+ROUNDS = 40  # a whole run (a stopped run anneals its exploration over the rounds it was started with)
+SET = ["--set", f"train.rounds={ROUNDS}", "--set", "critic.T_c=10", "--quiet"]
 
 
 def _live_run(run_dir, env: dict) -> tuple[dict[str, str], dict]:
-    """Start dnpg run, read every child's /proc comm while it runs, wait for it; (role-id -> comm, summary)."""
-    proc = subprocess.Popen([*DNPG, "run", "scenarios/path-1-1.toml", "--out", str(run_dir), *SHORT[:2],
-                             "--set", "train.rounds=400", "--set", "critic.T_c=10", "--quiet"], cwd=ROOT,
+    """Start dnpg run, read every child's /proc comm while it runs, wait for its end; (role-id -> comm, summary)."""
+    proc = subprocess.Popen([*DNPG, "run", "scenarios/path-1-1.toml", "--out", str(run_dir), *SET], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, **env})
     try:
         wait_for(lambda: (run_dir / "metrics.jsonl").exists() and (run_dir / "metrics.jsonl").stat().st_size > 0,
@@ -29,8 +29,7 @@ def _live_run(run_dir, env: dict) -> tuple[dict[str, str], dict]:
         for p in procs:
             with open(f"/proc/{p['pid']}/comm") as f:
                 comm[f"{p['role']}-{p['id']}"] = f.read().strip()
-        dnpg("stop", str(run_dir))
-        proc.wait(120)
+        proc.wait(300)
         assert proc.returncode == 0, proc.stderr.read()
     finally:
         kill_all(run_dir, proc)
@@ -41,8 +40,8 @@ def _live_run(run_dir, env: dict) -> tuple[dict[str, str], dict]:
 def test_forked_and_fresh_children_equal_sim(tmp_path, fork):
     comm, run_s = _live_run(tmp_path / "run", {"DNPG_FORK": fork})
     sim_dir = tmp_path / "sim"
-    dnpg("sim", "scenarios/path-1-1.toml", "--out", str(sim_dir), "--set", f"train.rounds={run_s['rounds']}",
-         "--set", "critic.T_c=10", "--quiet")
+    dnpg("sim", "scenarios/path-1-1.toml", "--out", str(sim_dir), *SET)
+    assert run_s["rounds"] == ROUNDS
     assert run_s["digests"] == json.loads((sim_dir / "summary.json").read_text())["digests"]
     if fork == "1":  # forked from the template: named after their role (the command line is the launcher's)
         assert all(comm[k] == f"dnpg {k}"[:15] for k in comm if not k.startswith("router"))  # comm: 15 bytes
