@@ -91,7 +91,6 @@ def test_run_view_follows_the_files(tmp_path):
     assert v.poll() is None  # nothing changed
     with open(run / "metrics.jsonl", "a") as f:
         f.write('-0.1, "stall_s": 2.5, "live": [1, 2, 4, 5, 6], "rejected_by_agent": {"3": {"bad_key": 5}}}\n')
-    time.sleep(0.01)
     (run / "status.json").write_text(json.dumps({"round": 3, "rounds": 10, "alive": [1, 2, 4, 5, 6], "live": [1, 2, 4, 5, 6],
                                                  "isolated": [], "J_star": -0.1185,
                                                  "events": [{"round": 2, "event": "dead", "agents": [3], "at_s": 0.3}]}))

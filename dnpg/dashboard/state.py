@@ -149,13 +149,14 @@ class RunView:
         self.summary: dict | None = None
         self.procs: list[dict] | None = None
         self.process_events: list[dict] = []
-        self._mtimes: dict[str, float] = {}
+        self._mtimes: dict[str, tuple[int, int, int]] = {}
         self._last: str | None = None
 
     # ---- reading ------------------------------------------------------------------------------
     def _changed(self, name: str) -> bool:
         try:
-            m = os.stat(self.path / name).st_mtime_ns
+            st = os.stat(self.path / name)
+            m = (st.st_mtime_ns, st.st_size, st.st_ino)  # coarse clocks: a rewrite in the same tick still counts
         except OSError:
             return False
         if self._mtimes.get(name) == m:
