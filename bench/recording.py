@@ -226,11 +226,12 @@ def main() -> int:
     costs = [res["distributed"][m]["cost"] for m in a.modes if m != "null"]
     res["target"] = ("--record sample costs at most 5% of consensus steps/s (and of the run's CPU per step) and "
                      "writes at most 100 MB per 1000 rounds")
-    res["target_met"] = {m: res["distributed"][m]["cost"] <= 0.05 for m in a.modes if m != "null"}
-    if "serial" in res and "sample" in a.modes:
-        d = res["distributed"]["sample"]
-        res["target_met"]["sample"] = (d["cost"] <= 0.05 and d["cpu_cost"] <= 0.05
-                                       and res["serial"]["sample"]["mb_per_1000_rounds"] <= 100)
+    def met(mode: str) -> bool:  # the target text above; the disk budget is known only from the serial runs
+        d = res["distributed"][mode]
+        disk = res["serial"][mode]["mb_per_1000_rounds"] <= 100 if "serial" in res else True
+        return d["cost"] <= 0.05 and d["cpu_cost"] <= 0.05 and disk
+
+    res["target_met"] = {m: met(m) for m in a.modes if m != "null"}
     res["max_cost"] = max(costs)
     print(json.dumps(res, indent=2))
     return 0

@@ -122,9 +122,8 @@ class CoordCore(CoreBase):
         round, so it is re-requested (Resend), instead of leaving row k-1 unwritten while later rounds run on."""
         k = self.round
         if k < self.K and self.pending_start is None and self._complete(k) and (k in self.evals or k <= self.written):
-            t = self.round_t[self.round]
-            t[1] = now
-            return self._start_round(self.round + 1, now)
+            self.round_t[k][1] = now
+            return self._start_round(k + 1, now)
         return []
 
     # ---- reports, evaluations, control requests ---------------------------------------------------
