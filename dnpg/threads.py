@@ -53,8 +53,10 @@ def compact_malloc(W_bytes: int) -> bool:
         mallopt = libc.mallopt
     except (OSError, AttributeError):  # not glibc: the environment variables are harmless
         return True
-    mallopt(_M_MMAP_THRESHOLD, int(os.environ["MALLOC_MMAP_THRESHOLD_"]))
-    mallopt(_M_ARENA_MAX, int(os.environ["MALLOC_ARENA_MAX"]))
+    for param, name in ((_M_MMAP_THRESHOLD, "MALLOC_MMAP_THRESHOLD_"), (_M_ARENA_MAX, "MALLOC_ARENA_MAX")):
+        value = os.environ[name]
+        if value.isdigit():  # a user's own value that glibc would ignore is left to glibc
+            mallopt(param, int(value))
     return True
 
 
