@@ -122,7 +122,7 @@ def actor_step(theta: torch.Tensor, theta0: torch.Tensor, grad: torch.Tensor, et
 
 
 
-# ---- exploration: an extension of the paper's actor step (tau_0 = 0: eq. theupdateofpolicyparameter exactly) -------
+# ---- exploration: an extension of the paper's actor step (tau_0 = 0: eq. (31) exactly) -------
 def entropy_temperature(k: int, tau0: float, rounds: int) -> float:
     """tau_k = tau_0 max(0, 1 - k / rounds): the temperature of round k, annealed linearly to 0 at round ``rounds``
     (the entropy-regularised optimum tends to the unregularised one as tau -> 0, Mei et al. 2020)."""
@@ -141,10 +141,10 @@ def entropy_gradient(theta: torch.Tensor, Xa: torch.Tensor, valid: torch.Tensor,
                      scale: float) -> torch.Tensor:
     """(1/|B|) sum_b grad_theta_i H(pi_i(.|s_b)), H(pi_i(.|s)) = -sum_a pi_i(a|s) log pi_i(a|s), over the states of
     the actor's batch: the gradient of agent i's own policy entropy (the entropy bonus of Williams & Peng 1991 and
-    Mnih et al. 2016), which the actor step adds with weight tau_k to its estimate of eq. (thesetimationofJpiTheta).
+    Mnih et al. 2016), which the actor step adds with weight tau_k to its estimate of eq. (30).
 
     grad H = -sum_a pi_a (log pi_a + H) psi_i(s, a), from grad log pi_a = psi_i(s, a) - E_pi[psi_i] (eq.
-    theresultofnablalogpii) and sum_a pi_a grad log pi_a = 0; zero at the uniform policy. Only robot i's valid
+    (25)) and sum_a pi_a grad log pi_a = 0; zero at the uniform policy. Only robot i's valid
     actions count. Xa (B, A, d): robot i's features x_i(s_b, a') for every local action a'; valid (B, A).
     Returns (m, d), the shape of theta_i.
     """
