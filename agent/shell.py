@@ -44,13 +44,14 @@ def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None
     w_keep = min(problem.schedule.period, problem.scenario.critic.T_c) + 1
     node = Node(core, connect, run, max_bytes=pr.message_cap(problem), lease_ms=lease_ms(problem),
                 extra_json5=auth, on={Checkpoint: lambda ins: ckpt.write(ins.state)}, replay=True, w_keep=w_keep,
-                per_thread=_inference_mode)
+                per_thread=_inference_mode, w_log=list(problem.init.W0.shape))
     try:
         done = node.serve()
         cpu = os.times()
-        log.info("stopped (%s) after round %d; W sent %d, received %d, mixed %d; cpu user %.2f s sys %.2f s",
-                 done.reason if done else "signal", core.round, core.stats["W_sent"], core.stats["W_received"],
-                 core.stats["W_mixed"], cpu.user, cpu.system)
+        log.info("stopped (%s) after round %d; W sent %d, received %d, mixed %d, logged %d (in %d wlog messages); "
+                 "cpu user %.2f s sys %.2f s", done.reason if done else "signal", core.round, core.stats["W_sent"],
+                 core.stats["W_received"], core.stats["W_mixed"], node.wlog.entries, node.wlog.sent, cpu.user,
+                 cpu.system)
     finally:
         node.close()
     return 0

@@ -1,11 +1,14 @@
 """Serial against distributed: ``dnpg sim`` and ``dnpg run`` of the same scenario, seed and rounds, interleaved.
 
     python bench/modes.py [--scenario scenarios/path-3-2-1.toml] [--rounds 40] [--repeats 2] [--set k=v ...]
+                          [--record off]
 
 Runs sim, run, sim, run, ... (``--repeats`` pairs) so that a change of load shows as a spread of both. The wall
 time per round of each comes from its metrics rows, start-up excluded: (wall_s of the last row - wall_s of the
 first row) / (rows - 1), i.e. rounds 1..K-1 as the coordinator clocked them. Prints one JSON object with every
 run's figure, the medians and their ratio distributed / serial, and whether the digests of the two modes agree.
+Both modes get the same ``--record`` (default off: ``dnpg run`` records by default, ``dnpg sim`` does not; the
+recorder's cost is bench/recording.py's).
 """
 from __future__ import annotations
 
@@ -28,10 +31,10 @@ def per_round(run_dir: Path) -> float:
     return (rows[-1]["wall_s"] - rows[0]["wall_s"]) / (len(rows) - 1)
 
 
-def one(mode: str, scenario: str, out: Path, sets: list[str]) -> dict:
+def one(mode: str, scenario: str, out: Path, sets: list[str], record: str = "off") -> dict:
     t0 = time.monotonic()
     p = subprocess.run([sys.executable, "-m", "dnpg.cli", mode, scenario, "--out", str(out), "--quiet",
-                        *[x for s in sets for x in ("--set", s)]], cwd=ROOT, capture_output=True, text=True,
+                        "--record", record, *[x for s in sets for x in ("--set", s)]], cwd=ROOT, capture_output=True, text=True,
                        timeout=3600)
     if p.returncode != 0:
         raise RuntimeError(f"dnpg {mode} failed: {p.stderr[-2000:]}")
@@ -45,16 +48,18 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=40)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--set", dest="sets", action="append", default=[])
+    ap.add_argument("--record", default="off", help="message log of both modes (off: the same work in both; "
+                    "dnpg run records by default, what that costs is bench/recording.py's)")
     a = ap.parse_args()
     sets = [f"train.rounds={a.rounds}", *a.sets]
     runs: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="dnpg-modes-") as td:
         for r in range(a.repeats):
             for mode in ("sim", "run"):
-                runs.append(one(mode, a.scenario, Path(td, f"{mode}-{r}"), sets))
+                runs.append(one(mode, a.scenario, Path(td, f"{mode}-{r}"), sets, a.record))
     med = {m: statistics.median(x["s_per_round"] for x in runs if x["mode"] == m) for m in ("sim", "run")}
     same = all(x["digests"] == runs[0]["digests"] for x in runs)
-    print(json.dumps({"scenario": a.scenario, "rounds": a.rounds, "overrides": a.sets,
+    print(json.dumps({"scenario": a.scenario, "rounds": a.rounds, "overrides": a.sets, "record": a.record,
                       "runs": [{k: v for k, v in x.items() if k != "digests"} for x in runs],
                       "serial_s_per_round": med["sim"], "distributed_s_per_round": med["run"],
                       "ratio": med["run"] / med["sim"], "digests_equal": same}, indent=2))

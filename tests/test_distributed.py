@@ -25,7 +25,8 @@ def test_run_equals_sim_bitwise(tmp_path, scenario):
     procs = json.loads((run_dir / "processes.json").read_text())
     agents = [p for p in procs if p["role"] == "agent"]
     assert sorted(p["id"] for p in agents) == [1, 2, 3, 4, 5, 6]
-    assert len({p["pid"] for p in procs}) == len(procs) == 9  # router, coordinator, envserver, 6 agents
+    assert len({p["pid"] for p in procs}) == len(procs) == 10  # router, coordinator, envserver, recorder, 6 agents
+    assert (run_dir / "messages.mcap").exists()  # recorded by default (--record sample)
     run_s, sim_s = (json.loads((d / "summary.json").read_text()) for d in (run_dir, sim_dir))
     assert run_s["mode"] == "distributed" and sim_s["mode"] == "serial"
     assert run_s["digests"] == sim_s["digests"]
@@ -60,7 +61,7 @@ def test_sigint_mid_round_leaves_no_process(tmp_path):
     try:
         wait_for(lambda: metrics_rows(run_dir) >= 2, 120, "two rounds")
         started = pids(run_dir)
-        assert len(started) == 9
+        assert len(started) == 10  # router, coordinator, envserver, recorder, 6 agents
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=8)
         assert proc.returncode == 2

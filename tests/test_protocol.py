@@ -134,6 +134,32 @@ def test_malformed_payloads_rejected_with_reason(payload, reason):
     assert e.value.reason == reason
 
 
+def _wlog(**kw) -> bytes:
+    d = {"v": 1, "kind": "wlog", "run": RUN, "sender": "agent/1", "round": 0, "shape": [1, 2], "rounds": [0],
+         "steps": [0], "phases": [0], "seqs": [1], "wire_bytes": [64], "pub_ns": [1], "norms": [1.0],
+         "digests": ["a" * 32]}
+    return msgpack.packb({**d, **kw})
+
+
+def test_wlog_checked_like_every_message():
+    """An agent's log of its W stream: columns of one length, xxh3-128 hex digests, finite non-negative norms; only
+    agent i on agent/i/wlog."""
+    m = pr.decode(_wlog())
+    assert type(m) is pr.WLog and m.digests == ["a" * 32]
+    for kw in ({"steps": [0, 1]}, {"digests": ["A" * 32]}, {"digests": ["a" * 31]}, {"norms": [-1.0]},
+               {"rounds": [-1]}, {"pub_ns": [1.5]}, {"shape": [1, 2, 3, 4, 5]}, {"rounds": [0] * (pr.WLOG_MAX + 1)}):
+        with pytest.raises(pr.ProtocolError) as e:
+            pr.decode(_wlog(**kw))
+        assert e.value.reason == "schema", kw
+    with pytest.raises(pr.ProtocolError) as e:
+        pr.decode(_wlog(norms=[math.inf]))
+    assert e.value.reason in ("nonfinite", "schema")
+    keys = routes.Keys(RUN)
+    routes.check(keys, keys.wlog(1), m)
+    with pytest.raises(pr.ProtocolError, match="sender"):
+        routes.check(keys, keys.wlog(2), m)
+
+
 def test_sender_must_match_key():
     """A message is accepted only on the key its sender owns, and only for this run."""
     keys = routes.Keys(RUN)

@@ -1,7 +1,8 @@
 """The message log (dnpg.recorder, dnpg logs): counts, bit-identical vectors across modes, a valid MCAP file.
 
-One module fixture records three short 3-2-1 runs (3 rounds, T_c = 10) up front: ``dnpg sim --record
-all``, ``dnpg run --record all`` and ``dnpg run --record sample`` with agents 2 and 5 isolated.
+One module fixture records four short 3-2-1 runs (3 rounds, T_c = 10) up front: ``dnpg sim --record
+all``, ``dnpg run --record all``, ``dnpg run --record sample`` (its W stream logged by the agents) and ``dnpg run
+--record sample`` with agents 2 and 5 isolated.
 """
 from __future__ import annotations
 
@@ -27,12 +28,16 @@ ISOLATE = [2, 5]
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     base = tmp_path_factory.mktemp("logs")
-    d = {"sim": base / "sim", "run": base / "run", "iso": base / "iso"}
+    d = {"sim": base / "sim", "run": base / "run", "iso": base / "iso", "sample": base / "sample"}
     dnpg("sim", "scenarios/path-3-2-1.toml", "--out", str(d["sim"]), "--record", "all", *SHORT, timeout=120)
     try:
         dnpg("run", "scenarios/path-3-2-1.toml", "--out", str(d["run"]), "--record", "all", *SHORT, timeout=120)
     finally:
         kill_all(d["run"])
+    try:
+        dnpg("run", "scenarios/path-3-2-1.toml", "--out", str(d["sample"]), "--record", "sample", *SHORT, timeout=120)
+    finally:
+        kill_all(d["sample"])
     try:
         dnpg("run", "scenarios/path-3-2-1.toml", "--out", str(d["iso"]), "--set", f"topology.isolate={ISOLATE}",
              "--record", "sample", *SHORT, timeout=120)
@@ -83,6 +88,28 @@ def test_distributed_log_equals_serial_bit_for_bit(runs):
         assert r.doc["W"]["sha256"] == summary["digests"][str(i)]["W"]
     stamped = [r for _, r in records(runs["run"]) if r.pub_ns != r.log_ns]
     assert stamped  # publish times come from the Zenoh timestamps
+
+
+def test_sample_W_stream_logged_by_its_senders_equals_serial(runs):
+    """--record sample: the recorder never receives a W_i(t) (it does not subscribe to the W stream); each agent logs
+    the W messages it put (WLog, one per round) and the log holds one W record per message, with the digest, norm,
+    seq and wire size the serial log has for it, message by message."""
+    from dnpg.wire import routes
+    from dnpg.wire.bus import key_matches
+    keys = routes.Keys("r")
+    assert not any(key_matches(e, keys.W(3, 1)) for e in routes.recorder_subscriptions(keys, "sample"))
+    assert routes.recorder_subscriptions(keys, "all") == [keys.all]
+    fields = lambda r: (r.doc["W"]["xxh3_128"], r.doc["W"]["norm"], r.doc["seq"], r.doc["wire_bytes"])  # noqa: E731
+    got = {k: fields(r) for k, r in W_by_step(runs["sample"]).items()}
+    sim = {k: fields(r) for k, r in W_by_step(runs["sim"]).items()}
+    assert len(got) == N * ROUNDS * T_C and got == sim
+    for k, r in W_by_step(runs["sim"]).items():  # the serial log's digest is of the vector it stored
+        assert xxh3_128_hexdigest(r.vectors["W"].tobytes()) == got[k][0]
+    wlogs = records(runs["sample"], "agent/*/wlog")
+    assert len(wlogs) == N * ROUNDS and sum(r.doc["entries"] for _, r in wlogs) == N * ROUNDS * T_C
+    assert all(r.log_ns == r.pub_ns for r in W_by_step(runs["sample"]).values())  # the sender's clock at its put
+    wire = W_by_step(runs["run"])  # --record all: the W stream as the recorder received it, its WLogs not expanded
+    assert len(wire) == N * ROUNDS * T_C and all("W" in r.vectors for r in wire.values())
 
 
 def test_isolated_agents_publish_no_W(runs):
@@ -223,7 +250,10 @@ def test_every_message_kind_is_logged_with_its_schema(tmp_path):
             (keys.resend, pr.Resend(run="kinds", sender="coord", round=0)),
             (keys.request, pr.Control(run="kinds", sender="cli", round=0, action="isolate", agents=[2],
                                                   request="r1")),
-            (keys.ack, pr.Ack(run="kinds", sender="coord", round=0, request="r1", ok=True))]
+            (keys.ack, pr.Ack(run="kinds", sender="coord", round=0, request="r1", ok=True)),
+            (keys.wlog(2), pr.WLog(run="kinds", sender="agent/2", round=0, seq=1, shape=[1, 2, 3], rounds=[0, 0],
+                                   steps=[0, 1], phases=[0, 1], seqs=[1, 2], wire_bytes=[100, 100], pub_ns=[5, 6],
+                                   norms=[1.5, 2.5], digests=["0" * 32, "f" * 32]))]
     assert {m.kind for _, m in msgs} | {"round", "stop", "theta", "batch", "reward", "W", "report", "eval"} \
         == set(pr.KINDS)
     for kind in pr.KINDS:
@@ -236,7 +266,10 @@ def test_every_message_kind_is_logged_with_its_schema(tmp_path):
     mlog.close()
     with Log(tmp_path) as lg:
         got = sorted(r.doc["kind"] for r in lg.records(f"{lg.root}/**"))
-    assert got == sorted(m.kind for _, m in msgs)
+        W = [(lg.rel(r.key), r.log_ns, r.pub_ns, r.doc["step"], r.doc["W"]["norm"], r.doc["W"]["xxh3_128"])
+             for r in lg.records(f"{lg.root}/agent/*/W/*")]
+    assert got == sorted([*(m.kind for _, m in msgs), "W", "W"])  # a WLog: its summary and a W record per entry
+    assert W == [("agent/2/W/0", 5, 5, 0, 1.5, "0" * 32), ("agent/2/W/1", 6, 6, 1, 2.5, "f" * 32)]
 
 
 def test_writer_priority_follows_the_backlog():

@@ -269,6 +269,7 @@ def test_node_resend_republishes_the_rounds_messages_and_only_the_last_W(problem
 
     node = Node.__new__(Node)  # no session: only the replay logic is under test
     node.shell, node.replay, node.replay_W, node.resent, node.write_ahead = FakeShell(), [], deque(maxlen=3), 0, False
+    node.wlog = None
     keys = routes.Keys(RUN)
     W = problem.init.W0.numpy().tobytes()
     for k in range(3):
@@ -318,7 +319,7 @@ def test_node_write_ahead_checkpoints_what_it_publishes_before_putting_it(proble
         events.clear()
         node = Node.__new__(Node)
         node.shell, node.replay, node.replay_W, node.resent = FakeShell(), [], deque(maxlen=3), 0
-        node.write_ahead, node.core = write_ahead, None
+        node.write_ahead, node.core, node.wlog = write_ahead, None, None
         node.on = {Checkpoint: lambda ins: events.append(("checkpoint", [k for k, _, _ in node.replay]))}
         node._run([Publish(routes.Keys(RUN).eval, evaluation(3)), Checkpoint({}), Publish(routes.Keys(RUN).eval,
                                                                                      evaluation(4))])

@@ -63,7 +63,8 @@ def recorder_main(run_dir: Path, connect: list[str], run: str | None = None, rec
     mlog = McapLog(out or Path(run_dir) / LOG_NAME, run=run, mode="distributed", record=record, every=every,
                    rounds=problem.scenario.train.rounds, compression=COMPRESSION[record],
                    publish_time="zenoh sample timestamp (router HLC at ingress unless the publisher stamps "
-                                "its own); log_time if absent")
+                                "its own); log_time if absent" + ("; W messages (logged by their sender): log_time = "
+                                "publish_time = the sender's clock at its put" if record == "sample" else ""))
     untimed = 0
 
     def write(item) -> pr.Header | None:
@@ -81,12 +82,13 @@ def recorder_main(run_dir: Path, connect: list[str], run: str | None = None, rec
         # (rejected as "msgpack"; seen in a 135-round 3-2-1 run, never in the agents, which copy at once).
         no_shm = {"transport/shared_memory/enabled": False}
         shell = join(client_config(connect, **auth, **no_shm), "recorder", connect, auth.get("transport/auth/usrpwd/user"))
-        intake = _Intake(shell, keys.all)
+        exprs = routes.recorder_subscriptions(keys, record)  # sample: not the W stream (its senders log it)
+        intake = _Intake(shell, exprs)
         prio = Background(threading.get_native_id())  # after the session opened: its threads keep their priority
         shell.token(keys.alive("recorder", 0))
         if ready_file:
             write_ready_file(ready_file, {"pid": os.getpid(), "run": run, "file": str(mlog.path)})
-        log.info("recording %s to %s (record %s, every %d)", keys.all, mlog.path, record, every)
+        log.info("recording %s to %s (record %s, every %d)", ", ".join(exprs), mlog.path, record, every)
         stop_seen = quiet_since = None
         while not shell.stop.is_set():
             prio.update(intake.backlog())
@@ -172,21 +174,22 @@ class _Intake:
 
     CAPACITY = 4096  # samples
 
-    def __init__(self, shell, expr: str):
+    def __init__(self, shell, exprs: list[str]):
         import zenoh
         self.batch: deque = deque()
         self.added = self.taken = self.max_backlog = 0  # payload bytes (the writer thread counts both)
-        self.sub = shell.session.declare_subscriber(expr, zenoh.handlers.FifoChannel(self.CAPACITY))
+        self.subs = [shell.session.declare_subscriber(e, zenoh.handlers.FifoChannel(self.CAPACITY)) for e in exprs]
 
     def _drain(self) -> None:
         now = time.time_ns()
-        while True:
-            sample = self.sub.try_recv()
-            if sample is None:
-                return
-            payload = sample.payload.to_bytes()
-            self.batch.append((str(sample.key_expr), payload, now, sample.timestamp))
-            self.added += len(payload)
+        for sub in self.subs:
+            while True:
+                sample = sub.try_recv()
+                if sample is None:
+                    break
+                payload = sample.payload.to_bytes()
+                self.batch.append((str(sample.key_expr), payload, now, sample.timestamp))
+                self.added += len(payload)
 
     def backlog(self) -> int:
         """Payload bytes received and not yet taken by the writer."""
@@ -209,11 +212,12 @@ class _Intake:
         return item
 
     def close(self) -> list:
-        self._drain()  # what arrived before the subscriber goes away
-        try:
-            self.sub.undeclare()
-        except Exception:
-            pass
+        self._drain()  # what arrived before the subscribers go away
+        for sub in self.subs:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
         out = list(self.batch)
         self.batch.clear()
         return out

@@ -25,6 +25,16 @@ section; opens in Foxglove):
   per key and field: topic ``<key>#<field>`` (``#`` never occurs in a Zenoh key), message
   encoding ``raw-f64le``, no schema, channel metadata ``{key, field, dtype, shape}``; same
   log time and sequence as its JSON message. Foxglove lists but does not decode these channels.
+* Who logs the W stream: with ``--record all`` the recorder subscribes to every key of the run and logs the W
+  messages as they come off the wire (vectors included). With ``--record sample`` (the default of ``dnpg run``) it
+  subscribes to every route but the W stream (``routes.recorder_subscriptions``): each agent logs the W messages it
+  puts and sends the log once a round (``WLog`` on ``agent/<i>/wlog``, ``dnpg.net.wlog``); every entry becomes the
+  W message's record, the same document the recorder would write for it (``log_time`` = ``publish_time`` = the
+  sender's clock at its put), and the WLog itself a one-line summary record. The router never copies the W stream
+  to the recorder (bench/recording.py: a subscriber that only drops the W samples costs ~10% of the run's CPU).
+  What the sample log cannot hold: a foreign payload on a W key (the router's ACL lets only agent i publish on
+  ``agent/<i>/W/*``; its receivers count and log what they reject) and the W messages of a round an agent was
+  killed in before its WLog went out (it publishes them again when it redoes the round).
 * What is stored: ``--record all``: every vector. ``--record sample``: the vectors of the theta messages
   (theta_i(k), W_i(k) at the end of round k) of rounds with ``k % every == 0``, plus the last training round and the final evaluation round (k >= K-1);
   the per-step W_i(t) of the consensus loop (T_c per agent per round: almost all the traffic) and the
@@ -45,7 +55,7 @@ put; if publishers enable ``timestamping/enabled`` in their own session config, 
 publisher's own time with no change here. Without a timestamp, publish_time = log_time. Serial
 mode has one clock: publish_time = log_time = delivery time on the in-memory bus.
 
-The recorder process declares its subscriber, then the liveliness token
+The recorder process declares its subscribers, then the liveliness token
 ``dnpg/v1/<run>/alive/recorder/0`` and the ready file (``--ready-file``; ``dnpg run`` starts the
 coordinator only once it exists, so the log starts with round 0). Zenoh's callback only enqueues
 (key, payload, arrival time, timestamp); the main thread decodes and writes.
@@ -57,7 +67,6 @@ flushed, fsynced and renamed to ``messages.mcap`` when the recorder closes: on a
 from __future__ import annotations
 
 import base64
-import hashlib
 import json
 import math
 import os
@@ -70,6 +79,7 @@ import msgpack
 import numpy as np
 from xxhash import xxh3_128_hexdigest
 
+from dnpg.msglog.schema import REJECTED_SCHEMA, finite, message_schema, tensor_json  # noqa: F401 (message_schema: re-exported)
 from dnpg.wire import protocol as pr
 
 from dnpg.wire import routes
@@ -84,71 +94,6 @@ STOP_QUIET_S = 0.3   # after a valid Stop: keep writing until the bus was quiet 
 STOP_MAX_S = 3.0     # ... but no longer than this
 SWITCH_INTERVAL_S = 0.0005  # GIL slice of the recorder process (Python's default is 5 ms)
 DRAIN_S = 0.002      # the recorder's main thread takes queued samples every 2 ms when idle
-
-_TENSOR_SCHEMA = {
-    "title": "Tensor", "type": "object",
-    "description": "a tensor of the message, summarised; the raw float64 bytes of a stored parameter "
-                   "vector are on channel <key>#<field> (encoding raw-f64le)",
-    "properties": {
-        "dtype": {"type": "string", "enum": ["<f8", "<i8"]},
-        "shape": {"type": "array", "items": {"type": "integer", "minimum": 0}},
-        "norm": {"type": "number", "description": "L2 norm of all entries"},
-        "sha256": {"type": "string", "description": "sha256 of the raw little-endian bytes (C order); every tensor "
-                                                   "but the per-step W_i(t) of W messages"},
-        "xxh3_128": {"type": "string", "description": "W messages: xxh3-128 of the raw little-endian bytes (C order)"},
-        "stored": {"type": "boolean", "description": "parameter vector: raw bytes kept on <key>#<field>"},
-        "values": {"type": "array", "description": "small tensors only: the entries, nested in shape order"},
-    },
-    "required": ["dtype", "shape", "norm"],
-}
-_REJECTED_SCHEMA = {
-    "title": "dnpg.rejected", "type": "object",
-    "description": "a payload on this key that failed decoding or validation (dnpg.wire.protocol.decode / dnpg.wire.routes.check)",
-    "properties": {
-        "reason": {"type": "string", "description": "ProtocolError reason: msgpack, version, schema, shape, "
-                                                   "nonfinite, size, run, sender"},
-        "detail": {"type": "string"},
-        "wire_bytes": {"type": "integer"},
-        "payload_b64": {"type": "string", "description": "the payload as received (first 64 KiB), base64"},
-        "truncated": {"type": "boolean"},
-        "claimed": {"type": "object", "description": "header fields the payload claimed (kind, sender, round, "
-                                                     "step, seq), when it was a msgpack map"},
-    },
-    "required": ["reason", "wire_bytes"],
-}
-
-
-def message_schema(kind: str) -> dict:
-    """JSON Schema of the JSON form of one message kind (what Foxglove shows)."""
-    s = pr.KINDS[kind].model_json_schema()
-    if "Tensor" in s.get("$defs", {}):
-        s["$defs"]["Tensor"] = _TENSOR_SCHEMA
-    s["properties"]["wire_bytes"] = {"type": "integer", "description": "size of the encoded message on the bus"}
-    s["title"] = f"dnpg.{kind}"
-    s.pop("additionalProperties", None)
-    return s
-
-
-def _finite(x: Any) -> Any:
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, list):
-        return [_finite(v) for v in x]
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    return x
-
-
-def tensor_json(t: pr.Tensor, values: bool) -> dict:
-    arr = np.frombuffer(t.data, t.dtype)
-    if t.dtype != "<f8":
-        arr = arr.astype("<f8")
-    d = {"dtype": t.dtype, "shape": list(t.shape), "norm": math.sqrt(float(arr.dot(arr))),
-         "sha256": hashlib.sha256(t.data).hexdigest()}
-    if values:
-        d["values"] = arr.reshape(t.shape).tolist()
-    return d
-
 
 def _ntp_ns(ts) -> int | None:
     """ns since the UNIX epoch of a zenoh.Timestamp (None if absent)."""
@@ -208,7 +153,7 @@ class McapLog:
         cid = self._channels.get(ck)
         if cid is None:
             if kind == "rejected":
-                sid = self._schema("dnpg.rejected", _REJECTED_SCHEMA)
+                sid = self._schema("dnpg.rejected", REJECTED_SCHEMA)
                 topic = f"{key}#rejected"
             else:
                 sid = self._schema(f"dnpg.{kind}", message_schema(kind))
@@ -237,6 +182,8 @@ class McapLog:
         pub_ns = log_ns if pub_ns is None else pub_ns
         if type(msg) is pr.WMsg:
             return self._add_W(key, msg, size, log_ns, pub_ns)
+        if type(msg) is pr.WLog:
+            return self._add_wlog(key, msg, size, log_ns, pub_ns)
         vec = VECTOR_FIELDS.get(msg.kind, ())
         keep = bool(vec) and self.full(msg.round)
         doc: dict[str, Any] = {}
@@ -248,7 +195,7 @@ class McapLog:
                     d["stored"] = keep
                 doc[name] = d
             else:
-                doc[name] = _finite(v) if isinstance(v, (float, list, dict)) else v  # NaN/inf: null in JSON
+                doc[name] = finite(v) if isinstance(v, (float, list, dict)) else v  # NaN/inf: null in JSON
         doc["wire_bytes"] = size
         seq = msg.seq & 0xFFFFFFFF
         self._w.add_message(self._json_channel(key, msg.kind), log_ns,
@@ -271,24 +218,47 @@ class McapLog:
         t = msg.W
         keep = self.record == "all"  # sample: a per-step W_i(t) keeps its digest and norm, never its vector
         arr = np.frombuffer(t.data, "<f8")
-        norm = math.sqrt(float(arr.dot(arr)))
-        head = self._W_head.get((msg.sender, tuple(t.shape)))
+        self._W_record(key, msg.v, msg.run, msg.sender, t.shape, math.sqrt(float(arr.dot(arr))),
+                       xxh3_128_hexdigest(t.data), keep, msg.round, msg.step, msg.seq, size, log_ns, pub_ns)
+        if keep:
+            self._w.add_message(self._raw_channel(key, "W", t), log_ns, t.data, pub_ns, msg.seq & 0xFFFFFFFF)
+            self.totals[key]["stored"] += 1
+
+    def _W_record(self, key: str, v: int, run: str, sender: str, shape: list[int], norm: float, digest: str,
+                  keep: bool, rnd: int, step: int, seq: int, size: int, log_ns: int, pub_ns: int) -> None:
+        head = self._W_head.get((sender, tuple(shape)))
         if head is None:
-            head = self._W_head[(msg.sender, tuple(t.shape))] = (
-                f'{{"v":{msg.v},"run":{json.dumps(msg.run)},"sender":{json.dumps(msg.sender)},"kind":"W",'
-                f'"W":{{"dtype":"<f8","shape":{json.dumps(list(t.shape))},')
-        doc = (f'{head}"norm":{norm if math.isfinite(norm) else "null"},"xxh3_128":"{xxh3_128_hexdigest(t.data)}",'
-               f'"stored":{"true" if keep else "false"}}},"round":{msg.round},"step":{msg.step},"seq":{msg.seq},'
+            head = self._W_head[(sender, tuple(shape))] = (
+                f'{{"v":{v},"run":{json.dumps(run)},"sender":{json.dumps(sender)},"kind":"W",'
+                f'"W":{{"dtype":"<f8","shape":{json.dumps(list(shape))},')
+        doc = (f'{head}"norm":{norm if math.isfinite(norm) else "null"},"xxh3_128":"{digest}",'
+               f'"stored":{"true" if keep else "false"}}},"round":{rnd},"step":{step},"seq":{seq},'
                f'"wire_bytes":{size}}}')
-        seq = msg.seq & 0xFFFFFFFF
-        self._w.add_message(self._json_channel(key, "W"), log_ns, doc.encode(), pub_ns, seq)
+        self._w.add_message(self._json_channel(key, "W"), log_ns, doc.encode(), pub_ns, seq & 0xFFFFFFFF)
         tot = self.totals[key]
         tot["count"] += 1
         tot["bytes"] += size
         tot["kind"] = "W"
-        if keep:
-            self._w.add_message(self._raw_channel(key, "W", t), log_ns, t.data, pub_ns, seq)
-            tot["stored"] += 1
+        self.count += 1
+
+    def _add_wlog(self, key: str, msg: pr.WLog, size: int, log_ns: int, pub_ns: int) -> None:
+        """A sender's log of its W messages (dnpg.net.wlog): one W record per entry, on the W message's own key, as
+        the record of the message itself would be (log_time = publish_time = the sender's clock at its put); then
+        the WLog itself, summarised (its entries are those records). ``--record all`` takes the W stream off the wire
+        (every vector): there the entries are not written again."""
+        i = routes.agent_of(msg.sender)
+        for k in range(len(msg.rounds) if self.record == "sample" else 0):
+            ns = msg.pub_ns[k]
+            self._W_record(self.keys.W(i, msg.phases[k]), msg.v, msg.run, msg.sender, msg.shape, msg.norms[k],
+                           msg.digests[k], False, msg.rounds[k], msg.steps[k], msg.seqs[k], msg.wire_bytes[k], ns, ns)
+        doc = {"v": msg.v, "run": msg.run, "sender": msg.sender, "kind": "wlog", "round": msg.round, "step": msg.step,
+               "seq": msg.seq, "entries": len(msg.rounds), "wire_bytes": size}
+        self._w.add_message(self._json_channel(key, "wlog"), log_ns, json.dumps(doc, separators=(",", ":")).encode(),
+                            pub_ns, msg.seq & 0xFFFFFFFF)
+        tot = self.totals[key]
+        tot["count"] += 1
+        tot["bytes"] += size
+        tot["kind"] = "wlog"
         self.count += 1
 
     def add_rejected(self, key: str, payload: bytes, err: pr.ProtocolError, log_ns: int,

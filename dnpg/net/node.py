@@ -25,6 +25,7 @@ import torch
 
 from dnpg.errors import UserError
 from dnpg.net.transport import Shell, client_config, shm_pool_bytes
+from dnpg.net.wlog import WLogTap
 from dnpg.wire import protocol as pr
 from dnpg.wire import routes
 from dnpg.wire.machine import Checkpoint, Core, Defer, Finished, Instruction, Link, Malformed, Notice, Publish, Rejected, Tick, Token
@@ -64,7 +65,8 @@ class Node:
     def __init__(self, core: Core, connect: list[str], run: str, *, max_bytes: int = pr.MAX_MESSAGE_BYTES,
                  lease_ms: int | None = None, extra_json5: dict | None = None,
                  on: dict[type, Callable] | None = None, replay: bool = False, w_keep: int = 2, write_ahead: bool = False,
-                 watch_tokens: bool = False, tick_s: float = 0.1, per_thread: Callable[[], object] | None = None):
+                 watch_tokens: bool = False, tick_s: float = 0.1, per_thread: Callable[[], object] | None = None,
+                 w_log: list[int] | None = None):
         torch.set_num_threads(1)
         # Zenoh delivers on its own threads, which need the GIL to hand a sample over: a short switch
         # interval (default 5 ms) keeps that hand-over from waiting behind another thread's compute.
@@ -92,6 +94,8 @@ class Node:
                           f"{core.role} {core.ident}", connect, user)
         for expr in core.subscriptions():
             self.shell.subscribe(expr, self._on_sample)
+        # an agent logs the W_i(t) it puts for the message log (w_log: W's shape; dnpg.net.wlog)
+        self.wlog = WLogTap(self.shell, self.keys, core.ident, w_log) if w_log is not None else None
         if watch_tokens:
             prefix = self.keys.alive_prefix
             self.shell.watch_liveliness(f"{prefix}**", lambda k: self._event(Token(k.removeprefix(prefix), True)),
@@ -142,15 +146,22 @@ class Node:
         last_ckpt = max((n for n, i in enumerate(instructions) if type(i) is Checkpoint), default=-1) \
             if self.write_ahead else -1
         held: list[tuple[str, bytes]] = []
+        round_out = False  # a message other than W_i(t) went out: the round's W log follows it
         for idx, ins in enumerate(instructions):
             if type(ins) is Publish:
                 payload = pr.encode(ins.msg)
+                is_W = type(ins.msg) is pr.WMsg
                 if self.replay is not None:
-                    self._remember(ins.msg.round, ins.key, payload, ins.msg.kind == "W")
+                    self._remember(ins.msg.round, ins.key, payload, is_W)
                 if idx < last_ckpt:
                     held.append((ins.key, payload))
                 else:
                     self.shell.put(ins.key, payload)
+                if self.wlog is not None:
+                    if is_W:
+                        self.wlog.add(ins.key, ins.msg, len(payload))
+                    else:
+                        round_out = True
             elif type(ins) is Checkpoint and held:
                 handler = self.on.get(Checkpoint)
                 if handler is not None:
@@ -173,6 +184,8 @@ class Node:
                 if type(ins) is Finished:
                     self.finished = ins
                     self.done.set()
+        if round_out and self.wlog.kept:
+            self.wlog.flush()
 
     # ---- resend ----------------------------------------------------------------------------
     def _remember(self, k: int, key: str, payload: bytes, is_W: bool) -> None:
@@ -224,4 +237,7 @@ class Node:
     def close(self) -> None:
         if sum(self.core.rejected.values()):
             log.info("rejected messages by reason: %s", dict(self.core.rejected))
+        if self.wlog is not None:
+            with self.lock:
+                self.wlog.flush()
         self.shell.close()

@@ -31,7 +31,7 @@ SecretOpt = typer.Option(None, "--secret", help="credentials file (RUN_DIR/secre
 
 
 def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = True,
-           record: str = "off", record_every: int = 10, chaos: int | None = None, chaos_kills: int = 5,
+           record: str = "sample", record_every: int = 10, chaos: int | None = None, chaos_kills: int = 5,
            auth: bool = True, listen: str | None = None, tls: bool = False,
            dashboard: tuple[str, int] | None = None) -> dict:
     from dnpg.model.config import load_scenario
@@ -206,7 +206,8 @@ def register(app: typer.Typer) -> None:
             set_: Optional[List[str]] = typer.Option(None, "--set", help="override: section.key=value"),
             quiet: bool = typer.Option(False, "--quiet", help="no progress line"),
             # message log (dnpg.msglog.recorder): a recorder process writes RUN_DIR/messages.mcap
-            record: str = typer.Option("off", "--record", help="message log RUN_DIR/messages.mcap: sample | all | off"),
+            record: str = typer.Option("sample", "--record", help="message log RUN_DIR/messages.mcap: sample (the "
+                                       "default: every message with its digest, a few vectors) | all | off"),
             record_every: int = typer.Option(10, "--record-every",
                                              help="with --record sample: full vectors every R-th round"),
             chaos: Optional[int] = typer.Option(None, "--chaos", help="random agent kills and restarts from this seed"),

@@ -229,7 +229,37 @@ class Eval(Header):
     J_star: float | None = None  # Eval(0) of an enumerable world: the optimum (the coordinator's summary needs it)
 
 
-Message = Annotated[Union[RoundStart, Stop, Live, Resend, Control, Ack, Theta, Batch, Reward, WSchema, Report, Eval],
+WLOG_MAX = 4096  # entries per WLog message (an agent sends one per round: T_c entries, or more often)
+XXH3 = r"^[0-9a-f]{32}$"
+
+
+class WLog(Header):
+    """agent i -> the message log: the W_i(t) messages it published since its last WLog, one entry per message
+    (round, step, phase of its key, seq, wire size, the sender's wall clock at its put in ns, the L2 norm and
+    xxh3-128 of its float64 bytes). With ``--record sample`` the recorder does not subscribe to the W stream (the
+    bulk of the traffic); the sender logs it (dnpg.net.node.WLogTap) and the recorder writes each entry as that W
+    message's record. Sent only while a subscriber matches its key."""
+    kind: Literal["wlog"] = "wlog"
+    shape: list[Annotated[int, Field(ge=0)]] = Field(max_length=4)
+    rounds: list[Annotated[int, Field(ge=0)]] = Field(max_length=WLOG_MAX)
+    steps: list[Annotated[int, Field(ge=0)]] = Field(max_length=WLOG_MAX)
+    phases: list[Annotated[int, Field(ge=0)]] = Field(max_length=WLOG_MAX)
+    seqs: list[Annotated[int, Field(ge=0)]] = Field(max_length=WLOG_MAX)
+    wire_bytes: list[Annotated[int, Field(ge=0)]] = Field(max_length=WLOG_MAX)
+    pub_ns: list[Annotated[int, Field(ge=0)]] = Field(max_length=WLOG_MAX)
+    norms: list[Annotated[float, Field(ge=0)]] = Field(max_length=WLOG_MAX)
+    digests: list[Annotated[str, Field(pattern=XXH3)]] = Field(max_length=WLOG_MAX)
+
+    @model_validator(mode="after")
+    def _columns(self) -> "WLog":
+        n = len(self.rounds)
+        if any(len(c) != n for c in (self.steps, self.phases, self.seqs, self.wire_bytes, self.pub_ns, self.norms,
+                                     self.digests)):
+            raise ValueError("wlog: columns of different lengths")
+        return self
+
+
+Message = Annotated[Union[RoundStart, Stop, Live, Resend, Control, Ack, Theta, Batch, Reward, WSchema, Report, Eval, WLog],
                     Field(discriminator="kind")]
 _ADAPTER: TypeAdapter = TypeAdapter(Message)
 KINDS: dict[str, type[Header]] = {c.model_fields["kind"].default: c for c in get_args(get_args(Message)[0])}  # kind -> model

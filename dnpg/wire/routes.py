@@ -46,6 +46,8 @@ ROUTES: tuple[Route, ...] = (
     Route("agent/{i}/theta", "theta", "agent", (("env", ALL),)),
     Route("agent/{i}/W/{p}", "W", "agent", (("agent", NEIGHBOURS),)),
     Route("agent/{i}/report", "report", "agent", (("coord", ALL),)),
+    # what an agent published as W_i(t), logged by itself for the message log (--record sample; no other reader)
+    Route("agent/{i}/wlog", "wlog", "agent", ()),
     # live control: dnpg isolate / heal / stop and the coordinator's answer
     Route("control/request", "control", "cli", (("coord", ALL),)),
     Route("control/ack", "ack", "coord", (("cli", ALL),)),
@@ -91,6 +93,9 @@ class Keys:
 
     def report(self, i: int | str) -> str:
         return f"{self.root}/agent/{i}/report"
+
+    def wlog(self, i: int | str) -> str:
+        return f"{self.root}/agent/{i}/wlog"
 
     def reward(self, i: int | str) -> str:
         return f"{self.root}/env/reward/{i}"
@@ -184,6 +189,15 @@ def subscriptions(keys: Keys, role: str, ident: int = 0,
             else:
                 out += [keys.expand(r, i=j, p=p) for p, j in sorted(set(neighbours))]
     return out
+
+
+def recorder_subscriptions(keys: Keys, record: str) -> list[str]:
+    """What the recorder subscribes to: ``all``, every key of the run (the wire as it is, junk included); ``sample``,
+    every route but the W stream, which its senders log (``agent/{i}/wlog``): the router never copies the bulk of
+    the traffic to the recorder."""
+    if record == "all":
+        return [keys.all]
+    return [keys.expand(r) for r in ROUTES if r.kind != "W"]
 
 
 def publications(keys: Keys, role: str, ident: int = 0) -> list[str]:
