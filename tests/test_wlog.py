@@ -1,5 +1,5 @@
-"""The sender's log of its W stream (dnpg.net.wlog.WLogTap): kept only while a subscriber matches, digested at the
-flush, never holding more than KEEP_BYTES of frames, and every entry what the recorder would have written itself."""
+"""The sender's log of its W stream (dnpg.net.wlog.WLogTap): noted only while a subscriber matches, sent at the round's
+end (or when KEEP entries wait), and every entry what the recorder would have written itself."""
 from __future__ import annotations
 
 import math
@@ -59,7 +59,7 @@ def test_nothing_kept_without_a_subscriber_then_every_put_logged():
     sent = [_W(1, t, 10 + t) for t in range(5)]
     for key, m in sent:
         tap.add(key, m, len(m.frame))
-    assert len(tap.kept) == 5 and sh.puts == []  # digested only at the flush (the round's end)
+    assert len(tap.kept) == 5 and sh.puts == []  # sent at the flush (the round's end)
     tap.flush()
     (key, payload), = sh.puts
     assert key == routes.Keys(RUN).wlog(1)
@@ -74,16 +74,16 @@ def test_nothing_kept_without_a_subscriber_then_every_put_logged():
     assert msg.pub_ns == sorted(msg.pub_ns) and msg.pub_ns[0] > 0
 
 
-def test_frames_bounded_and_a_departed_subscriber_drops_the_rest(monkeypatch):
+def test_entries_bounded_and_a_departed_subscriber_drops_the_rest(monkeypatch):
     sh = _Shell()
     sh.pub.match = True
     tap = WLogTap(sh, routes.Keys(RUN), 1, [2, 3, 4])
-    key, m = _W(0, 0, 1)
-    monkeypatch.setattr(WLogTap, "KEEP_BYTES", 3 * len(m.frame))
+    monkeypatch.setattr(WLogTap, "KEEP", 3)
     for t in range(7):
         key, m = _W(0, t, t + 1)
         tap.add(key, m, len(m.frame))
-    assert len(sh.puts) == 2 and len(tap.kept) == 1  # 3 + 3 went out as the budget filled
+    assert len(sh.puts) == 2 and len(tap.kept) == 1  # 3 + 3 went out as the budget filled; no frame is kept
+    assert all(type(x) is not pr.WMsg for e in tap.kept for x in e)
     assert [len(msgpack.unpackb(p)["seqs"]) for _, p in sh.puts] == [3, 3]
     sh.pub.match = False  # the recorder left
     tap.flush()

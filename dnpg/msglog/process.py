@@ -83,7 +83,7 @@ def recorder_main(run_dir: Path, connect: list[str], run: str | None = None, rec
         no_shm = {"transport/shared_memory/enabled": False}
         shell = join(client_config(connect, **auth, **no_shm), "recorder", connect, auth.get("transport/auth/usrpwd/user"))
         exprs = routes.recorder_subscriptions(keys, record)  # sample: not the W stream (its senders log it)
-        intake = _Intake(shell, exprs)
+        intake = _Intake(shell, exprs, DRAIN_S[record])
         prio = Background(threading.get_native_id())  # after the session opened: its threads keep their priority
         shell.token(keys.alive("recorder", 0))
         if ready_file:
@@ -169,13 +169,15 @@ def _may_raise_to(nice: int) -> bool:
 class _Intake:
     """Samples through a Zenoh FIFO channel: Zenoh's thread queues them on the Rust side without taking the GIL
     (a Python callback per sample cost the GIL hand-off of every message of the run); the main thread drains the
-    channel in batches, every DRAIN_S when idle. log_time is when the writer took the sample (publish_time, the
-    router's timestamp, is exact). A full channel holds Zenoh's thread: nothing is dropped, memory stays bounded."""
+    channels in batches, every ``drain_s`` when idle (DRAIN_S, by record mode). log_time is when the writer took the
+    sample (publish_time, the router's timestamp, is exact). A full channel holds Zenoh's thread: nothing is dropped,
+    memory stays bounded."""
 
     CAPACITY = 4096  # samples
 
-    def __init__(self, shell, exprs: list[str]):
+    def __init__(self, shell, exprs: list[str], drain_s: float):
         import zenoh
+        self.drain_s = drain_s
         self.batch: deque = deque()
         self.added = self.taken = self.max_backlog = 0  # payload bytes (the writer thread counts both)
         self.subs = [shell.session.declare_subscriber(e, zenoh.handlers.FifoChannel(self.CAPACITY)) for e in exprs]
@@ -206,7 +208,7 @@ class _Intake:
                 break
             if time.monotonic() >= deadline:
                 return None
-            time.sleep(DRAIN_S)
+            time.sleep(self.drain_s)
         item = self.batch.popleft()
         self.taken += len(item[1])
         return item

@@ -93,7 +93,9 @@ REJECTED_PAYLOAD_MAX = 64 * 1024
 STOP_QUIET_S = 0.3   # after a valid Stop: keep writing until the bus was quiet this long ...
 STOP_MAX_S = 3.0     # ... but no longer than this
 SWITCH_INTERVAL_S = 0.0005  # GIL slice of the recorder process (Python's default is 5 ms)
-DRAIN_S = 0.002      # the recorder's main thread takes queued samples every 2 ms when idle
+# the recorder's main thread takes queued samples every 2 ms when idle (--record all: the W stream comes through it),
+# every 20 ms with --record sample (a few dozen messages a round: waking 500 times a second cost more than them)
+DRAIN_S = {"all": 0.002, "sample": 0.02}
 
 def _ntp_ns(ts) -> int | None:
     """ns since the UNIX epoch of a zenoh.Timestamp (None if absent)."""

@@ -237,7 +237,9 @@ class Node:
     def close(self) -> None:
         if sum(self.core.rejected.values()):
             log.info("rejected messages by reason: %s", dict(self.core.rejected))
-        if self.wlog is not None:
-            with self.lock:
-                self.wlog.flush()
+        if self.wlog is not None and self.lock.acquire(timeout=2.0):  # a delivery thread may still hold it
+            try:
+                self.wlog.flush()  # the last round's W log, if it is still owed
+            finally:
+                self.lock.release()
         self.shell.close()

@@ -2,16 +2,16 @@
 
 With ``--record sample`` the recorder subscribes to every route but the W stream (``routes.recorder_subscriptions``):
 the per-step W_i(t), T_c per agent per round and almost all the bytes of a run, would otherwise be copied by the
-router to one more subscriber and decoded by one more process (measured in bench/recording.py: a subscriber that
-drops every sample already costs about 5% of the run's CPU). Instead each agent's node keeps, for every W message
-it puts, its key's phase, round, step, seq, wire size and the wall clock of the put, and at the end of the round
-(when it publishes anything but a W: its theta or report) computes each message's xxh3-128 and norm -- while it
-waits for the next round anyway -- and sends them as one :class:`dnpg.wire.protocol.WLog` on ``agent/<i>/wlog``.
-The recorder writes one W record per entry, as it would have for the message itself.
+router to one more subscriber and decoded by one more process (bench/recording.py: a subscriber that only drops
+every sample costs 11-15% of the run's CPU). Instead each agent's node notes, for every W message it puts, its
+round, step, key's phase, seq, wire size, the wall clock of the put, and the xxh3-128 and L2 norm of its float64
+bytes (about 2 us, while the frame it just wrote is in the cache: no frame is kept), and at the end of the round
+(when it publishes anything but a W: its theta or report) sends them as one :class:`dnpg.wire.protocol.WLog` on
+``agent/<i>/wlog``. The recorder writes one W record per entry, as it would have for the message itself.
 
 Only while a subscriber matches ``agent/<i>/wlog`` (Zenoh's matching status: the recorder of ``dnpg run`` or a
-``dnpg recorder`` attached later); without one nothing is kept. Frames are kept by reference (no copy) up to
-:attr:`WLogTap.KEEP_BYTES`; past that the entries go out at once.
+``dnpg recorder`` attached later); without one nothing is computed or kept. At most :attr:`WLogTap.KEEP` entries
+wait for the round's end; past that they go out at once.
 """
 from __future__ import annotations
 
@@ -26,14 +26,13 @@ from dnpg.wire.routes import Keys
 
 
 class WLogTap:
-    KEEP_BYTES = 8 << 20  # W frames held for the next WLog before it is sent anyway
+    KEEP = 4096  # entries held for the next WLog before it is sent anyway (one WLog holds at most WLOG_MAX)
 
     def __init__(self, shell, keys: Keys, ident: int, shape: list[int]):
         self.shell, self.key = shell, keys.wlog(ident)
         self.pub = shell.publisher(self.key)  # declared now: its matching status is known before round 0
         self.run, self.sender, self.shape = keys.run, f"agent/{ident}", list(shape)
-        self.kept: list[tuple[int, pr.WMsg, int, int]] = []  # (phase, message, wire bytes, put time ns)
-        self.bytes = 0
+        self.kept: list[tuple] = []  # (round, step, phase, seq, wire bytes, put time ns, norm, xxh3-128)
         self.active = False  # a subscriber matched at the last look
         self.seq = self.sent = self.entries = 0
 
@@ -44,37 +43,31 @@ class WLogTap:
             return False
 
     def add(self, key: str, msg: pr.WMsg, size: int) -> None:
-        """A W message just put on ``key``."""
+        """A W message just put on ``key``: its entry, digest and norm taken while its frame is in the cache."""
         if not self.active:
             self.active = self.matched()
             if not self.active:
                 return
-        self.kept.append((int(key.rsplit("/", 1)[1]), msg, size, time.time_ns()))
-        self.bytes += size
-        if self.bytes >= self.KEEP_BYTES:
+        arr = np.frombuffer(msg.W.data, "<f8")
+        self.kept.append((msg.round, msg.step, int(key.rsplit("/", 1)[1]), msg.seq, size, time.time_ns(),
+                          math.sqrt(float(arr.dot(arr))), xxh3_128_hexdigest(msg.W.data)))
+        if len(self.kept) >= self.KEEP:
             self.flush()
 
     def flush(self) -> None:
-        """Digest what is kept and send it (if a subscriber still matches; else drop it)."""
-        kept, self.kept, self.bytes = self.kept, [], 0
+        """Send what is kept (if a subscriber still matches; else drop it)."""
+        kept, self.kept = self.kept, []
         self.active = self.matched()
         if not kept or not self.active:
             return
         for at in range(0, len(kept), pr.WLOG_MAX):
-            self._send(kept[at:at + pr.WLOG_MAX])
-
-    def _send(self, part: list[tuple[int, pr.WMsg, int, int]]) -> None:
-        norms, digests = [], []
-        for _, m, _, _ in part:
-            arr = np.frombuffer(m.W.data, "<f8")
-            norms.append(math.sqrt(float(arr.dot(arr))))
-            digests.append(xxh3_128_hexdigest(m.W.data))
-        self.seq += 1
-        msg = pr.WLog.model_construct(
-            run=self.run, sender=self.sender, round=part[0][1].round, step=0, seq=self.seq, shape=self.shape,
-            rounds=[m.round for _, m, _, _ in part], steps=[m.step for _, m, _, _ in part],
-            phases=[p for p, _, _, _ in part], seqs=[m.seq for _, m, _, _ in part],
-            wire_bytes=[s for _, _, s, _ in part], pub_ns=[t for _, _, _, t in part], norms=norms, digests=digests)
-        self.shell.put(self.key, pr.encode(msg))
-        self.sent += 1
-        self.entries += len(part)
+            part = kept[at:at + pr.WLOG_MAX]
+            rounds, steps, phases, seqs, sizes, times, norms, digests = (list(c) for c in zip(*part))
+            self.seq += 1
+            msg = pr.WLog.model_construct(
+                run=self.run, sender=self.sender, round=rounds[0], step=0, seq=self.seq, shape=self.shape,
+                rounds=rounds, steps=steps, phases=phases, seqs=seqs, wire_bytes=sizes, pub_ns=times, norms=norms,
+                digests=digests)
+            self.shell.put(self.key, pr.encode(msg))
+            self.sent += 1
+            self.entries += len(part)
