@@ -88,3 +88,35 @@ def test_entries_bounded_and_a_departed_subscriber_drops_the_rest(monkeypatch):
     sh.pub.match = False  # the recorder left
     tap.flush()
     assert len(sh.puts) == 2 and tap.kept == [] and not tap.active
+
+
+def test_hostile_wlog_payloads_never_break_the_recorder(tmp_path):
+    """Mutants of a real WLog (tests/mutate.py: bit flips, truncation, garbage, wrong kinds, fields deleted, swapped,
+    out of range, ...): the message log rejects each with a reason or logs a valid one, never raises, and the file
+    stays readable."""
+    import shutil
+    from pathlib import Path
+
+    from dnpg.msglog.logs import Log
+    from dnpg.msglog.recorder import McapLog
+    from tests import mutate
+    keys = routes.Keys(RUN)
+    shutil.copy(Path(__file__).parent.parent / "scenarios/path-3-2-1.toml", tmp_path / "config.toml")
+    sh = _Shell()
+    sh.pub.match = True
+    tap = WLogTap(sh, keys, 1, [2, 3, 4])
+    for t in range(4):
+        key, m = _W(0, t, t + 1)
+        tap.add(key, m, len(m.frame))
+    tap.flush()
+    (key, payload), = sh.puts
+    mlog = McapLog(tmp_path / "messages.mcap", run=RUN, mode="distributed", record="sample", every=1, rounds=1)
+    rng = np.random.default_rng(7)
+    bad = mutate.mutants(payload, rng, 1000, 1 << 20)
+    logged = sum(mlog.add_payload(key, p, 1 + k) is not None for k, p in enumerate(bad))
+    assert mlog.add_payload(key, payload, 10**6) is not None
+    mlog.close()
+    rejected = sum(t["rejected"] for t in mlog.totals.values())
+    assert rejected + logged == len(bad) and rejected > 0.9 * len(bad)
+    with Log(tmp_path) as lg:
+        assert sum(1 for _ in lg.records()) == mlog.count
