@@ -197,7 +197,8 @@ def print_summary(out: Path, s: dict) -> None:
                (f"   J* {s['J_star']:.6f}   gap {100 * s['gap']:.2f}%" if s.get("gap") is not None else ""))
     for k, d in s["digests"].items():
         typer.echo(f"  agent {k:>3}  theta {d['theta'][:16]}  W {d['W'][:16]}")
-    typer.echo(f"  results    {out}/summary.json  {out}/metrics.jsonl  {out}/processes.json  {out}/logs/")
+    log = f"  {out}/messages.mcap" if (Path(out) / "messages.mcap").exists() else ""
+    typer.echo(f"  results    {out}/summary.json  {out}/metrics.jsonl  {out}/processes.json  {out}/logs/{log}")
 
 
 def register(app: typer.Typer) -> None:
