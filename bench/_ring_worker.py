@@ -35,6 +35,7 @@ import numpy as np
 import psutil
 
 from dnpg.net.transport import Shell, client_config
+from dnpg.threads import batch_scheduling
 
 _HDR = struct.Struct("<q")
 RESEND_S = 0.5  # republish the current step if a neighbour is silent this long
@@ -104,6 +105,7 @@ def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
         timeout: float, scenario: str | None = None, parts: tuple[str, ...] | None = None) -> dict:
     """The ring; with ``scenario``, each step does a dnpg agent's unavoidable work (``_ring_floor``)."""
     deadline = time.monotonic() + timeout
+    batch_scheduling()  # the same scheduling policy as dnpg's processes (dnpg.threads; DNPG_SCHED_BATCH=0: off)
     left, right = (i - 1) % n, (i + 1) % n
     prefix = f"bench/{run_id}"
     ring, floor = Ring(left, right), None

@@ -67,3 +67,21 @@ def single_thread_torch() -> None:
         torch.set_num_interop_threads(1)
     except RuntimeError:  # already set, or inter-op work already ran in this process
         pass
+
+
+
+# Linux's SCHED_BATCH for every process of a run (the router, envserver, coordinator, agents, recorder): the
+# scheduler treats them as throughput work and a wake-up of one does not preempt another that is running. On 2 cores
+# with 10 processes, each woken once or twice per consensus step, that preemption cost every process its caches
+# mid-step: with SCHED_BATCH the ring-6 of bench/consensus.py ran 13-18% more steps/s (agents -13%, router -25% CPU
+# per step; interleaved A/B, 2 pairs), the raw Zenoh ring 20-24% (its workers get the same policy in the bench), the
+# shipped 3-2-1 3-12%. Any user may set it for their own processes; DNPG_SCHED_BATCH=0 leaves the default policy.
+def batch_scheduling() -> bool:
+    """SCHED_BATCH for this process's threads from now on (threads started later inherit it): before Zenoh opens."""
+    if os.environ.get("DNPG_SCHED_BATCH", "1") == "0" or not hasattr(os, "SCHED_BATCH"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except OSError:  # not allowed here (a container's seccomp profile): the default policy
+        return False
+    return True

@@ -49,6 +49,8 @@ def main(listen: str | list[str], ready_file: str | None = None, lease_ms: int |
     CA. ``extra_json5`` goes to :func:`router_config`."""
     from dnpg.errors import UserError
     from dnpg.net.security import router_auth
+    from dnpg.threads import batch_scheduling
+    batch_scheduling()  # as every process of a run (dnpg.threads), before the session
     from dnpg.net import tls as tlsmod
     listen = [listen] if isinstance(listen, str) else list(listen)
     try:
