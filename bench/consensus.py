@@ -118,8 +118,8 @@ def run_dnpg(n: int, rounds: int, t_c: int, tmp: Path, extra: tuple[str, ...] = 
     try:
         p = subprocess.run([sys.executable, "-m", "dnpg.cli", "run", str(scen), "--out", str(out), "--quiet",
                             "--set", f"train.rounds={rounds}", "--set", f"critic.T_c={t_c}",
-                            "--set", "train.eval_every=1000000", "--record", "off", *extra], cwd=ROOT, capture_output=True, text=True,
-                           timeout=1800)
+                            "--set", "train.eval_every=1000000", "--record", "off", *extra], cwd=ROOT,
+                           capture_output=True, text=True, timeout=1800)
     finally:
         stop.set()
         th.join()

@@ -34,8 +34,8 @@ def per_round(run_dir: Path) -> float:
 def one(mode: str, scenario: str, out: Path, sets: list[str], record: str = "off") -> dict:
     t0 = time.monotonic()
     p = subprocess.run([sys.executable, "-m", "dnpg.cli", mode, scenario, "--out", str(out), "--quiet",
-                        "--record", record, *[x for s in sets for x in ("--set", s)]], cwd=ROOT, capture_output=True, text=True,
-                       timeout=3600)
+                        "--record", record, *[x for s in sets for x in ("--set", s)]], cwd=ROOT,
+                       capture_output=True, text=True, timeout=3600)
     if p.returncode != 0:
         raise RuntimeError(f"dnpg {mode} failed: {p.stderr[-2000:]}")
     s = json.loads((out / "summary.json").read_text())

@@ -87,7 +87,8 @@ def main() -> int:
         else:
             scen = scenario_for(a.n, Path(td))[0]
             sets = [f"train.rounds={a.rounds}", f"critic.T_c={a.t_c}", "train.eval_every=1000000", *a.set]
-        run = subprocess.Popen([sys.executable, "-m", "dnpg.cli", "run", str(scen), "--out", str(out), "--quiet", "--record", "off",
+        run = subprocess.Popen([sys.executable, "-m", "dnpg.cli", "run", str(scen), "--out", str(out), "--quiet",
+                                "--record", "off",
                                 *[x for s in sets for x in ("--set", s)]], cwd=ROOT,
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:

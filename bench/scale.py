@@ -101,7 +101,8 @@ def run_dnpg(n: int, rounds: int, t_c: int, mc_episodes: int, tmp: Path, min_fre
     out = tmp / f"run-{n}"
     cmd = [sys.executable, "-m", "dnpg.cli", "run", str(scen), "--out", str(out), "--quiet",
            "--record", "off", "--set", f"train.rounds={rounds}", "--set", f"critic.T_c={t_c}",
-           "--set", "train.eval_every=1000000", "--set", f"train.mc_episodes={mc_episodes}", "--set", "runtime.start_timeout_s=600",
+           "--set", "train.eval_every=1000000", "--set", f"train.mc_episodes={mc_episodes}",
+           "--set", "runtime.start_timeout_s=600",
            "--set", "runtime.round_timeout_s=1200", "--set", "runtime.step_timeout_s=300"]
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -31,7 +31,7 @@ section; opens in Foxglove):
   puts and sends the log once a round (``WLog`` on ``agent/<i>/wlog``, ``dnpg.net.wlog``); every entry becomes the
   W message's record, the same document the recorder would write for it (``log_time`` = ``publish_time`` = the
   sender's clock at its put), and the WLog itself a one-line summary record. The router never copies the W stream
-  to the recorder (bench/recording.py: a subscriber that only drops the W samples costs ~10% of the run's CPU).
+  to the recorder (bench/recording.py: a subscriber that only drops every sample of the run costs 11-17% of its CPU).
   What the sample log cannot hold: a foreign payload on a W key (the router's ACL lets only agent i publish on
   ``agent/<i>/W/*``; its receivers count and log what they reject) and the W messages of a round an agent was
   killed in before its WLog went out (it publishes them again when it redoes the round).
