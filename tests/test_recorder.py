@@ -239,6 +239,38 @@ def test_sigint_finishes_the_log(tmp_path):
     assert len({k for _, k, _ in W}) >= 2 and all(r.doc["W"]["xxh3_128"] for r in W.values())
 
 
+def test_a_recorder_attached_to_a_running_run_gets_the_W_stream_from_then_on(tmp_path):
+    """``dnpg recorder`` joins a ``dnpg run --record off`` mid-run: the agents see a subscriber of their wlog key and
+    start logging, so every round that began after the recorder was in holds each agent's every W step."""
+    import os
+    run_dir, out, ready = tmp_path / "run", tmp_path / "attached.mcap", tmp_path / "rec.ready"
+    proc = start("run", "scenarios/path-3-2-1.toml", "--out", str(run_dir), "--set", "train.rounds=100000",
+                 "--set", f"critic.T_c={T_C}", "--record", "off", "--quiet")
+    rec = None
+    try:
+        wait_for(lambda: metrics_rows(run_dir) >= 2, 120, "two rounds")
+        info = json.loads((run_dir / "run.json").read_text())
+        rec = start("recorder", "--connect", info["connect"], "--run-dir", str(run_dir), "--record", "sample",
+                    "--ready-file", str(ready), "--out", str(out), "--secret", str(run_dir / "secrets/recorder.secret"))
+        wait_for(ready.exists, 60, "the recorder")
+        first = metrics_rows(run_dir) + 1  # the first round that starts after the recorder is in
+        wait_for(lambda: metrics_rows(run_dir) >= first + 3, 120, "three more rounds")
+        rec.send_signal(signal.SIGTERM)
+        assert rec.wait(timeout=30) == 0
+    finally:
+        if rec is not None and rec.poll() is None:
+            rec.kill()
+        kill_all(run_dir, proc)
+    assert not any(p.name.endswith(".partial") for p in tmp_path.iterdir())
+    os.replace(out, tmp_path / "messages.mcap")  # Log reads RUN_DIR/messages.mcap
+    W = W_by_step(tmp_path)
+    rounds = sorted({k for _, k, _ in W})
+    full = [k for k in rounds if first <= k < first + 2]
+    assert len(full) == 2
+    for k in full:  # matchings, no isolation: every agent publishes at every step
+        assert sum(1 for (_, kk, _) in W if kk == k) == N * T_C, k
+
+
 def test_every_message_kind_is_logged_with_its_schema(tmp_path):
     """The recorder knows every kind the protocol has (a Resend or Live once crashed it: no schema)."""
     from dnpg.msglog.logs import Log
