@@ -121,7 +121,6 @@ def actor_step(theta: torch.Tensor, theta0: torch.Tensor, grad: torch.Tensor, et
     return nw.project_ball(theta + eta_a * grad, theta0, radius)
 
 
-
 # ---- exploration: an extension of the paper's actor step (tau_0 = 0: eq. (31) exactly) -------
 def entropy_temperature(k: int, tau0: float, rounds: int) -> float:
     """tau_k = tau_0 max(0, 1 - k / rounds): the temperature of round k, annealed linearly to 0 at round ``rounds``
@@ -148,9 +147,8 @@ def entropy_gradient(theta: torch.Tensor, Xa: torch.Tensor, valid: torch.Tensor,
     actions count. Xa (B, A, d): robot i's features x_i(s_b, a') for every local action a'; valid (B, A).
     Returns (m, d), the shape of theta_i.
     """
-    f = nw.actor_logits(theta, Xa, b_i, scale)
-    logp = torch.log_softmax(f.masked_fill(~valid, -torch.inf), dim=-1).masked_fill(~valid, 0.0)
-    pi = logp.exp() * valid
+    lp = nw.masked_log_softmax(nw.actor_logits(theta, Xa, b_i, scale), valid)  # -inf on invalid actions (eq. 19)
+    pi, logp = lp.exp(), lp.masked_fill(~valid, 0.0)  # pi exactly 0 there, as nw.policy; logp 0 (0 log 0 = 0)
     H = -(pi * logp).sum(-1, keepdim=True)
     w = -pi * (logp + H)  # (B, A): d H / d f_a, 0 on invalid actions
     return torch.einsum("ba,bard->rd", w, nw.psi(theta, Xa, b_i, scale)) / Xa.shape[0]

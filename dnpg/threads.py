@@ -69,7 +69,6 @@ def single_thread_torch() -> None:
         pass
 
 
-
 # Linux's SCHED_BATCH for every process of a run (the router, envserver, coordinator, agents, recorder): the
 # scheduler treats them as throughput work and a wake-up of one does not preempt another that is running. On 2 cores
 # with 10 processes, each woken once or twice per consensus step, that preemption cost every process its caches

@@ -38,8 +38,8 @@ section; opens in Foxglove):
 * What is stored: ``--record all``: every vector. ``--record sample``: the vectors of the theta messages
   (theta_i(k), W_i(k) at the end of round k) of rounds with ``k % every == 0``, plus the last training round and the final evaluation round (k >= K-1);
   the per-step W_i(t) of the consensus loop (T_c per agent per round: almost all the traffic) and the
-  other rounds keep the digest and norm only. About 60-80 MB per 1000 rounds of the shipped 3-2-1
-  (bench/recording.py reports MB per round).
+  other rounds keep the digest and norm only. About 88 MB per 1000 rounds of the shipped 3-2-1
+  (bench/recording.py reports MB per 1000 rounds).
 * **Rejected messages** (fail :func:`dnpg.wire.protocol.decode` or :func:`dnpg.wire.routes.check`) go to
   topic ``<key>#rejected``, schema ``dnpg.rejected``: reason, detail, wire_bytes, the payload
   (base64, at most 64 KiB) and the header fields it claimed, if any. This is the protocol's
@@ -76,8 +76,6 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
-import numpy as np
-from xxhash import xxh3_128_hexdigest
 
 from dnpg.msglog.schema import REJECTED_SCHEMA, finite, message_schema, tensor_json  # noqa: F401 (message_schema: re-exported)
 from dnpg.wire import protocol as pr
@@ -202,16 +200,12 @@ class McapLog:
         seq = msg.seq & 0xFFFFFFFF
         self._w.add_message(self._json_channel(key, msg.kind), log_ns,
                             json.dumps(doc, separators=(",", ":")).encode(), pub_ns, seq)
-        tot = self.totals[key]
-        tot["count"] += 1
-        tot["bytes"] += size
-        tot["kind"] = msg.kind
+        tot = self._counted(key, size, msg.kind)
         if keep:
             for name in vec:
                 t = getattr(msg, name)
                 self._w.add_message(self._raw_channel(key, name, t), log_ns, t.data, pub_ns, seq)
                 tot["stored"] += 1
-        self.count += 1
 
     def _add_W(self, key: str, msg: pr.WMsg, size: int, log_ns: int, pub_ns: int) -> None:
         """``add`` for a W message (almost all the traffic: T_c per agent per round), as cheap as it can be: the
@@ -219,9 +213,8 @@ class McapLog:
         made the recorder cost a quarter of the run's CPU)."""
         t = msg.W
         keep = self.record == "all"  # sample: a per-step W_i(t) keeps its digest and norm, never its vector
-        arr = np.frombuffer(t.data, "<f8")
-        self._W_record(key, msg.v, msg.run, msg.sender, t.shape, math.sqrt(float(arr.dot(arr))),
-                       xxh3_128_hexdigest(t.data), keep, msg.round, msg.step, msg.seq, size, log_ns, pub_ns)
+        self._W_record(key, msg.v, msg.run, msg.sender, t.shape, *pr.W_summary(t.data), keep, msg.round, msg.step,
+                       msg.seq, size, log_ns, pub_ns)
         if keep:
             self._w.add_message(self._raw_channel(key, "W", t), log_ns, t.data, pub_ns, msg.seq & 0xFFFFFFFF)
             self.totals[key]["stored"] += 1
@@ -237,31 +230,24 @@ class McapLog:
                f'"stored":{"true" if keep else "false"}}},"round":{rnd},"step":{step},"seq":{seq},'
                f'"wire_bytes":{size}}}')
         self._w.add_message(self._json_channel(key, "W"), log_ns, doc.encode(), pub_ns, seq & 0xFFFFFFFF)
-        tot = self.totals[key]
-        tot["count"] += 1
-        tot["bytes"] += size
-        tot["kind"] = "W"
-        self.count += 1
+        self._counted(key, size, "W")
 
     def _add_wlog(self, key: str, msg: pr.WLog, size: int, log_ns: int, pub_ns: int) -> None:
         """A sender's log of its W messages (dnpg.net.wlog): one W record per entry, on the W message's own key, as
         the record of the message itself would be (log_time = publish_time = the sender's clock at its put); then
         the WLog itself, summarised (its entries are those records). ``--record all`` takes the W stream off the wire
         (every vector): there the entries are not written again."""
-        i = routes.agent_of(msg.sender)
-        for k in range(len(msg.rounds) if self.record == "sample" else 0):
-            ns = msg.pub_ns[k]
-            self._W_record(self.keys.W(i, msg.phases[k]), msg.v, msg.run, msg.sender, msg.shape, msg.norms[k],
-                           msg.digests[k], False, msg.rounds[k], msg.steps[k], msg.seqs[k], msg.wire_bytes[k], ns, ns)
+        if self.record == "sample":
+            i = routes.agent_of(msg.sender)
+            for k, ns in enumerate(msg.pub_ns):
+                self._W_record(self.keys.W(i, msg.phases[k]), msg.v, msg.run, msg.sender, msg.shape, msg.norms[k],
+                               msg.digests[k], False, msg.rounds[k], msg.steps[k], msg.seqs[k], msg.wire_bytes[k], ns,
+                               ns)
         doc = {"v": msg.v, "run": msg.run, "sender": msg.sender, "kind": "wlog", "round": msg.round, "step": msg.step,
                "seq": msg.seq, "entries": len(msg.rounds), "wire_bytes": size}
         self._w.add_message(self._json_channel(key, "wlog"), log_ns, json.dumps(doc, separators=(",", ":")).encode(),
                             pub_ns, msg.seq & 0xFFFFFFFF)
-        tot = self.totals[key]
-        tot["count"] += 1
-        tot["bytes"] += size
-        tot["kind"] = "wlog"
-        self.count += 1
+        self._counted(key, size, "wlog")
 
     def add_rejected(self, key: str, payload: bytes, err: pr.ProtocolError, log_ns: int,
                      pub_ns: int | None = None) -> None:
@@ -275,12 +261,19 @@ class McapLog:
         seq = claimed.get("seq", 0) if isinstance(claimed.get("seq"), int) else 0
         self._w.add_message(self._json_channel(key, "rejected"), log_ns,
                             json.dumps(doc, separators=(",", ":")).encode(), pub_ns, seq & 0xFFFFFFFF)
-        tot = self.totals[key]
-        tot["count"] += 1
-        tot["bytes"] += len(payload)
+        tot = self._counted(key, len(payload))
         tot["rejected"] += 1
         tot["rejected_bytes"] += len(payload)
+
+    def _counted(self, key: str, size: int, kind: str | None = None) -> dict[str, int]:
+        """One more message on ``key`` (of ``kind``; None: a rejected payload) in the totals; its key's totals."""
+        tot = self.totals[key]
+        tot["count"] += 1
+        tot["bytes"] += size
+        if kind is not None:
+            tot["kind"] = kind
         self.count += 1
+        return tot
 
     def add_payload(self, key: str, payload: bytes, log_ns: int, pub_ns: int | None = None) -> pr.Header | None:
         """Decode, check and log one payload as received; returns the message (None if rejected)."""

@@ -15,11 +15,7 @@ wait for the round's end; past that they go out at once.
 """
 from __future__ import annotations
 
-import math
 import time
-
-import numpy as np
-from xxhash import xxh3_128_hexdigest
 
 from dnpg.wire import protocol as pr
 from dnpg.wire.routes import Keys
@@ -48,9 +44,8 @@ class WLogTap:
             self.active = self.matched()
             if not self.active:
                 return
-        arr = np.frombuffer(msg.W.data, "<f8")
         self.kept.append((msg.round, msg.step, int(key.rsplit("/", 1)[1]), msg.seq, size, time.time_ns(),
-                          math.sqrt(float(arr.dot(arr))), xxh3_128_hexdigest(msg.W.data)))
+                          *pr.W_summary(msg.W.data)))
         if len(self.kept) >= self.KEEP:
             self.flush()
 

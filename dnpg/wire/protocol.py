@@ -18,6 +18,7 @@ from typing import Annotated, Literal, Union, get_args
 
 import msgpack
 import numpy as np
+from xxhash import xxh3_128_hexdigest
 from pydantic import BaseModel, ConfigDict, Field, StrictBytes, TypeAdapter, ValidationError, model_validator
 
 VERSION = 1
@@ -233,11 +234,18 @@ WLOG_MAX = 4096  # entries per WLog message (an agent sends one per round: T_c e
 XXH3 = r"^[0-9a-f]{32}$"
 
 
+def W_summary(data) -> tuple[float, str]:
+    """How the message log identifies a per-step W_i(t): the L2 norm and the xxh3-128 (hex) of its float64 bytes
+    (whoever logs it: the recorder off the wire, or its sender for a WLog)."""
+    arr = np.frombuffer(data, "<f8")
+    return math.sqrt(float(arr.dot(arr))), xxh3_128_hexdigest(data)
+
+
 class WLog(Header):
     """agent i -> the message log: the W_i(t) messages it published since its last WLog, one entry per message
     (round, step, phase of its key, seq, wire size, the sender's wall clock at its put in ns, the L2 norm and
     xxh3-128 of its float64 bytes). With ``--record sample`` the recorder does not subscribe to the W stream (the
-    bulk of the traffic); the sender logs it (dnpg.net.node.WLogTap) and the recorder writes each entry as that W
+    bulk of the traffic); the sender logs it (dnpg.net.wlog.WLogTap) and the recorder writes each entry as that W
     message's record. Sent only while a subscriber matches its key."""
     kind: Literal["wlog"] = "wlog"
     shape: list[Annotated[int, Field(ge=0)]] = Field(max_length=4)
