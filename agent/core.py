@@ -19,11 +19,10 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import torch
 
 from agent import steps
 from dnpg.model.features import action_features, features
-from dnpg.model.networks import ball_distance, digest
+from dnpg.model.networks import digest
 from dnpg.model.problem import Problem, agent_neighbours, agent_phase_neighbours
 from dnpg.wire import protocol as pr
 from dnpg.wire.machine import Checkpoint, CoreBase, Instruction, Notice, Publish, Tick
@@ -32,16 +31,26 @@ from dnpg.wire.routes import agent_of, subscriptions
 Row = list[tuple[int, float]]  # (j, a_ij(t)) in sorted j order, i itself included
 
 
+@dataclass(frozen=True, slots=True)
+class Mix:
+    """Agent i's row of the mixing matrix A(t), as the critic kernel takes it."""
+    row: Row                 # (j, a_ij(t)) in sorted j order, i included
+    nbrs: tuple[int, ...]    # the j != i of the row, in its order
+    weights: np.ndarray      # the a_ij(t) of the row
+    own_pos: int             # where i sits in it
+
+
 @dataclass
 class Critic:
     """The round's critic data, fixed once its batch and reward are in (eqs. 28a-28c, 29)."""
-    XX: torch.Tensor         # (T_c, N, d, 2): features of z_t and z'_t
-    X0: torch.Tensor         # (T_c, N, 1, d): x of z_t as the TD term reads it
+    X: np.ndarray            # (T_c, N, d): features of z_t
+    X2: np.ndarray           # (T_c, N, d): features of z'_t
     x_max: list[float]       # max_j ||x_j(z_t)||: bounds the TD step's size
     etas: list[float]        # eta_{c,t}
     r: list[float]           # r_i(z_t), the agent's own reward
+    gamma_next: list[float]  # the bootstrap factor of z'_t in the TD target (gamma)
     started: float           # when step 0 began (the caller's clock)
-    acc: torch.Tensor        # sum_t eta_{c,t} W_i(t): W_i,out's numerator
+    acc: np.ndarray          # sum_t eta_{c,t} W_i(t): W_i,out's numerator (flat)
     eta_sum: float = 0.0
     td_abs: float = 0.0
 
@@ -58,6 +67,7 @@ class RoundState:
     t: int = -1                           # critic step in progress (-1: not started, T_c: done)
     waiting_since: float = 0.0            # when step t began waiting for its W_j(t) (its deadline's start)
     missing: dict[int, frozenset[int]] = field(default_factory=dict)  # step -> neighbours given up on
+    plain: list = field(default_factory=list)  # phase -> the Mix of a step with nobody dead or given up on
 
 
 class AgentCore(CoreBase):
@@ -69,28 +79,28 @@ class AgentCore(CoreBase):
         sc = problem.scenario
         self.init = problem.init
         self.T_c, self.gamma, self.timeout = sc.critic.T_c, sc.env.gamma, sc.runtime.step_timeout_s
-        # the parameters and what survives a round
-        self.theta0 = self.init.theta0(agent_id)
-        self.theta = self.theta0.clone()
-        self.W = self.init.W0.clone()
+        # the parameters and what survives a round (numpy; W_i(t) lives in the frame it travels in)
+        self.theta0 = self.init.theta0(agent_id).numpy()
+        self.theta = self.theta0.copy()
+        self._W_shape = list(self.init.W0.shape)
+        self.frames = pr.WFrames(run, self.sender, self._W_shape)
+        self._new_W(self.init.W0_flat)
         self.done_round = -1
         self.resumed_from = -1  # the checkpointed round this process resumed from (-1: a fresh start)
         self.stats = {"W_sent": 0, "W_received": 0, "W_mixed": 0, "missed": 0}
         self.r = RoundState(-1, frozenset(), frozenset(), t=self.T_c)
-        # W_j(t) received for steps not yet mixed, also of the next round: (round, step) -> j -> (W_j(t), its distance)
-        self.inbox: dict[tuple[int, int], dict[int, tuple[pr.Vector, float]]] = {}
+        # W_j(t) received for steps not yet mixed, also of the next round: (round, step) -> j -> (W_j(t), a view of
+        # the bytes it came in; its distance from W(0))
+        self.inbox: dict[tuple[int, int], dict[int, tuple[np.ndarray, float]]] = {}
         # the topology: whose W this agent ever mixes, and in which phase of the schedule
         sched = problem.schedule
         self.period = sched.period
         self.neighbours = frozenset(agent_neighbours(problem, agent_id))
         self.phase_nbrs = [frozenset(g.neighbours(agent_id)) & self.neighbours for g in sched.graphs]
-        self._rows: dict[tuple, Row] = {}  # mixing rows by (phase, isolated, missing pairs)
-        self._nbrs: dict[int, tuple[int, ...]] = {}  # id(row) -> the row's neighbours (i left out)
-        # the range check of W_j(t) and the critic step's buffers (hot path)
-        self._W0 = self.init.W0.numpy().reshape(problem.n, -1)
-        self._ball_buf = np.empty_like(self._W0)
-        self.ws = steps.CriticStep(self.init)
-        self._W_shape = list(self.W.shape)
+        self._mixes: dict[tuple, Mix] = {}  # mixing rows by (phase, isolated, missing pairs)
+        self._W_keys = [self.keys.W(agent_id, phase) for phase in range(self.period)]
+        self._sender_ids = {f"agent/{j}": j for j in self.neighbours}
+        self.ws = steps.CriticStep(self.init)  # the critic step's kernel and inbox (hot path)
         self.on_message.update({"round": self.on_round, "live": self.on_live, "batch": self.on_batch,
                                 "reward": self.on_reward, "W": self.on_W})
         self.checks.update({"round": self.check_round, "live": self.check_live, "batch": self.check_batch,
@@ -100,10 +110,13 @@ class AgentCore(CoreBase):
     def handle(self, event, now: float) -> list[Instruction]:
         if getattr(event, "kind", None) == "W":  # the hot path, straight to its handler
             return self.on_W(event, now)
-        if torch.is_inference_mode_enabled():  # the agent's shell sets it once per thread
-            return super().handle(event, now)
-        with torch.inference_mode():  # no autograd bookkeeping anywhere in the agent
-            return super().handle(event, now)
+        return super().handle(event, now)
+
+    def _new_W(self, values: np.ndarray) -> None:
+        """W_i := ``values``, in a free frame (``self.frame``: holding it keeps the pool from handing it out)."""
+        frame, data = self.frames.take()
+        data[:] = values
+        self.frame, self.W = frame, data
 
     @property
     def round(self) -> int:
@@ -120,12 +133,12 @@ class AgentCore(CoreBase):
     def checkpoint(self) -> dict:
         """The state at the end of round ``done_round``: theta_i(k+1), W_i(T_c), counters. Nothing else survives
         a round (W_out's accumulators restart every round; the agent draws no random numbers)."""
-        return {"round": self.done_round, "theta": self.theta.numpy().tobytes(), "W": self.W.numpy().tobytes(),
+        return {"round": self.done_round, "theta": self.theta.tobytes(), "W": self.W.tobytes(),
                 "stats": dict(self.stats)}
 
     def restore(self, state: dict) -> None:
-        as_t = lambda b, like: torch.frombuffer(bytearray(b), dtype=torch.float64).reshape(like.shape).clone()  # noqa: E731
-        self.theta, self.W = as_t(state["theta"], self.theta0), as_t(state["W"], self.init.W0)
+        self.theta = np.frombuffer(state["theta"], "<f8").reshape(self.theta0.shape).copy()
+        self._new_W(np.frombuffer(state["W"], "<f8"))
         self.ws.dist = math.inf  # unknown: the first critic step measures it
         self.done_round = self.resumed_from = int(state["round"])
         self.r = RoundState(self.done_round, frozenset(), frozenset(), t=self.T_c)
@@ -178,7 +191,7 @@ class AgentCore(CoreBase):
         return None
 
     def check_W(self, msg: pr.WMsg) -> str | None:
-        v = self._W_verdict(msg)
+        v = self._W_verdict(msg, keep=False)
         return v if isinstance(v, str) else None
 
     def _agent_set(self, ids: list[int]) -> bool:
@@ -188,12 +201,13 @@ class AgentCore(CoreBase):
     def on_round(self, msg: pr.RoundStart, now: float) -> list[Instruction]:
         dead = frozenset(range(1, self.p.n + 1)) - frozenset(msg.live)
         self.r = RoundState(msg.round, frozenset(msg.isolated), dead, waiting_since=now)
+        self.r.plain = [self._mix_of(phase, self.r.isolated, frozenset()) for phase in range(self.period)]
         self.inbox = {key: v for key, v in self.inbox.items() if key[0] >= msg.round}
         if self.i in dead:  # not live in this round (e.g. restarted during it): sit it out
             self._sit_out()
             return []
         return [self._publish(self.keys.theta(self.i), pr.Theta, round=msg.round,
-                              theta=pr.Tensor.of(self.theta), W=pr.Tensor.of(self.W))]
+                              theta=pr.Tensor.of(self.theta), W=pr.Tensor.of(self.W.reshape(self._W_shape)))]
 
     def on_live(self, msg: pr.Live, now: float) -> list[Instruction]:
         """Agents died during this round: drop their edges from the current step on."""
@@ -227,16 +241,17 @@ class AgentCore(CoreBase):
         sc, b, world = self.p.scenario, rs.batch, self.p.world
         X = features(self.p.feature_name, world, b.s.numpy(), b.a.numpy())
         X2 = features(self.p.feature_name, world, b.s2.numpy(), b.a2.numpy())
-        XX = torch.stack([X, X2], dim=-1).contiguous()
         if not sc.critic.warm_start:  # the paper's analysis: every round's critic starts from W'(0)
-            self.W = self.init.W0.clone()
+            self._new_W(self.init.W0_flat)
             self.ws.dist = 0.0
-        rs.critic = Critic(XX=XX, X0=XX[:, :, None, :, 0], x_max=X.norm(dim=-1).amax(-1).tolist(),
+        x_max = (np.sqrt((X * X).sum(-1)).max(-1) * (1 + 1e-12)).tolist()  # a bound only: rounded up
+        rs.critic = Critic(X=X, X2=X2, x_max=x_max,
                            etas=[steps.step_size(t, sc.critic.eta_c, sc.critic.schedule, self.gamma)
                                  for t in range(self.T_c)],
-                           r=rs.reward.r.numpy().tolist(), started=now, acc=torch.zeros_like(self.W))
+                           r=rs.reward.r.numpy().tolist(), gamma_next=[self.gamma] * self.T_c, started=now,
+                           acc=np.zeros(self.ws.size))
         rs.t, rs.waiting_since = 0, now
-        return self._publish_W(self._row(0)) + self._advance(now)
+        return self._publish_W(self._mix(0)) + self._advance(now)
 
     # ---- the distributed critic step, eqs. (28a)-(28c) -----------------------------------------
     def on_W(self, msg: pr.WMsg, now: float) -> list[Instruction]:
@@ -244,90 +259,107 @@ class AgentCore(CoreBase):
         v = self._W_verdict(msg)
         if v is None:
             return []
-        if isinstance(v, str):
+        if type(v) is str:
             return self._reject(v, f"W from {msg.sender}, round {msg.round} step {msg.step}")
-        self.inbox.setdefault((msg.round, msg.step), {})[agent_of(msg.sender)] = (msg.W, v)
         self.stats["W_received"] += 1
-        if torch.is_inference_mode_enabled():
-            return self._advance(now)
-        with torch.inference_mode():  # no autograd bookkeeping: about a quarter off every critic step
-            return self._advance(now)
+        return self._advance(now) if msg.round == self.r.k and msg.step == self.r.t else []
 
-    def _W_verdict(self, msg: pr.WMsg) -> str | float | None:
+    def _W_verdict(self, msg: pr.WMsg, keep: bool = True) -> str | None | tuple[np.ndarray, float]:
         """A W_j(t): the rejection reason; None to drop it unread (stale: a resend, or a step already mixed without
-        it); or, to keep it, its distance max_j ||W_j - W(0)_j|| from the initialisation (the critic step bounds its
-        own distance with it). The range check comes first: it is also the finite check (the shell skips that pass),
-        so a malformed W is counted even when it is stale."""
+        it); or, to keep it, (W_j(t), its distance from W(0)) -- put in the inbox with ``keep`` (without it,
+        ``check_W``: a pure test, nothing changes). The range check comes first: it is also the finite check (the
+        shell skips that pass), so a malformed W is counted even when it is stale."""
         if msg.W.shape != self._W_shape or msg.W.dtype != "<f8":
             return "shape"
-        j = agent_of(msg.sender)
-        if j not in self.neighbours:
+        j = self._sender_ids.get(msg.sender)
+        if j is None:
             return "sender"
-        dist = ball_distance(msg.W.data, self._W0, self._ball_buf)  # inf or NaN for a non-finite value
-        if not dist <= self.init.radius * (1 + 1e-9):  # every W_j(t) a peer sends is projected onto S_B^W
-            return "range" if np.isfinite(np.frombuffer(msg.W.data, "<f8")).all() else "nonfinite"
-        if msg.round < self.round or (msg.round == self.round and msg.step < max(self.t, 0)):
-            return None
-        if not (msg.round <= self.round + 1 and msg.step < self.T_c):
-            return "window"
-        if j not in self.phase_nbrs[(msg.round * self.T_c + msg.step) % self.period]:
-            return "phase"  # published on the key of a phase in which j is our neighbour, for a step of another
-        if j in self.inbox.get((msg.round, msg.step), ()):
-            return "duplicate"  # the first W_j(t) counts; a second one cannot replace it
-        return dist
+        rnd, step, rs = msg.round, msg.step, self.r
+        reason = None
+        stale = rnd < rs.k or (rnd == rs.k and step < max(rs.t, 0))
+        if stale:
+            pass
+        elif not (rnd <= rs.k + 1 and step < self.T_c):
+            reason = "window"
+        elif j not in self.phase_nbrs[(rnd * self.T_c + step) % self.period]:
+            reason = "phase"  # published on the key of a phase in which j is our neighbour, for a step of another
+        elif j in self.inbox.get((rnd, step), ()):
+            reason = "duplicate"  # the first W_j(t) counts; a second one cannot replace it
+        got = self.ws.receive(msg.W.data)  # one pass: the range check
+        bad = self._range(msg, got[1])
+        if bad or stale or reason or not keep:
+            return bad or (None if stale else reason or got)
+        self.inbox.setdefault((rnd, step), {})[j] = got
+        return got
 
-    def _row(self, t: int) -> Row:
+    def _range(self, msg: pr.WMsg, dist: float) -> str | None:
+        """Every W_j(t) a peer sends is projected onto S_B^W: one outside it (or not finite) is rejected."""
+        if dist <= self.init.radius * (1 + 1e-9):
+            return None
+        return "range" if np.isfinite(np.frombuffer(msg.W.data, "<f8")).all() else "nonfinite"
+
+    def _mix(self, t: int) -> Mix:
         """Agent i's row of the mixing matrix A(t): the schedule's Metropolis weights without the isolated, the
         dead and the neighbours given up on at step t (their weight goes to both diagonals)."""
         rs = self.r
         phase = (rs.k * self.T_c + t) % self.period
-        gone = rs.missing.get(t)
-        if rs.dead:  # hot path: no set is built while nobody is dead or missing
+        gone = rs.missing.get(t) if rs.missing else None
+        if rs.dead:
             gone = rs.dead | gone if gone else rs.dead
-        missing = frozenset((min(self.i, j), max(self.i, j)) for j in gone if j != self.i) if gone else frozenset()
-        key = (phase, rs.isolated, missing)
-        row = self._rows.get(key)
-        if row is None:
-            row = self._rows[key] = self.p.schedule.mixing_row(self.i, phase, rs.isolated, missing)
-            self._nbrs[id(row)] = tuple(j for j, _ in row if j != self.i)
-        return row
+        if not gone:  # hot path: nobody dead or missing
+            return rs.plain[phase]
+        return self._mix_of(phase, rs.isolated, frozenset((min(self.i, j), max(self.i, j)) for j in gone if j != self.i))
+
+    def _mix_of(self, phase: int, isolated: frozenset[int], missing: frozenset) -> Mix:
+        key = (phase, isolated, missing)
+        mix = self._mixes.get(key)
+        if mix is None:
+            row = self.p.schedule.mixing_row(self.i, phase, isolated, missing)
+            mix = self._mixes[key] = Mix(row, tuple(j for j, _ in row if j != self.i),
+                                         np.array([a for _, a in row]), [j for j, _ in row].index(self.i))
+        return mix
+
+    def _row(self, t: int) -> Row:
+        return self._mix(t).row
 
     def _advance(self, now: float) -> list[Instruction]:
         """Every critic step whose W_j(t) are all in, then (after step T_c - 1) the actor step."""
         rs, c, out = self.r, self.r.critic, []
         while 0 <= rs.t < self.T_c:
-            t, row = rs.t, self._row(rs.t)
-            got = self.inbox.get((rs.k, t), {})
-            nbrs = self._nbrs[id(row)]
-            if any(j not in got for j in nbrs):
+            t, mix = rs.t, self._mix(rs.t)
+            got = self.inbox.get((rs.k, t))
+            if mix.nbrs and (got is None or not all(j in got for j in mix.nbrs)):
                 break
-            self.inbox.pop((rs.k, t), None)
-            Ws = [self.W if j == self.i else got[j][0].view() for j, _ in row]  # read-only views of message bytes
-            far = max((got[j][1] for j in nbrs), default=0.0)  # the neighbours' distances from W(0)
+            got = self.inbox.pop((rs.k, t), None)
+            nbrs = [got[j] for j in mix.nbrs]
+            far = max([w[1] for w in nbrs], default=0.0)  # the neighbours' distances from W(0)
             eta = c.etas[t]
             self.stats["W_mixed"] += len(nbrs)
-            c.acc.add_(self.W, alpha=eta)  # W_i,out accumulates W_i(t), t = 0..T_c-1 (eq. 29)
             c.eta_sum += eta
-            self.W, delta = self.ws.step(row, Ws, self.W, c.XX[t], c.X0[t], c.r[t], eta, self.gamma, far, c.x_max[t])
+            frame, W_next = self.frames.take()  # W_i(t+1) goes straight into the frame it travels in
+            delta = self.ws.step(W_next, c.acc, self.W, [w[0] for w in nbrs], mix.weights, mix.own_pos, c.X[t],
+                                 c.X2[t], c.r[t], eta, self.gamma, c.gamma_next[t], far, c.x_max[t])
+            self.frame, self.W = frame, W_next
             c.td_abs += abs(delta)
             rs.t, rs.waiting_since = t + 1, now
             if rs.t < self.T_c:
-                out += self._publish_W(self._row(rs.t))
+                out += self._publish_W(self._mix(rs.t))
         if rs.t == self.T_c and self.done_round < rs.k:
             out += self._actor(now)
         return out
 
-    def _publish_W(self, row: Row) -> list[Instruction]:
-        """W_i(t) on the key of step t's phase: it reaches the neighbours of step t only."""
-        if len(row) == 1:
+    def _publish_W(self, mix: Mix) -> list[Instruction]:
+        """W_i(t) on the key of step t's phase: it reaches the neighbours of step t only. Step 0 publishes the W_i a
+        round starts from, in a frame of its own (the one it sits in may still be in a resend buffer)."""
+        if not mix.nbrs:
             return []  # nobody mixes it at this step
         self.stats["W_sent"] += 1
         self.seq += 1
         rs = self.r
-        phase = (rs.k * self.T_c + rs.t) % self.period
-        return [Publish(self.keys.W(self.i, phase),  # one copy of W_i(t): into the frame that travels
-                        pr.w_message(self.keys.run, self.sender, rs.k, rs.t, self.seq,
-                                     memoryview(self.W.numpy()).cast("B"), self._W_shape))]
+        if rs.t == 0:
+            self._new_W(self.W)
+        return [Publish(self._W_keys[(rs.k * self.T_c + rs.t) % self.period],
+                        self.frames.message(self.frame, rs.k, rs.t, self.seq))]
 
     def on_tick(self, ev: Tick, now: float) -> list[Instruction]:
         """The deadline of step t: neighbours whose W_j(t) has not come are mixed out of it."""
@@ -344,7 +376,7 @@ class AgentCore(CoreBase):
         if rs.critic is None or not 0 <= rs.t < self.T_c:
             return set()
         have = self.inbox.get((rs.k, rs.t), {})
-        return {j for j in self._nbrs[id(self._row(rs.t))] if j not in have}
+        return {j for j in self._mix(rs.t).nbrs if j not in have}
 
     def give_up(self, step: int, agents: set[int], now: float) -> list[Instruction]:
         """Mix step ``step`` without ``agents`` (their weight stays on the diagonal)."""
@@ -360,19 +392,17 @@ class AgentCore(CoreBase):
     def _actor(self, now: float) -> list[Instruction]:
         rs, c, sc, world = self.r, self.r.critic, self.p.scenario, self.p.world
         bs, ba = rs.batch.bs.numpy(), rs.batch.ba.numpy()
-        W_out = steps.weighted_output(c.acc, c.eta_sum)
-        X = features(self.p.feature_name, world, bs, ba)
-        Xa = action_features(self.p.feature_name, world, bs)
-        valid = torch.from_numpy(world.valid(bs))
-        g = steps.actor_gradient(self.i, self.theta, W_out, X, Xa, valid, torch.from_numpy(ba), self.init,
-                                 sc.actor.estimator)
         if rs.k >= sc.actor.warmup:  # warm-up rounds evaluate the initial policy only
+            W_out = steps.weighted_output(c.acc, c.eta_sum).reshape(self._W_shape)
+            X = features(self.p.feature_name, world, bs, ba)
+            Xa = action_features(self.p.feature_name, world, bs)
+            valid = world.valid(bs)
+            g = steps.actor_gradient(self.i, self.theta, W_out, X, Xa, valid, ba, self.init, sc.actor.estimator)
             tau = steps.entropy_temperature(rs.k, sc.actor.entropy,
                                             steps.entropy_rounds(sc.train.rounds, sc.actor.entropy_anneal))
-            if tau > 0.0:  # the exploration term (an extension; 0 = eq. 31 exactly): theta_i and the batch only
-                g = g + tau * steps.entropy_gradient(self.theta, Xa[:, self.i - 1], valid[:, self.i - 1],
-                                                     self.init.b[self.i - 1], self.init.scale)
-            self.theta = steps.actor_step(self.theta, self.theta0, g, sc.actor.eta_a, self.init.radius)
+            # the exploration term (an extension; tau = 0: eq. 31 exactly): theta_i and the batch only
+            gH = steps.entropy_gradient(self.i, self.theta, Xa, valid, self.init) if tau > 0.0 else None
+            self.theta = steps.actor_step(self.theta, self.theta0, g, sc.actor.eta_a, self.init.radius, gH, tau)
         self.done_round = rs.k
         resumed, self.resumed_from = self.resumed_from, -1
         return [Checkpoint(self.checkpoint()),  # the round is done: checkpoint, then report

@@ -21,7 +21,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -72,7 +71,7 @@ def core_steps(problem: Problem, i: int, repeat: int) -> float:
         payloads = [(keys.W(j, phase), pr.encode(pr.w_message(RUN, f"agent/{j}", 0, t, t + 1, W, shape))) for j in nbrs]
         t0 = time.perf_counter()
         for key, p in payloads:
-            msg = pr.decode(p)
+            msg = pr.decode(p, finite_W=not core.W_range_checked)  # as the shell decodes it
             routes.check(keys, key, msg)
             out = core.handle(msg, 0.0)
         for o in out:  # the shell encodes what it publishes
@@ -87,7 +86,6 @@ def main() -> int:
     ap.add_argument("--ring", type=int, default=None, help="the ring-N scenario of bench/consensus.py instead")
     ap.add_argument("--repeat", type=int, default=2000)
     a = ap.parse_args()
-    torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as td:
         if a.ring:
             from consensus import scenario_for
@@ -99,33 +97,34 @@ def main() -> int:
     n, (_, m, d) = problem.n, init.W0.shape
     from agent import steps
     ws = steps.CriticStep(init)
-    g = torch.Generator().manual_seed(0)
-    Wn = [init.W0 + 0.01 * torch.randn(init.W0.shape, generator=g, dtype=torch.float64) for _ in range(3)]
-    xx = torch.randn(n, d, 2, generator=g, dtype=torch.float64)
-    xx = (xx / xx.norm(dim=1, keepdim=True)).contiguous()
-    x0 = xx[:, None, :, 0]
-    row = [(1, 1 / 3), (2, 1 / 3), (3, 1 / 3)]
-    own = [Wn[0]]
+    rng = np.random.default_rng(0)
+    size = n * m * d
+    own = init.W0_flat + 0.01 * rng.standard_normal(size)
+    slots = [ws.receive((init.W0_flat + 0.01 * rng.standard_normal(size)).tobytes())[0] for _ in range(2)]
+    xx = rng.standard_normal((2, n, d))
+    xx /= np.sqrt((xx * xx).sum(-1, keepdims=True))
+    x, x2 = np.ascontiguousarray(xx[0]), np.ascontiguousarray(xx[1])
+    weights = np.full(3, 1 / 3)
+    out, acc = np.empty(size), np.zeros(size)
+    bufs = [own, out]
 
-    def critic():
-        with torch.inference_mode():
-            own[0], _ = ws.step(row, [own[0], Wn[1], Wn[2]], own[0], xx, x0, -0.5, 1.0, 0.9, 0.5, 1.0)
+    def critic():  # the ring's step (two neighbours), alternating its two buffers as the frames do
+        ws.step(bufs[1], acc, bufs[0], slots, weights, 0, x, x2, -0.5, 1.0, 0.9, 0.9, 0.5, 1.0)
+        bufs.reverse()
 
     keys = routes.Keys(RUN)
     Wb = init.W0.numpy().tobytes()
     msg = pr.w_message(RUN, "agent/2", 0, 3, 4, Wb, list(init.W0.shape))
     payload = pr.encode(msg)
-    W0flat = init.W0.numpy().reshape(n, -1)
-    buf = np.empty_like(W0flat)
 
     def decode_check():
-        routes.check(keys, keys.W(2, 0), pr.decode(payload))
+        routes.check(keys, keys.W(2, 0), pr.decode(payload, finite_W=False))  # the agent's range check is the finite one
 
     res = {"scenario": scen if not a.ring else f"ring-{a.ring}", "W_shape": [n, m, d], "W_bytes": len(Wb),
            "us": {"critic_step": timed(critic, a.repeat),
                   "encode_W": timed(lambda: pr.encode(pr.w_message(RUN, "agent/1", 0, 3, 4, Wb, [n, m, d])), a.repeat),
                   "decode_check_W": timed(decode_check, a.repeat),
-                  "ball_distance": timed(lambda: ball_distance(Wb, W0flat, buf), a.repeat),
+                  "ball_distance": timed(lambda: ball_distance(Wb, init), a.repeat),
                   "agent_step_in_core": core_steps(problem, 1, a.repeat)}}
     print(json.dumps(res, indent=2))
     return 0

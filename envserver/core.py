@@ -10,10 +10,10 @@ steps need the batch, not J, so J is computed while they run. The samples do not
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from dnpg.model.networks import in_critic_ball
 from dnpg.wire import protocol as pr
@@ -26,12 +26,18 @@ from envserver.sampler import monte_carlo_J
 from envserver.sampler import PolicySampler, actor_batch, restart_chain
 
 
+def consensus_error(Ws: np.ndarray) -> float:
+    """sqrt(mean_i ||W_i - mean_j W_j||^2) over the rows of Ws."""
+    dev = Ws - Ws.mean(0)
+    return math.sqrt(float((dev * dev).sum(1).mean()))
+
+
 @dataclass(frozen=True)
 class Evaluate:
     """The deferred evaluation of round k: J(theta(k)), ||grad J||, the consensus error of the W_i entering it."""
     k: int
-    thetas: torch.Tensor
-    Ws: torch.Tensor
+    thetas: np.ndarray  # (N, m, d)
+    Ws: np.ndarray  # (N_live, N, m, d)
     final: bool = False  # round k is the last (always evaluated, with its gradient)
 
 
@@ -46,7 +52,7 @@ class EnvCore(CoreBase):
         self.starts: dict[int, pr.RoundStart] = {}
         self.live: dict[int, frozenset[int]] = {}  # round -> agents whose theta_i(k) it waits for
         # the latest theta_i, W_i of every agent: a dead agent's robot keeps executing its last policy
-        self.last: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        self.last: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.last_round: dict[int, int] = {}
         self.evaluated: set[int] = set()
         self.evaluating: dict[int, Evaluate] = {}  # deferred: sampled first, evaluated next (checkpointed)
@@ -66,8 +72,8 @@ class EnvCore(CoreBase):
         restarted envserver owes the coordinator that Eval (the agents already have the round's samples, so nobody
         publishes theta(k) again)."""
         keep = max(self.starts, default=0) - 1
-        raw = lambda t: (t.numpy().tobytes(), list(t.shape))  # noqa: E731
-        return {"last": {str(i): (th.numpy().tobytes(), W.numpy().tobytes()) for i, (th, W) in self.last.items()},
+        raw = lambda t: (t.tobytes(), list(t.shape))  # noqa: E731
+        return {"last": {str(i): (th.tobytes(), W.tobytes()) for i, (th, W) in self.last.items()},
                 "last_round": {str(i): k for i, k in self.last_round.items()},
                 "evaluated": sorted(k for k in self.evaluated if k >= keep),
                 "sampled": sorted(k for k in self.sampled if k >= keep),
@@ -75,7 +81,7 @@ class EnvCore(CoreBase):
 
     def restore(self, state: dict) -> None:
         init = self.p.init
-        as_t = lambda b, shape: torch.frombuffer(bytearray(b), dtype=torch.float64).reshape(shape).clone()  # noqa: E731
+        as_t = lambda b, shape: np.frombuffer(b, "<f8").reshape(shape).copy()  # noqa: E731
         self.last = {int(i): (as_t(th, init.W0.shape[1:]), as_t(W, init.W0.shape)) for i, (th, W) in state["last"].items()}
         self.last_round = {int(i): k for i, k in state["last_round"].items()}
         self.evaluated, self.sampled = set(state["evaluated"]), set(state["sampled"])
@@ -102,7 +108,7 @@ class EnvCore(CoreBase):
         theta = np.frombuffer(msg.theta.data, "<f8") - self._theta0[i - 1].ravel()
         with np.errstate(over="ignore"):  # 1e300**2 = inf: out of the ball, as it should be
             far = not float(np.dot(theta, theta)) <= (init.radius * (1 + 1e-9)) ** 2
-        if far or not in_critic_ball(msg.W.data, self._W0, init.radius):
+        if far or not in_critic_ball(msg.W.data, init):
             return "range"  # theta_i and W_i are projected onto their balls
         return None
 
@@ -123,7 +129,7 @@ class EnvCore(CoreBase):
     def on_theta(self, msg: pr.Theta, now: float) -> list[Instruction]:
         i = agent_of(msg.sender)
         if msg.round >= self.last_round.get(i, -1):  # a dead agent's robot keeps this policy
-            self.last[i], self.last_round[i] = (msg.theta.torch(), msg.W.torch()), msg.round
+            self.last[i], self.last_round[i] = (msg.theta.numpy(), msg.W.numpy()), msg.round
         self.thetas.setdefault(msg.round, {})[i] = msg
         return self._progress()
 
@@ -154,14 +160,14 @@ class EnvCore(CoreBase):
                 continue
             # agents out of round k (dead): their robots keep executing their last published policy
             init = self.p.init
-            old = {i: self.last.get(i, (init.theta0(i), init.W0)) for i in range(1, n + 1) if i not in got}
-            thetas = torch.stack([got[i].theta.torch() if i in got else old[i][0] for i in range(1, n + 1)])
-            Ws = torch.stack([got[i].W.torch() if i in got else old[i][1] for i in range(1, n + 1)])
+            old = {i: self.last.get(i, (self._theta0[i - 1], self._W0)) for i in range(1, n + 1) if i not in got}
+            thetas = np.stack([got[i].theta.numpy() if i in got else old[i][0] for i in range(1, n + 1)])
+            Ws = np.stack([got[i].W.numpy() if i in got else old[i][1] for i in range(1, n + 1)])
             if not self.starts[k].final and k not in self.sampled:
                 out += self.sample_round(k, thetas)
                 self.sampled.add(k)
             if k not in self.evaluated and k not in self.evaluating:  # over the agents of round k (not the dead)
-                live_Ws = torch.stack([got[i].W.torch() for i in sorted(got)]) if old and got else Ws
+                live_Ws = np.stack([got[i].W.numpy() for i in sorted(got)]) if old and got else Ws
                 self.evaluating[k] = Evaluate(k, thetas, live_Ws, self.starts[k].final)
                 later.append(Defer(self.evaluating[k]))
             self.thetas.pop(k, None)
@@ -174,15 +180,15 @@ class EnvCore(CoreBase):
         self.evaluated.add(ev.k)
         return [self.evaluate(ev.k, ev.thetas, ev.Ws, ev.final), Checkpoint(self.checkpoint())]
 
-    def evaluate(self, k: int, thetas: torch.Tensor, Ws: torch.Tensor, final: bool) -> Publish:
-        cons = float(((Ws - Ws.mean(0)) ** 2).flatten(1).sum(1).mean().sqrt())
+    def evaluate(self, k: int, thetas: np.ndarray, Ws: np.ndarray, final: bool) -> Publish:
+        cons = consensus_error(Ws.reshape(len(Ws), -1))
         sc = self.p.scenario
         if k % sc.train.eval_every and not final:  # not an evaluation round: no J
             return self._publish(self.keys.eval, pr.Eval, round=k, J=None, consensus_error=cons)
         if self.evaluator is not None:
             if k % sc.train.grad_every == 0 or final:
                 J, grad, pi = self.evaluator.J_and_grad(thetas)
-                grad_norm = float(grad.norm())
+                grad_norm = math.sqrt(float((grad * grad).sum()))
             else:
                 (J, pi), grad_norm = self.evaluator.J_and_policies(thetas), None
             fwd = (1.0 - pi[:, self.p.world.start_index, 0]).tolist()
@@ -194,9 +200,9 @@ class EnvCore(CoreBase):
         return self._publish(self.keys.eval, pr.Eval, round=k, J=mc.J, J_half_width=mc.half_width,
                              consensus_error=cons)
 
-    def sample_round(self, k: int, thetas: torch.Tensor) -> list[Publish]:
+    def sample_round(self, k: int, thetas: np.ndarray) -> list[Publish]:
         sc, world = self.p.scenario, self.p.world
-        table = self.evaluator.local_policies(thetas).detach() if self.evaluator is not None else None
+        table = self.evaluator.local_policies(thetas) if self.evaluator is not None else None
         pol = PolicySampler(world, self.p.feature_name, self.p.init, thetas, table)
         rng = stream(sc.train.seed, "env", "round", k)
         cb = restart_chain(world, pol, sc.critic.T_c, rng)

@@ -12,8 +12,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
+from dnpg.kernels import actor as ka
 from dnpg.model import networks as nw
 from dnpg.model.features import action_features
 from dnpg.model.world import PathNetwork
@@ -22,21 +22,18 @@ from dnpg.model.world import PathNetwork
 class PolicySampler:
     """a ~ pi_theta(.|s) for the joint product policy, with one uniform per robot."""
 
-    def __init__(self, world: PathNetwork, feature_name: str, init: nw.Init, thetas: torch.Tensor,
-                 table: torch.Tensor | None = None):
+    def __init__(self, world: PathNetwork, feature_name: str, init: nw.Init, thetas: np.ndarray,
+                 table: np.ndarray | None = None):
         self.world, self.feature_name, self.init, self.thetas = world, feature_name, init, thetas
         # (S, N, A) cumulative probabilities of every reachable state, when the world is enumerable
-        self.cdf = None if table is None else table.permute(1, 0, 2).cumsum(-1).numpy()
+        self.cdf = None if table is None else np.cumsum(table.transpose(1, 0, 2), axis=-1)
 
     def probs_cdf(self, states: np.ndarray) -> np.ndarray:
         if self.cdf is not None:
             return self.cdf[self.world.state_index(states)]
         Xa = action_features(self.feature_name, self.world, states)
-        valid = torch.from_numpy(self.world.valid(states))
-        with torch.no_grad():
-            pis = [nw.policy(self.thetas[i], Xa[:, i], valid[:, i], self.init.b[i], self.init.scale)
-                   for i in range(self.world.n_agents)]
-        return torch.stack(pis, 1).cumsum(-1).numpy()
+        pi = ka.local_policies(self.thetas, Xa, self.world.valid(states), self.init.b_np, self.init.scale)
+        return np.cumsum(pi.transpose(1, 0, 2), axis=-1)
 
     def act(self, states: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         cdf = self.probs_cdf(states)
@@ -102,7 +99,7 @@ class MCEstimate:
         return self.J - self.half_width, self.J + self.half_width
 
 
-def monte_carlo_J(world: PathNetwork, feature_name: str, init: nw.Init, thetas: torch.Tensor,
+def monte_carlo_J(world: PathNetwork, feature_name: str, init: nw.Init, thetas: np.ndarray,
                   rng: np.random.Generator, episodes: int = 2000, tol: float = 1e-10) -> MCEstimate:
     """Unbiased rollouts of pi_theta from zeta, truncated when gamma^t < tol (bias < tol)."""
     g = world.gamma
@@ -111,16 +108,15 @@ def monte_carlo_J(world: PathNetwork, feature_name: str, init: nw.Init, thetas: 
     s = np.broadcast_to(world.start, (episodes, world.n_agents)).copy()
     ret = np.zeros(episodes)
     disc = 1.0
-    with torch.no_grad():
-        for _ in range(horizon):
-            live = (s != world.dest).any(1)
-            if not live.any():
-                break
-            a = pol.act(s[live], rng)
-            s_next, r = world.step(s[live], a)
-            ret[live] += disc * r.mean(1)
-            s[live] = s_next
-            disc *= g
+    for _ in range(horizon):
+        live = (s != world.dest).any(1)
+        if not live.any():
+            break
+        a = pol.act(s[live], rng)
+        s_next, r = world.step(s[live], a)
+        ret[live] += disc * r.mean(1)
+        s[live] = s_next
+        disc *= g
     ret *= 1 - g
     hw = 1.96 * ret.std(ddof=1) / math.sqrt(episodes) if episodes > 1 else math.inf
     return MCEstimate(float(ret.mean()), float(hw), episodes)

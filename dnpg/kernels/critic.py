@@ -17,7 +17,7 @@ import math
 
 from numba import types, uint64 as U
 
-from dnpg.kernels.jit import F1, F2, I1, R1, device, f8, i8, kernel
+from dnpg.kernels.jit import F1, F2, R1, R2, device, f8, i8, kernel
 
 SLACK = 1e-9  # relative margin of the projection's bound against rounding in the mix (about 1e-16 relative)
 
@@ -80,7 +80,7 @@ def _block_sq(w, W0, lo, n):
     return (s0 + s1) + (s2 + s3)
 
 
-@kernel(f8(R1, F1, i8), f8(F1, F1, i8))
+@kernel(f8(R1, F1, i8))
 def ball_distance(w, W0, n_blocks):
     """max over the N blocks j of ||W_j - W(0)_j|| (the distance S_B^W bounds, eq. 28c); NaN or inf for a W that
     is not finite."""
@@ -93,62 +93,185 @@ def ball_distance(w, W0, n_blocks):
     return math.sqrt(worst)
 
 
-@kernel(f8(R1, F1, F1, i8))
-def receive(w, dst, W0, n_blocks):
-    """A received W_j(t) in one pass: copied into ``dst`` (a row of the agent's inbox) and range-checked: returns
-    ``ball_distance(w)`` (the caller keeps it only within the radius, which NaN and inf never are)."""
-    blk = w.size // n_blocks
-    worst = 0.0
-    n4 = blk // 4
-    for j in range(n_blocks):
-        lo = U(j * blk)
-        s0 = 0.0
-        s1 = 0.0
-        s2 = 0.0
-        s3 = 0.0
-        for c in range(n4):
-            p = lo + U(4 * c)
-            v0 = w[p]
-            v1 = w[p + U(1)]
-            v2 = w[p + U(2)]
-            v3 = w[p + U(3)]
-            dst[p] = v0
-            dst[p + U(1)] = v1
-            dst[p + U(2)] = v2
-            dst[p + U(3)] = v3
-            e0 = v0 - W0[p]
-            e1 = v1 - W0[p + U(1)]
-            e2 = v2 - W0[p + U(2)]
-            e3 = v3 - W0[p + U(3)]
-            s0 += e0 * e0
-            s1 += e1 * e1
-            s2 += e2 * e2
-            s3 += e3 * e3
-        for k in range(4 * n4, blk):
-            v0 = w[lo + U(k)]
-            dst[lo + U(k)] = v0
-            e0 = v0 - W0[lo + U(k)]
-            s0 += e0 * e0
-        s = (s0 + s1) + (s2 + s3)
-        if not s <= worst:
-            worst = s
-    return math.sqrt(worst)
+@device
+def _pre_pass(own, x, x2, pre, pre2, m, d):
+    """The pre-activations W_q . x_j(q) and W_q . x'_j(q) of every row q into ``pre``, ``pre2``, two rows at a time
+    (the same dot products, in the same order, as ``_dots`` row by row)."""
+    nq = pre.size
+    xf = x.ravel()
+    x2f = x2.ravel()
+    row = 0
+    while row < nq:
+        xb = U((row // m) * d)
+        if row + 1 < nq and (row + 1) // m == row // m:
+            pre[row], pre2[row], pre[row + 1], pre2[row + 1] = _dots2(own, U(row * d), xf, x2f, xb, d)
+            row += 2
+        else:
+            pre[row], pre2[row] = _dots(own, U(row * d), xf, x2f, xb, d)
+            row += 1
 
 
-@kernel(types.Tuple((f8, f8, i8))(F1, F1, F1, F2, I1, F1, i8, F2, F2, F1, F1, F1,
+@device
+def _td_terms(pre, pre2, sb, coef):
+    """Q_i(z) = sum_q sb_q ReLU(pre_q), Q_i(z') likewise (q in order), and coef_q = sb_q 1{pre_q > 0} (eq. 28a)."""
+    q = 0.0
+    q2 = 0.0
+    for row in range(sb.size):
+        if pre[row] > 0.0:
+            q += pre[row] * sb[row]
+            coef[row] = sb[row]
+        else:
+            coef[row] = 0.0
+        if pre2[row] > 0.0:
+            q2 += pre2[row] * sb[row]
+    return q, q2
+
+
+@device
+def _dots2(w, base, x, y, xb, d):
+    """``_dots`` of the rows at ``base`` and ``base + d`` with the same x, y: four dot products at once."""
+    a0 = 0.0
+    a1 = 0.0
+    a2 = 0.0
+    a3 = 0.0
+    b0 = 0.0
+    b1 = 0.0
+    b2 = 0.0
+    b3 = 0.0
+    c0 = 0.0
+    c1 = 0.0
+    c2 = 0.0
+    c3 = 0.0
+    e0 = 0.0
+    e1 = 0.0
+    e2 = 0.0
+    e3 = 0.0
+    n4 = d // 4
+    b2nd = base + U(d)
+    for c in range(n4):
+        k = U(4 * c)
+        t = xb + k
+        y0 = x[t]
+        y1 = x[t + U(1)]
+        y2 = x[t + U(2)]
+        y3 = x[t + U(3)]
+        z0 = y[t]
+        z1 = y[t + U(1)]
+        z2 = y[t + U(2)]
+        z3 = y[t + U(3)]
+        w0 = w[base + k]
+        w1 = w[base + k + U(1)]
+        w2 = w[base + k + U(2)]
+        w3 = w[base + k + U(3)]
+        v0 = w[b2nd + k]
+        v1 = w[b2nd + k + U(1)]
+        v2 = w[b2nd + k + U(2)]
+        v3 = w[b2nd + k + U(3)]
+        a0 += w0 * y0
+        a1 += w1 * y1
+        a2 += w2 * y2
+        a3 += w3 * y3
+        b0 += w0 * z0
+        b1 += w1 * z1
+        b2 += w2 * z2
+        b3 += w3 * z3
+        c0 += v0 * y0
+        c1 += v1 * y1
+        c2 += v2 * y2
+        c3 += v3 * y3
+        e0 += v0 * z0
+        e1 += v1 * z1
+        e2 += v2 * z2
+        e3 += v3 * z3
+    for k in range(4 * n4, d):
+        a0 += w[base + U(k)] * x[xb + U(k)]
+        b0 += w[base + U(k)] * y[xb + U(k)]
+        c0 += w[b2nd + U(k)] * x[xb + U(k)]
+        e0 += w[b2nd + U(k)] * y[xb + U(k)]
+    return (a0 + a1) + (a2 + a3), (b0 + b1) + (b2 + b3), (c0 + c1) + (c2 + c3), (e0 + e1) + (e2 + e3)
+
+
+@device
+def _term(l, own_pos, own, nb0, nb1, nb2, rest):
+    """The l-th term of the row (sorted j order): W_i(t) at own_pos, the neighbours' W_j(t) around it."""
+    if l == own_pos:
+        return own
+    n = l if l < own_pos else l - 1
+    if n == 0:
+        return nb0
+    if n == 1:
+        return nb1
+    if n == 2:
+        return nb2
+    return rest[n - 3]
+
+
+@device
+def _mix_pass(out, acc, own, nb0, nb1, nb2, rest, weights, own_pos, xf, coef, delta, eta, acc_eta, m, d):
+    """Pass 2 (eq. 28b and the TD step), row by row: out = sum_l a_l W_l (row order) - (eta (coef_q delta)) x_j;
+    acc += acc_eta own. Rows of up to 4 terms in one loop each, longer ones term by term: the same operations in
+    the same order either way."""
+    k = weights.size
+    nq = coef.size
+    s0 = _term(0, own_pos, own, nb0, nb1, nb2, rest)
+    s1 = _term(1, own_pos, own, nb0, nb1, nb2, rest) if k > 1 else own
+    s2 = _term(2, own_pos, own, nb0, nb1, nb2, rest) if k > 2 else own
+    s3 = _term(3, own_pos, own, nb0, nb1, nb2, rest) if k > 3 else own
+    a0 = weights[0]
+    a1 = weights[1] if k > 1 else 0.0
+    a2 = weights[2] if k > 2 else 0.0
+    a3 = weights[3] if k > 3 else 0.0
+    for row in range(nq):
+        base = U(row * d)
+        xb = U((row // m) * d)
+        c = eta * (coef[row] * delta)
+        if k == 1:
+            for e in range(d):
+                p = base + U(e)
+                out[p] = s0[p] * a0 - c * xf[xb + U(e)]
+        elif k == 2:
+            for e in range(d):
+                p = base + U(e)
+                out[p] = (s0[p] * a0 + s1[p] * a1) - c * xf[xb + U(e)]
+        elif k == 3:
+            for e in range(d):
+                p = base + U(e)
+                out[p] = ((s0[p] * a0 + s1[p] * a1) + s2[p] * a2) - c * xf[xb + U(e)]
+        elif k == 4:
+            for e in range(d):
+                p = base + U(e)
+                out[p] = (((s0[p] * a0 + s1[p] * a1) + s2[p] * a2) + s3[p] * a3) - c * xf[xb + U(e)]
+        else:
+            for e in range(d):
+                out[base + U(e)] = s0[base + U(e)] * a0
+            for l in range(1, k):
+                src = _term(l, own_pos, own, nb0, nb1, nb2, rest)
+                a = weights[l]
+                for e in range(d):
+                    out[base + U(e)] = out[base + U(e)] + src[base + U(e)] * a
+            for e in range(d):
+                out[base + U(e)] = out[base + U(e)] - c * xf[xb + U(e)]
+        for e in range(d):
+            p = base + U(e)
+            acc[p] = acc[p] + own[p] * acc_eta
+
+
+@kernel(types.Tuple((f8, f8, i8))(F1, F1, R1, R1, R1, R1, R2, F1, i8, F2, F2, F1, F1, F1, F1, F1,
                                   f8, f8, f8, f8, f8, f8, f8, f8))
-def critic_step(out, acc, own, inbox, rows, weights, own_pos, x, x2, W0, sb, coef,
+def critic_step(out, acc, own, nb0, nb1, nb2, rest, weights, own_pos, x, x2, pre, pre2, W0, sb, coef,
                 r, eta, gamma, gamma_next, radius, acc_eta, far, step_bound):
     """W_i(t+1) = Proj_{S_B^W}( sum_j a_ij(t) W_j(t) - eta_{c,t} delta_i(t) grad_W Q_i(z; W_i(t)) ), into ``out``.
 
-    ``own`` = W_i(t); the neighbours' W_j(t) are rows ``rows`` of ``inbox``; ``weights`` the a_ij(t) of the whole
-    row in sorted j order, ``own_pos`` the place of i in it (``rows`` are the others, in the same order). ``coef``
-    (N m) is scratch. ``acc += acc_eta * own`` on the way (W_i,out's numerator, eq. 29).
+    ``own`` = W_i(t); the neighbours' W_j(t) in sorted j order are ``nb0``, ``nb1``, ``nb2`` and then the rows of
+    ``rest`` (read in place: the received messages' bytes); ``weights`` the a_ij(t) of the whole row in sorted j
+    order, ``own_pos`` the place of i in it. ``coef`` (N m) is scratch. ``acc += acc_eta * own`` on the way
+    (W_i,out's numerator, eq. 29). ``pre``, ``pre2`` (N m) are scratch for the pre-activations at z, z'.
 
-    1. td_semigradient (eq. 28a): Q_i(z) = sum_q sb_q ReLU(W_q . x_j(q)), likewise Q_i(z');
+    1. td_semigradient (eq. 28a): Q_i(z) = sum_q sb_q ReLU(W_q . x_j(q)) (q in order), likewise Q_i(z');
        delta = Q(z) - (1 - gamma) r - gamma_next Q(z') (gamma_next = gamma, or 0 after an episode's last step);
        grad_W Q_i(z) has row q = sb_q 1{W_q . x_j > 0} x_j: kept factored, coef_q = sb_q 1{...}.
-    2. Per row: consensus_mix (eq. 28b) in row order, then the TD step - (eta (coef_q delta)) x_j.
+    2. Per row: consensus_mix (eq. 28b) in row order, (a_0 W_0 + a_1 W_1) + a_2 W_2 ..., then the TD step
+       - (eta (coef_q delta)) x_j.
     3. project_blocks (eq. 28c), unless a bound proves no block can be outside: a convex combination of points of
        S_B^W has every block within ``far`` (>= max over the sources of their distance from W(0); a ball is
        convex), and the TD step moves block j by at most eta |delta| ``step_bound`` (>= (mN)^-p sqrt(m) ||x_j||).
@@ -158,39 +281,11 @@ def critic_step(out, acc, own, inbox, rows, weights, own_pos, x, x2, W0, sb, coe
     """
     N = x.shape[0]
     d = x.shape[1]
-    nq = sb.size
-    m = nq // N
-    xf = x.ravel()
-    x2f = x2.ravel()
-    q = 0.0
-    q2 = 0.0
-    for row in range(nq):
-        pre, pre2 = _dots(own, U(row * d), xf, x2f, U((row // m) * d), d)
-        if pre > 0.0:
-            q += pre * sb[row]
-            coef[row] = sb[row]
-        else:
-            coef[row] = 0.0
-        if pre2 > 0.0:
-            q2 += pre2 * sb[row]
+    m = sb.size // N
+    _pre_pass(own, x, x2, pre, pre2, m, d)
+    q, q2 = _td_terms(pre, pre2, sb, coef)
     delta = q - (1.0 - gamma) * r - gamma_next * q2
-    k = weights.size
-    for row in range(nq):
-        base = U(row * d)
-        xb = U((row // m) * d)
-        c = eta * (coef[row] * delta)
-        for l in range(k):
-            a = weights[l]
-            src = own if l == own_pos else inbox[rows[l if l < own_pos else l - 1]]
-            if l == 0:
-                for e in range(d):
-                    out[base + U(e)] = src[base + U(e)] * a
-            else:
-                for e in range(d):
-                    out[base + U(e)] = out[base + U(e)] + src[base + U(e)] * a
-        for e in range(d):
-            out[base + U(e)] = out[base + U(e)] - c * xf[xb + U(e)]
-            acc[base + U(e)] = acc[base + U(e)] + own[base + U(e)] * acc_eta
+    _mix_pass(out, acc, own, nb0, nb1, nb2, rest, weights, own_pos, x.ravel(), coef, delta, eta, acc_eta, m, d)
     bound = far + abs(eta * delta) * step_bound
     if bound <= radius * (1.0 - SLACK):
         return delta, bound, 0

@@ -113,30 +113,33 @@ class ExactEvaluator:
         self.world = world
         self.init = init
         self.solver = JointSolver(world)
-        self.Xa = action_features(feature_name, world, world.states)  # (S, N, A, d)
+        self.Xa = torch.from_numpy(action_features(feature_name, world, world.states))  # (S, N, A, d)
         self.valid = torch.from_numpy(world.valid(world.states))  # (S, N, A)
 
-    def local_policies(self, thetas: torch.Tensor) -> torch.Tensor:
+    def local_policies(self, thetas) -> np.ndarray:
         """(N, S, A) pi_i(a_i | s) for thetas (N, m, d)."""
+        return self._local_policies(torch.as_tensor(thetas)).detach().numpy()
+
+    def _local_policies(self, thetas: torch.Tensor) -> torch.Tensor:
         return torch.stack([nw.policy(thetas[i], self.Xa[:, i], self.valid[:, i], self.init.b[i], self.init.scale)
                             for i in range(thetas.shape[0])])
 
-    def J(self, thetas: torch.Tensor) -> float:
+    def J(self, thetas) -> float:
         return self.J_and_policies(thetas)[0]
 
-    def J_and_policies(self, thetas: torch.Tensor) -> tuple[float, torch.Tensor]:
+    def J_and_policies(self, thetas) -> tuple[float, np.ndarray]:
         """J(theta) and the local policies pi (N, S, A), without the gradient."""
         with torch.no_grad():
-            pi = self.local_policies(thetas)
-            return float(self.solver.J(self.solver.product_prob(pi))), pi
+            pi = self._local_policies(torch.as_tensor(thetas))
+            return float(self.solver.J(self.solver.product_prob(pi))), pi.numpy()
 
-    def J_and_grad(self, thetas: torch.Tensor) -> tuple[float, torch.Tensor, torch.Tensor]:
-        """J(theta), grad_theta J (N, m, d) and the local policies pi (N, S, A) (detached)."""
-        th = thetas.detach().clone().requires_grad_(True)
-        pi = self.local_policies(th)
+    def J_and_grad(self, thetas) -> tuple[float, np.ndarray, np.ndarray]:
+        """J(theta), grad_theta J (N, m, d) and the local policies pi (N, S, A)."""
+        th = torch.as_tensor(thetas).detach().clone().requires_grad_(True)
+        pi = self._local_policies(th)
         J = self.solver.J(self.solver.product_prob(pi))
         (grad,) = torch.autograd.grad(J, th)
-        return float(J.detach()), grad, pi.detach()
+        return float(J.detach()), grad.numpy(), pi.detach().numpy()
 
 
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 from typing import Callable, Protocol
 
 import numpy as np
-import torch
 
 
 class World(Protocol):
@@ -120,19 +119,19 @@ def resolve(name: str, world: World, m: int) -> str:
         else "onehot"
 
 
-def features(name: str, world: World, states: np.ndarray, actions: np.ndarray) -> torch.Tensor:
-    """(B, N, d) float64 torch tensor of phi_j(s_b, a_b,j) for every robot j."""
+def features(name: str, world: World, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """(B, N, d) float64 array (C order) of phi_j(s_b, a_b,j) for every robot j."""
     try:
         fn = _REGISTRY[name][0]
     except KeyError:
         raise ValueError(f"unknown feature map {name!r} (known: {', '.join(names())})") from None
-    return torch.from_numpy(np.ascontiguousarray(fn(world, np.asarray(states), np.asarray(actions))))
+    return np.ascontiguousarray(fn(world, np.asarray(states), np.asarray(actions)), dtype=np.float64)
 
 
-def action_features(name: str, world: World, states: np.ndarray) -> torch.Tensor:
+def action_features(name: str, world: World, states: np.ndarray) -> np.ndarray:
     """(B, N, A_max, d): x_j(s_b, a') for every robot j and every local action a' (actor, baseline)."""
     b, n = states.shape
     s = np.repeat(states, world.a_max, axis=0)  # (B*A, N)
     a = np.tile(np.arange(world.a_max), b)[:, None].repeat(n, 1)
     x = features(name, world, s, a)  # (B*A, N, d)
-    return x.reshape(b, world.a_max, n, -1).transpose(1, 2).contiguous()
+    return np.ascontiguousarray(x.reshape(b, world.a_max, n, -1).transpose(0, 2, 1, 3))

@@ -12,6 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from dnpg.kernels import critic as critic_kernels
+from dnpg.kernels.mathlib import power
+
 DTYPE = torch.float64
 
 
@@ -24,6 +27,12 @@ class Init:
     scale: float  # (mN)^-p
     radius: float  # B / sqrt(N)
     sb: torch.Tensor  # (N, m) (mN)^-p b_r: the critic's fixed output weights
+
+    def __post_init__(self) -> None:
+        # the same memory as numpy arrays, in the kernels' layouts (dnpg.kernels): W(0) flat, sb flat, b (N, m)
+        object.__setattr__(self, "W0_flat", self.W0.numpy().reshape(-1))
+        object.__setattr__(self, "sb_flat", np.ascontiguousarray(self.sb.numpy()).reshape(-1))
+        object.__setattr__(self, "b_np", np.ascontiguousarray(self.b.numpy()))
 
     @property
     def n_agents(self) -> int:
@@ -38,7 +47,7 @@ def shared_init(n: int, m: int, d: int, p: float, B: float, rng: np.random.Gener
     """Algorithm 1, Initialization: W_i(0) = W'(0), theta_j(0) = block j of W'(0)."""
     b = rng.choice(np.array([-1.0, 1.0]), size=(n, m))
     W0 = rng.standard_normal((n, m, d)) / np.sqrt(d)
-    scale = float((m * n) ** (-p))
+    scale = power(float(m * n), -p)  # (mN)^-p with dnpg's own exp and log: the same bits on every CPU
     return Init(b=torch.from_numpy(b), W0=torch.from_numpy(W0), scale=scale, radius=float(B / np.sqrt(n)),
                 sb=scale * torch.from_numpy(b))
 
@@ -116,21 +125,17 @@ def project_ball(theta: torch.Tensor, theta0: torch.Tensor, radius: float) -> to
 
 
 # ---- the projection sets as seen by a receiver: distance of a flat float64 W from W(0) -----------
-def ball_distance(data, W0: np.ndarray, buf: np.ndarray | None = None) -> float:
-    """max over blocks j of ||W_j - W(0)_j|| (inf for non-finite values). ``W0`` may be given flat, (N, m*d);
-    ``buf`` (its shape) saves the allocation of W - W(0)."""
-    diff = np.subtract(np.frombuffer(data, "<f8").reshape(W0.shape), W0, out=buf)
-    flat = diff.reshape(W0.shape[0], -1)
-    # einsum sets no floating-point flags (1e300**2 = inf, NaN stays NaN: no warning), so no np.errstate (4 us)
-    d2 = float(np.einsum("ji,ji->j", flat, flat).max())
-    return math.sqrt(d2) if d2 <= math.inf else math.inf
+def ball_distance(data, init: Init) -> float:
+    """max over blocks j of ||W_j - W(0)_j|| for a W's float64 bytes (inf or NaN for non-finite values)."""
+    return critic_kernels.ball_distance(np.frombuffer(data, "<f8"), init.W0_flat, init.n_agents)
 
 
-def in_critic_ball(data, W0: np.ndarray, radius: float, buf: np.ndarray | None = None) -> bool:
+def in_critic_ball(data, init: Init) -> bool:
     """Every block of W within B/sqrt(N) of W(0), as the projection S_B^W leaves it (1e-9 relative slack)."""
-    return ball_distance(data, W0, buf) <= radius * (1 + 1e-9)
+    return ball_distance(data, init) <= init.radius * (1 + 1e-9)
 
 
-def digest(x: torch.Tensor) -> str:
-    """sha256 of the tensor's float64 bytes (C order)."""
-    return hashlib.sha256(x.detach().contiguous().numpy().astype("<f8").tobytes()).hexdigest()
+def digest(x) -> str:
+    """sha256 of a tensor's or an array's float64 bytes (C order)."""
+    arr = x.detach().numpy() if isinstance(x, torch.Tensor) else x
+    return hashlib.sha256(np.ascontiguousarray(arr, dtype="<f8").tobytes()).hexdigest()

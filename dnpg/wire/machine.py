@@ -34,7 +34,7 @@ from dnpg.wire.routes import Keys, sender_name
 
 
 # ---- instructions ------------------------------------------------------------------------------
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen, like every instruction in spirit: a frozen dataclass costs 1 us to make
 class Publish:
     key: str
     msg: pr.Header

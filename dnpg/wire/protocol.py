@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import warnings
 import struct
+import sys
 from dataclasses import dataclass, field
 from typing import Annotated, Literal, Union, get_args
 
@@ -177,7 +178,7 @@ class WSchema(Header):
     W: Tensor
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Vector:
     """The float64 tensor of a W message: the fields and methods of :class:`Tensor`, no pydantic. ``data`` is a
     read-only view into the message's frame."""
@@ -190,10 +191,11 @@ class Vector:
     view = Tensor.view
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class WMsg:
     """agent i -> neighbours of step t: W_i(t) of round k (step = t), a record of the :class:`WSchema` fields and
-    its encoded frame (``frame``: what travels; its W is a view into it)."""
+    its encoded frame (``frame``: what travels; its W is a view into it). Never changed once made (not a frozen
+    dataclass only because that costs a microsecond per message on the hot path)."""
     run: str
     sender: str
     round: int
@@ -310,28 +312,85 @@ def w_message(run: str, sender: str, rnd: int, step: int, seq: int, data, shape:
                 seq, frame=frame)
 
 
+class WFrames:
+    """The frames one sender writes its W_i(t) into: the critic kernel writes W_i(t+1) straight into a frame's data
+    (``take``), ``message`` stamps the header and wraps it as the WMsg that travels -- no copy on the way out.
+
+    A frame is taken again only once nothing but this pool refers to it (CPython's reference count: no message on
+    an in-memory bus, no resend buffer, no WMsg holds it; the sender holds the frame of its own W_i(t), which the
+    next step reads)."""
+
+    FREE = 4  # the pool's tuple, the data view's base, the loop variable, getrefcount's own argument
+
+    def __init__(self, run: str, sender: str, shape: list[int]):
+        self.shape, self.n = list(shape), math.prod(shape)
+        r, snd = run.encode(), sender.encode()
+        head = _W_HEAD.pack(W_MAGIC, VERSION, len(shape), len(r), len(snd), 0, 0, 0) + _DIMS[len(shape)].pack(*shape)
+        self.head = head + r + snd + bytes(-(len(head) + len(r) + len(snd)) % 8)
+        self.run, self.sender = run, sender
+        self.pool: list[tuple[bytearray, np.ndarray]] = []
+
+    def take(self) -> tuple[bytearray, np.ndarray]:
+        """A free frame and its data (a writable float64 view of n floats)."""
+        for frame, data in self.pool:
+            if sys.getrefcount(frame) <= self.FREE:
+                return frame, data
+        frame = bytearray(len(self.head) + 8 * self.n)
+        frame[:len(self.head)] = self.head
+        data = np.frombuffer(frame, "<f8", self.n, len(self.head))
+        self.pool.append((frame, data))
+        return frame, data
+
+    def message(self, frame: bytearray, rnd: int, step: int, seq: int) -> WMsg:
+        """The W message of a taken frame, its header stamped with round, step and seq."""
+        struct.pack_into("<qqq", frame, 8, rnd, step, seq)
+        return WMsg(self.run, self.sender, rnd, step, Vector("<f8", self.shape, memoryview(frame)[len(self.head):]), seq,
+                    frame=frame)
+
+
+_W_HEADS: dict[tuple, tuple[list[int], str, str, int]] = {}  # a W frame's fixed part -> (shape, run, sender, data bytes)
+_W_HEADS_MAX = 4096  # senders x shapes a receiver remembers (hostile headers beyond that are checked every time)
+
+
+def _W_fixed(payload, rank: int, lr: int, ls: int, off: int, start: int) -> tuple[list[int], str, str, int]:
+    """The fixed part of a W frame (shape, run id, sender, padding), checked: what does not change between the
+    frames of one sender (the cache key of ``_decode_W``)."""
+    if rank > 4:
+        raise ProtocolError("shape", "W frame: tensor rank > 4")
+    shape = list(_DIMS[rank].unpack_from(payload, _W_HEAD.size))
+    try:
+        run, sender = bytes(payload[off:off + lr]).decode(), bytes(payload[off + lr:off + lr + ls]).decode()
+    except UnicodeDecodeError:
+        raise ProtocolError("schema", "W frame: run or sender is not UTF-8") from None
+    if len(run) > 128 or len(sender) > 64:
+        raise ProtocolError("schema", "W frame: a run / sender too long")
+    if min(shape, default=0) < 0 or bytes(payload[off + lr + ls:start]).strip(b"\0"):
+        raise ProtocolError("shape", f"W frame: shape {shape} or its padding")
+    return shape, run, sender, math.prod(shape) * 8
+
+
 def _decode_W(payload: bytes, finite: bool) -> WMsg:
     """A W frame, checked as WSchema would check its fields (``finite``: also every value; a receiver that range-checks
-    W itself skips this pass)."""
+    W itself skips this pass). The fixed part of a sender's frames is checked once and remembered."""
     if len(payload) < _W_HEAD.size:
         raise ProtocolError("schema", "W frame: truncated header")
     magic, v, rank, lr, ls, rnd, step, seq = _W_HEAD.unpack_from(payload)
     if v != VERSION:
         raise ProtocolError("version", repr(v))
-    if rank > 4:
-        raise ProtocolError("shape", "W frame: tensor rank > 4")
     off = _W_HEAD.size + 8 * rank
-    if len(payload) < off + lr + ls:
-        raise ProtocolError("schema", "W frame: truncated")
-    shape = list(_DIMS[rank].unpack_from(payload, _W_HEAD.size))
-    try:
-        run, sender = payload[off:off + lr].decode(), payload[off + lr:off + lr + ls].decode()
-    except UnicodeDecodeError:
-        raise ProtocolError("schema", "W frame: run or sender is not UTF-8") from None
-    if rnd < 0 or step < 0 or seq < 0 or len(run) > 128 or len(sender) > 64:
-        raise ProtocolError("schema", "W frame: a negative round, step or seq, or a run / sender too long")
     start = off + lr + ls + (-(off + lr + ls) % 8)
-    if any(x < 0 for x in shape) or len(payload) - start != math.prod(shape) * 8 or payload[off + lr + ls:start].strip(b"\0"):
+    if len(payload) < start:
+        raise ProtocolError("schema", "W frame: truncated")
+    key = (rank, lr, ls, bytes(payload[_W_HEAD.size:start]))
+    fixed = _W_HEADS.get(key)
+    if fixed is None:
+        fixed = _W_fixed(payload, rank, lr, ls, off, start)
+        if len(_W_HEADS) < _W_HEADS_MAX:
+            _W_HEADS[key] = fixed
+    shape, run, sender, nbytes = fixed
+    if rnd < 0 or step < 0 or seq < 0:
+        raise ProtocolError("schema", "W frame: a negative round, step or seq")
+    if len(payload) - start != nbytes:
         raise ProtocolError("shape", f"W frame: {len(payload) - start} data bytes for shape {shape}")
     data = memoryview(payload)[start:]
     if finite and not np.isfinite(np.frombuffer(data, "<f8")).all():
