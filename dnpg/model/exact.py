@@ -1,11 +1,15 @@
 """Exact evaluation of J(pi) and grad J, and value iteration for J* (worlds small enough to enumerate).
 
-J(pi) = (1-gamma) E[sum_t gamma^t rbar_t] (eq. 1). The joint
-state graph of a path network is acyclic up to self-loops (every move raises the potential),
-so the Bellman equation V = (1-g) r_pi + g P_pi V is solved exactly level by level, from the
-highest potential down, over the sparse list of valid (state, joint action) pairs — no dense
-matrix, no iteration. grad J comes from autograd through that solve (checked against finite
-differences in the tests).
+J(pi) = (1-gamma) E[sum_t gamma^t rbar_t] (eq. 1). The joint state graph of a path network is acyclic up to
+self-loops (every move raises the potential), so the Bellman equation V = (1-g) r_pi + g P_pi V is solved exactly
+level by level, from the highest potential down, over the sparse list of valid (state, joint action) pairs -- no
+dense matrix, no iteration. grad J is the policy gradient theorem (Lemma 1, eq. 6; Proposition 1, eq. 24) summed
+exactly over the states, with the discounted visits d(s) from a forward pass over the same levels.
+
+The numbers (J, grad J, the local policies, V*) come from dnpg.kernels.exact and dnpg.kernels.actor: numpy in and
+out, the same bits on every x86-64 CPU. ``JointSolver`` keeps its torch methods (values, J, product_prob,
+segment_softmax: differentiable, for ``dnpg baseline``'s tabular softmax with autograd, dnpg/experiments/
+centralized.py); tests/exact_reference.py keeps the former torch evaluator (autograd through the solve).
 """
 from __future__ import annotations
 
@@ -14,6 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from dnpg.kernels import actor as ka
+from dnpg.kernels import exact as kx
 from dnpg.model import networks as nw
 from dnpg.model.features import action_features
 from dnpg.model.world import PathNetwork
@@ -28,7 +34,12 @@ class _Level:
 
 
 class JointSolver:
-    """Sparse level-by-level policy evaluation over the valid (s, a) pairs of a world."""
+    """Sparse level-by-level policy evaluation over the valid (s, a) pairs of a world.
+
+    Pairs are sorted by level (potential) descending, then state, then joint action; the pairs of a state are a
+    contiguous run. numpy (the kernels' inputs): ``state_np``, ``action_np`` (P, N), ``next_np``, ``rbar_np``,
+    ``self_np``, the runs ``run_lo`` (S+1), ``run_state`` (S), ``state_run`` (S). torch: ``pair_*``, ``levels``.
+    """
 
     def __init__(self, world: PathNetwork):
         self.world = world
@@ -37,12 +48,24 @@ class JointSolver:
         lvl = t.potential[s_idx]
         order = np.lexsort((a_idx, s_idx, -lvl))  # level descending, then state, then action
         s_idx, a_idx = s_idx[order], a_idx[order]
-        self.pair_state = torch.from_numpy(s_idx)
-        self.pair_action = torch.from_numpy(world.joint_actions[a_idx])  # (P, N) local actions
-        self.pair_next = torch.from_numpy(t.next[s_idx, a_idx])
-        self.pair_rbar = torch.from_numpy(t.rbar[s_idx, a_idx])
-        self.pair_self = self.pair_next == self.pair_state
         self.n_states = world.n_states
+        self.state_np = np.ascontiguousarray(s_idx, dtype=np.int64)
+        self.action_np = np.ascontiguousarray(world.joint_actions[a_idx], dtype=np.int64)  # (P, N) local actions
+        self.next_np = np.ascontiguousarray(t.next[s_idx, a_idx], dtype=np.int64)
+        self.rbar_np = np.ascontiguousarray(t.rbar[s_idx, a_idx], dtype=np.float64)
+        self.self_np = self.next_np == self.state_np
+        cut = np.flatnonzero(np.diff(s_idx)) + 1  # a state's pairs are contiguous (one level, sorted within it)
+        self.run_lo = np.r_[0, cut, len(s_idx)].astype(np.int64)
+        self.run_state = np.ascontiguousarray(s_idx[self.run_lo[:-1]], dtype=np.int64)
+        if len(self.run_state) != self.n_states or len(np.unique(self.run_state)) != self.n_states:
+            raise ValueError("every joint state needs one contiguous run of valid pairs")
+        self.state_run = np.empty(self.n_states, dtype=np.int64)
+        self.state_run[self.run_state] = np.arange(self.n_states)
+        self.pair_state = torch.from_numpy(self.state_np)
+        self.pair_action = torch.from_numpy(self.action_np)
+        self.pair_next = torch.from_numpy(self.next_np)
+        self.pair_rbar = torch.from_numpy(self.rbar_np)
+        self.pair_self = torch.from_numpy(self.self_np)
         self.levels: list[_Level] = []
         lv = t.potential[s_idx]
         bounds = np.flatnonzero(np.diff(lv)) + 1
@@ -52,8 +75,33 @@ class JointSolver:
 
     @property
     def n_pairs(self) -> int:
-        return len(self.pair_state)
+        return len(self.state_np)
 
+    # ---- numpy, compiled (dnpg.kernels.exact): the same bits on every CPU --------------------------------------
+    def pair_probs(self, pi: np.ndarray) -> np.ndarray:
+        """(P,) pair probabilities of the product policy from local policies pi (N, S, A)."""
+        return kx.pair_probs(pi, self.state_np, self.action_np)
+
+    def exact_values(self, prob: np.ndarray) -> np.ndarray:
+        """V^pi (S,) from pair probabilities (P,)."""
+        return kx.values(prob, self.run_lo, self.run_state, self.next_np, self.rbar_np, self.self_np,
+                         float(self.world.gamma))
+
+    def visits(self, prob: np.ndarray) -> np.ndarray:
+        """d(s) = sum_t g^t P(s_t = s) (S,) from the start state."""
+        return kx.discounted_visits(prob, self.run_lo, self.run_state, self.next_np, self.self_np,
+                                    int(self.world.start_index), float(self.world.gamma))
+
+    def optimal_values_np(self) -> np.ndarray:
+        """V* (S,) by value iteration, exact by levels (dnpg.kernels.exact.optimal_values)."""
+        return kx.optimal_values(self.run_lo, self.run_state, self.next_np, self.rbar_np, self.self_np,
+                                 float(self.world.gamma))
+
+    def optimal_values(self) -> torch.Tensor:
+        """V* (S,) as a torch tensor (the kernel's numbers: V(s) = max(best move, value of staying forever))."""
+        return torch.from_numpy(self.optimal_values_np())
+
+    # ---- torch, differentiable (the tabular baseline; the tests' reference) ------------------------------------
     def values(self, prob: torch.Tensor) -> torch.Tensor:
         """V^pi (S,) from pair probabilities pi(a|s) (P,): exact, differentiable."""
         g = self.world.gamma
@@ -88,66 +136,70 @@ class JointSolver:
         z = torch.zeros(self.n_states, dtype=logits.dtype).index_add(0, self.pair_state, e)
         return e / z[self.pair_state]
 
-    def optimal_values(self) -> torch.Tensor:
-        """V* by value iteration, exact by levels: V(s) = max(best move, value of staying forever).
-
-        Staying (the all-stay joint action, the only self-loop) forever is worth rbar_stay; any
-        other action a is worth (1-g) rbar(s,a) + g V*(s') with s' at a higher level.
-        """
-        g = self.world.gamma
-        V = torch.zeros(self.n_states, dtype=nw.DTYPE)
-        for L in self.levels:
-            sl = slice(L.lo, L.hi)
-            slf = self.pair_self[sl]
-            q = torch.where(slf, self.pair_rbar[sl], (1 - g) * self.pair_rbar[sl] + g * V[self.pair_next[sl]])
-            best = torch.full((len(L.states),), -torch.inf, dtype=nw.DTYPE)
-            best = best.scatter_reduce(0, L.pos, q, reduce="amax")
-            V = V.index_put((L.states,), best)
-        return V
-
 
 class ExactEvaluator:
-    """J(theta) and grad_theta J for the neural product policy pi_theta on an enumerable world."""
+    """J(theta) and grad_theta J for the neural product policy pi_theta on an enumerable world; thetas (N, m, d)
+    float64 numpy in, numpy out."""
 
     def __init__(self, world: PathNetwork, feature_name: str, init: nw.Init):
         self.world = world
         self.init = init
         self.solver = JointSolver(world)
-        self.Xa = action_features(feature_name, world, world.states)  # (S, N, A, d)
-        self.valid = torch.from_numpy(world.valid(world.states))  # (S, N, A)
+        self.Xa = np.ascontiguousarray(np.asarray(action_features(feature_name, world, world.states)),
+                                       dtype=np.float64)  # (S, N, A, d)
+        self.valid = np.ascontiguousarray(world.valid(world.states), dtype=np.bool_)  # (S, N, A)
+        b = getattr(init, "b_np", None)  # numpy view of init.b where Init has one
+        self.b = np.ascontiguousarray(np.asarray(init.b if b is None else b), dtype=np.float64)  # (N, m)
+        self.scale = float(init.scale)
 
-    def local_policies(self, thetas: torch.Tensor) -> torch.Tensor:
-        """(N, S, A) pi_i(a_i | s) for thetas (N, m, d)."""
-        return torch.stack([nw.policy(thetas[i], self.Xa[:, i], self.valid[:, i], self.init.b[i], self.init.scale)
-                            for i in range(thetas.shape[0])])
+    def _thetas(self, thetas) -> np.ndarray:
+        th = np.ascontiguousarray(np.asarray(thetas), dtype=np.float64)
+        if th.shape != (self.b.shape[0], self.b.shape[1], self.Xa.shape[3]):
+            raise ValueError(f"thetas: shape {th.shape}, expected {(*self.b.shape, self.Xa.shape[3])}")
+        return th
 
-    def J(self, thetas: torch.Tensor) -> float:
+    def local_policies(self, thetas: np.ndarray) -> np.ndarray:
+        """(N, S, A) pi_i(a_i | s) for thetas (N, m, d): the envserver's kernel, dnpg.kernels.actor.local_policies."""
+        return ka.local_policies(self._thetas(thetas), self.Xa, self.valid, self.b, self.scale)
+
+    def J(self, thetas: np.ndarray) -> float:
         return self.J_and_policies(thetas)[0]
 
-    def J_and_policies(self, thetas: torch.Tensor) -> tuple[float, torch.Tensor]:
-        """J(theta) and the local policies pi (N, S, A), without the gradient."""
-        with torch.no_grad():
-            pi = self.local_policies(thetas)
-            return float(self.solver.J(self.solver.product_prob(pi))), pi
+    def J_and_policies(self, thetas: np.ndarray) -> tuple[float, np.ndarray]:
+        """J(theta) = V(s_0) (eq. 1) and the local policies pi (N, S, A)."""
+        pi = self.local_policies(thetas)
+        V = self.solver.exact_values(self.solver.pair_probs(pi))
+        return float(V[self.world.start_index]), pi
 
-    def J_and_grad(self, thetas: torch.Tensor) -> tuple[float, torch.Tensor, torch.Tensor]:
-        """J(theta), grad_theta J (N, m, d) and the local policies pi (N, S, A) (detached)."""
-        th = thetas.detach().clone().requires_grad_(True)
-        pi = self.local_policies(th)
-        J = self.solver.J(self.solver.product_prob(pi))
-        (grad,) = torch.autograd.grad(J, th)
-        return float(J.detach()), grad, pi.detach()
+    def J_and_grad(self, thetas: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """J(theta), grad_theta J (N, m, d) (eqs. 6, 24: dnpg.kernels.exact.policy_gradient) and pi (N, S, A)."""
+        th = self._thetas(thetas)
+        sv = self.solver
+        pi = ka.local_policies(th, self.Xa, self.valid, self.b, self.scale)
+        prob = sv.pair_probs(pi)
+        V = sv.exact_values(prob)
+        grad = kx.policy_gradient(th, self.Xa, self.valid, self.b, self.scale, pi, prob, V, sv.visits(prob),
+                                  sv.run_lo, sv.state_run, sv.action_np, sv.next_np, sv.rbar_np,
+                                  float(self.world.gamma))
+        return float(V[self.world.start_index]), grad, pi
 
+
+def uniform_policies(world: PathNetwork) -> np.ndarray:
+    """(N, S, A) every robot uniform over its valid local actions (IEEE divisions: the same bits everywhere)."""
+    valid = world.valid(world.states).astype(np.float64)  # (S, N, A)
+    return np.ascontiguousarray((valid / valid.sum(-1, keepdims=True)).transpose(1, 0, 2))
 
 
 def uniform_J(world: PathNetwork) -> float:
     """J of the uniform policy (every robot uniform over its valid local actions)."""
     solver = JointSolver(world)
-    valid = torch.from_numpy(world.valid(world.states)).to(nw.DTYPE)  # (S, N, A)
-    pi = (valid / valid.sum(-1, keepdim=True)).permute(1, 0, 2)
-    return float(solver.J(solver.product_prob(pi)))
+    return float(solver.exact_values(solver.pair_probs(uniform_policies(world)))[world.start_index])
+
+
+def optimal_values(world: PathNetwork) -> np.ndarray:
+    """V* (S,) of the joint MDP (value iteration by levels, exact)."""
+    return JointSolver(world).optimal_values_np()
 
 
 def optimal_J(world: PathNetwork) -> float:
-    solver = JointSolver(world)
-    return float(solver.optimal_values()[world.start_index])
+    return float(optimal_values(world)[world.start_index])
