@@ -1,6 +1,6 @@
 """The exact evaluator, compiled: J(pi) (eq. 1) by the level-by-level solve of the Bellman equation, grad_theta J
-by the policy gradient theorem (Lemma 1, eq. 6, in its neural form, Proposition 1, eq. 24), V* by value iteration
-by levels, and the consensus error of the critics.
+by the policy gradient theorem (Lemma 1, eq. 6, in its neural form, Proposition 1 of Section IV-A, eq. 24), V*
+by value iteration by levels, and the consensus error of the critics.
 
 Layouts. The solver's sparse pairs (state, joint action), P of them, in its order: level (potential) descending,
 then state, then joint action (dnpg.model.exact.JointSolver). The pairs of one state are contiguous: a *run*;

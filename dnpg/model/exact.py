@@ -3,7 +3,7 @@
 J(pi) = (1-gamma) E[sum_t gamma^t rbar_t] (eq. 1). The joint state graph of a path network is acyclic up to
 self-loops (every move raises the potential), so the Bellman equation V = (1-g) r_pi + g P_pi V is solved exactly
 level by level, from the highest potential down, over the sparse list of valid (state, joint action) pairs -- no
-dense matrix, no iteration. grad J is the policy gradient theorem (Lemma 1, eq. 6; Proposition 1, eq. 24) summed
+dense matrix, no iteration. grad J is the policy gradient theorem (Lemma 1, eq. 6; Section IV-A, eq. 24) summed
 exactly over the states, with the discounted visits d(s) from a forward pass over the same levels.
 
 The numbers (J, grad J, the local policies, V*) come from dnpg.kernels.exact and dnpg.kernels.actor: numpy in and
