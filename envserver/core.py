@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dnpg.kernels.exact import consensus_error
 from dnpg.model.networks import in_critic_ball
 from dnpg.wire import protocol as pr
 from dnpg.wire.machine import Checkpoint, CoreBase, Defer, Instruction, Publish
@@ -24,12 +25,6 @@ from dnpg.model.rng import stream
 from dnpg.model.exact import ExactEvaluator
 from envserver.sampler import monte_carlo_J
 from envserver.sampler import PolicySampler, actor_batch, restart_chain
-
-
-def consensus_error(Ws: np.ndarray) -> float:
-    """sqrt(mean_i ||W_i - mean_j W_j||^2) over the rows of Ws."""
-    dev = Ws - Ws.mean(0)
-    return math.sqrt(float((dev * dev).sum(1).mean()))
 
 
 @dataclass(frozen=True)
@@ -181,7 +176,7 @@ class EnvCore(CoreBase):
         return [self.evaluate(ev.k, ev.thetas, ev.Ws, ev.final), Checkpoint(self.checkpoint())]
 
     def evaluate(self, k: int, thetas: np.ndarray, Ws: np.ndarray, final: bool) -> Publish:
-        cons = consensus_error(Ws.reshape(len(Ws), -1))
+        cons = consensus_error(np.ascontiguousarray(Ws.reshape(len(Ws), -1)))
         sc = self.p.scenario
         if k % sc.train.eval_every and not final:  # not an evaluation round: no J
             return self._publish(self.keys.eval, pr.Eval, round=k, J=None, consensus_error=cons)
@@ -192,7 +187,7 @@ class EnvCore(CoreBase):
             else:
                 (J, pi), grad_norm = self.evaluator.J_and_policies(thetas), None
             fwd = (1.0 - pi[:, self.p.world.start_index, 0]).tolist()
-            J_star = float(self.evaluator.solver.optimal_values()[self.p.world.start_index]) if k == 0 else None
+            J_star = float(self.evaluator.solver.optimal_values_np()[self.p.world.start_index]) if k == 0 else None
             return self._publish(self.keys.eval, pr.Eval, round=k, J=J, grad_norm=grad_norm,
                                  consensus_error=cons, forward_prob=fwd, J_star=J_star)
         mc = monte_carlo_J(self.p.world, self.p.feature_name, self.p.init, thetas,
