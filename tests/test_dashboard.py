@@ -9,6 +9,7 @@ import shutil
 import signal
 import socket
 import subprocess
+import sys
 import tempfile
 import time
 import urllib.error
@@ -185,39 +186,46 @@ def test_port_in_use_is_one_line(tmp_path):
 
 # ---- dnpg export tensorboard ------------------------------------------------------------------------------
 
-def test_crc32c_known_value():
-    assert tfevents.crc32c(b"123456789") == 0xE3069283  # the CRC-32C check value
+def read_back(tb: Path) -> dict[str, list[tuple[int, float]]]:
+    """{tag: [(step, value)]} of the event files in ``tb``, as TensorBoard itself reads them."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    acc = EventAccumulator(str(tb), size_guidance={"scalars": 0})  # 0: every event, no sampling
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
 
 
 def test_export_tensorboard_reads_back(tmp_path):
-    rows = [row(k, J=-0.17 + 0.01 * k, grad_norm=None if k % 2 else 0.5 / (k + 1)) for k in range(5)]
+    rows = [row(k, J=-0.17 + 0.01 * k, grad_norm=None if k % 2 else 0.5 / (k + 1), rejected={"bad": k}) for k in range(5)]
     run = fake_run(tmp_path, rows, {"J_star": -0.1185})
     out = dnpg("export", "tensorboard", str(run), "--out", str(tmp_path / "tb")).stdout
     path = Path(out.split("wrote ", 1)[1].strip())
-    version, scalars = tfevents.read_scalars(path)
-    assert version == "brain.Event:2"
-    assert [s for s, _ in scalars["J/J"]] == [0, 1, 2, 3, 4]
-    assert [v for _, v in scalars["J/J"]] == pytest.approx([-0.17 + 0.01 * k for k in range(5)], rel=1e-6)
-    assert [s for s, _ in scalars["actor/grad_norm"]] == [0, 2, 4]  # None is not a value
-    assert scalars["J/J_star"][0][1] == pytest.approx(-0.1185) and len(scalars["forward_prob/agent_6"]) == 5
-    data = bytearray(path.read_bytes())
-    data[-6] ^= 1
-    path.write_bytes(bytes(data))
-    with pytest.raises(ValueError, match="CRC"):
-        tfevents.read_scalars(path)
+    assert path.parent == tmp_path / "tb" and path.name.startswith("events.out.tfevents.")
+    got = read_back(tmp_path / "tb")
+    want: dict[str, list[tuple[int, float]]] = {}  # what metrics.jsonl says, tag by tag
+    for line in (run / "metrics.jsonl").read_text().splitlines():
+        r = json.loads(line)
+        for tag, v in tfevents.row_scalars(r, -0.1185).items():
+            want.setdefault(tag, []).append((r["round"], v))
+    assert sorted(got) == sorted(want)
+    for tag in want:
+        assert [s for s, _ in got[tag]] == [s for s, _ in want[tag]], tag
+        assert [v for _, v in got[tag]] == pytest.approx([v for _, v in want[tag]], rel=1e-6), tag  # float32
+    assert {"J/J", "J/J_star", "J/mc_half_width", "critic/consensus_error", "critic/td_error", "actor/grad_norm",
+            "time/round_s", "time/stall_s", "faults/live_agents", "faults/isolated_agents", "faults/rejected_messages",
+            *(f"forward_prob/agent_{i}" for i in range(1, 7))} == set(got)
+    assert [s for s, _ in got["actor/grad_norm"]] == [0, 2, 4]  # None is not a value
+    assert [v for _, v in got["faults/rejected_messages"]] == [0, 1, 2, 3, 4]
     p = dnpg("export", "tensorboard", str(tmp_path / "nothing"), check=False)
-    assert p.returncode == 2 and "not a run directory" in p.stderr
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "not a run directory" in p.stderr
 
 
-def test_export_tensorboard_with_tensorboards_reader(tmp_path):
-    ea = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator",
-                             reason="the tensorboard package is not installed (pip install '.[tensorboard]')")
-    run = fake_run(tmp_path, [row(k, J=-0.2 + 0.01 * k) for k in range(4)])
-    dnpg("export", "tensorboard", str(run), "--out", str(tmp_path / "tb"))
-    acc = ea.EventAccumulator(str(tmp_path / "tb"))
-    acc.Reload()
-    assert "J/J" in acc.Tags()["scalars"]
-    assert [(e.step, round(e.value, 5)) for e in acc.Scalars("J/J")] == [(k, round(-0.2 + 0.01 * k, 5)) for k in range(4)]
+def test_export_tensorboard_without_tensorboardx_is_one_line(tmp_path):
+    run = fake_run(tmp_path, [row(0)])
+    code = "import sys; sys.modules['tensorboardX'] = None; from dnpg.cli import main; main()"  # import fails
+    p = subprocess.run([sys.executable, "-c", code, "export", "tensorboard", str(run)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=120)
+    assert p.returncode == 2 and p.stderr == f"error: {tfevents.MISSING}\n", p.stderr
+    assert not (run / "tensorboard").exists()
 
 
 # ---- a live run in a real browser --------------------------------------------------------------------------
