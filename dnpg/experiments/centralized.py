@@ -16,7 +16,7 @@ from dnpg.model.networks import digest
 from dnpg.store.summary import build_summary
 from dnpg.errors import UserError
 from dnpg.model.problem import Problem
-from dnpg.run.progress import Progress
+from dnpg.run.display import Display
 from dnpg.store.rundir import RunDir
 from dnpg.model.exact import JointSolver
 
@@ -33,7 +33,7 @@ def run_baseline(problem: Problem, out: str | Path, progress: bool = True) -> di
     solver = JointSolver(world)
     logits = torch.zeros(solver.n_pairs, dtype=torch.float64)  # uniform policy, as DNPG's start is near-uniform
     start_pairs = solver.pair_state == world.start_index
-    bar = Progress(rounds, f"baseline {sc.name}", enabled=progress)
+    bar = Display(rounds, f"baseline {sc.name}", enabled=progress)
 
     def J_grad(th: torch.Tensor) -> tuple[float, torch.Tensor]:
         th = th.detach().requires_grad_(True)

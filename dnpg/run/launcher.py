@@ -36,7 +36,7 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
            dashboard: tuple[str, int] | None = None) -> dict:
     from dnpg.model.config import load_scenario
     from dnpg.model.problem import Problem
-    from dnpg.run.progress import Progress
+    from dnpg.run.display import Display
     from dnpg.store.rundir import RunDir
     from dnpg.net.tls import check_endpoints, router_names
     from dnpg.threads import compact_malloc
@@ -108,7 +108,7 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
             if recorder.proc.poll() is not None:
                 raise UserError(f"recorder exited with status {recorder.proc.returncode} (see {recorder.log_path})")
         sup.add(spawn("coordinator", 0, common + secret("coordinator"), rd.path))
-        bar = Progress(sc.train.rounds, f"run {sc.name}", enabled=progress)
+        bar = Display(sc.train.rounds, f"run {sc.name}", enabled=progress)
         seen, t0, last_size = 0, time.monotonic(), -1
         while True:
             if interrupted["flag"]:
@@ -116,8 +116,6 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
             coord = sup.current("coordinator")
             finished = (rd.path / "summary.json").exists()  # written by the coordinator before it sends Stop
             sup.poll(finished)
-            if finished and coord.proc.poll() == 0:
-                break
             mpath = rd.path / "metrics.jsonl"
             size = mpath.stat().st_size if mpath.exists() else 0
             rows = rd.metrics() if size != last_size else []  # re-read only when a row was appended
@@ -128,6 +126,8 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
                 steps = seen * sc.critic.T_c / max(time.monotonic() - t0, 1e-9)
                 bar.update(seen, J=f"{r['J']:.5f}" if r.get("J") is not None else "-",
                            steps_s=f"{steps:.0f}", live=f"{len(r.get('live', []))}/{problem.n}")
+            if finished and coord.proc.poll() == 0:  # after the last rows were shown
+                break
             time.sleep(0.1)
         bar.close()
         deadline = time.monotonic() + 10

@@ -21,7 +21,7 @@ from dnpg.wire import routes
 from dnpg.wire.machine import Defer, Finished, Link, Publish, Rows, Token
 from dnpg.wire.bus import Bus
 from dnpg.model.problem import Problem
-from dnpg.run.progress import Progress
+from dnpg.run.display import Display
 from dnpg.msglog.recorder import BusTap, open_serial_log  # message log
 from dnpg.store.rundir import RunDir
 from envserver.core import EnvCore
@@ -41,7 +41,7 @@ def run_serial(problem: Problem, out: str | Path, run: str | None = None, progre
     coord = CoordCore(problem, run)
     env = EnvCore(problem, run)
     agents = [AgentCore(problem, i, run) for i in range(1, problem.n + 1)]
-    bar = Progress(problem.scenario.train.rounds, f"sim {problem.scenario.name}", enabled=progress)
+    bar = Display(problem.scenario.train.rounds, f"sim {problem.scenario.name}", enabled=progress)
     keys = routes.Keys(run)
     # message log (dnpg.msglog.recorder): a bus tap sees every delivered message, as the recorder process does
     mlog = open_serial_log(rd.path, run, record, record_every, problem.scenario.train.rounds)
