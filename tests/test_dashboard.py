@@ -51,13 +51,28 @@ def fake_run(tmp: Path, rows: list[dict], status: dict | None = None, partial: s
 def test_agent_states_running_and_finished():
     procs = [{"role": "agent", "id": i, "pid": 100 + i, "current": True} for i in range(1, 7)]
     procs.append({"role": "agent", "id": 3, "pid": 99, "current": False})  # the killed one before a restart
-    ps = {101: "S", 102: "S", 103: None, 104: "T", 105: "S", 106: "R", 99: "S"}
+    ps = {101: "sleeping", 102: "sleeping", 103: None, 104: "stopped", 105: "sleeping", 106: "running", 99: "sleeping"}
     st = {"alive": [1, 2, 5, 6], "live": [1, 2, 5], "isolated": [2]}
     got = {a["id"]: a["state"] for a in ds.agent_states(6, st, procs, None, False, proc_state=ps.get)}
     assert got == {1: "live", 2: "isolated", 3: "dead", 4: "frozen", 5: "live", 6: "joining"}
     last = {"live": [1, 2, 4, 5, 6], "isolated": [5]}
     got = {a["id"]: a["state"] for a in ds.agent_states(6, st, procs, last, True, proc_state=ps.get)}
     assert got == {1: "live", 2: "live", 3: "dead", 4: "live", 5: "isolated", 6: "live"}
+
+
+def test_pid_state_of_a_real_process_sleeping_stopped_zombie_gone():
+    proc = subprocess.Popen(["sleep", "60"])
+    try:
+        wait_for(lambda: ds.pid_state(proc.pid) == "sleeping", 10, "the child asleep")
+        proc.send_signal(signal.SIGSTOP)
+        wait_for(lambda: ds.pid_state(proc.pid) in ds.STOPPED, 10, "the child stopped")
+        proc.kill()
+        wait_for(lambda: ds.pid_state(proc.pid) == "zombie", 10, "the child a zombie (not reaped yet)")
+        assert ds.pid_state(proc.pid) in ds.GONE
+    finally:
+        proc.kill()
+        proc.wait(10)
+    assert ds.pid_state(proc.pid) is None and ds.pid_state(None) is None
 
 
 def test_round_graph_uses_the_schedule_and_moves_dead_weight_to_the_diagonal():

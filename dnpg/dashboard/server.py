@@ -24,7 +24,7 @@ from pathlib import Path
 
 from aiohttp import web
 
-from dnpg.dashboard.state import RunView, pid_state
+from dnpg.dashboard.state import GONE, RunView, pid_state
 from dnpg.errors import UserError
 
 STATIC = Path(__file__).parent / "static"
@@ -101,7 +101,7 @@ class Dashboard:
     async def _poll(self) -> None:
         while True:
             await asyncio.sleep(self.interval)
-            if self.watch_pid and pid_state(self.watch_pid) in (None, "Z", "X"):
+            if self.watch_pid and pid_state(self.watch_pid) in GONE:
                 self.stop.set()
             if not self.clients:
                 continue

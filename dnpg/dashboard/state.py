@@ -19,6 +19,8 @@ import signal
 import statistics
 from pathlib import Path
 
+import psutil
+
 from dnpg.errors import UserError
 
 ROW_FIELDS = ("round", "wall_s", "J", "J_half_width", "grad_norm", "consensus_error", "td_error", "forward_prob",
@@ -37,14 +39,17 @@ def _read_json(path: Path):
         return None
 
 
+GONE = (None, psutil.STATUS_ZOMBIE, psutil.STATUS_DEAD)  # pid_state of a process that is no more
+STOPPED = (psutil.STATUS_STOPPED, psutil.STATUS_TRACING_STOP)  # SIGSTOP, a debugger
+
+
 def pid_state(pid: int | None) -> str | None:
-    """The process state letter from /proc (R, S, T stopped, Z zombie, ...), None if there is no such process."""
+    """psutil's status of the process (running, sleeping, stopped, zombie, ...), None if there is no such process."""
     if not pid:
         return None
     try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0]
-    except (OSError, IndexError):
+        return psutil.Process(pid).status()
+    except psutil.Error:
         return None
 
 
@@ -70,9 +75,9 @@ def agent_states(n: int, status: dict | None, procs: list[dict] | None, last_row
                 "dead" if row else "unknown"
         else:
             ps = proc_state(pid)
-            if ps is None or ps in ("Z", "X"):
+            if ps in GONE:
                 state = "dead"
-            elif ps in ("T", "t"):
+            elif ps in STOPPED:
                 state = "frozen"
             elif st and i not in st.get("alive", [i]):
                 state = "joining"  # no liveliness token (yet): starting, or hung past its lease
@@ -236,7 +241,7 @@ class RunView:
         for p in self.procs or []:
             if p.get("role") in SERVICES and p.get("current", True):
                 ps = pid_state(p["pid"])
-                services[p["role"]] = "up" if ps not in (None, "Z", "X") else "down"
+                services[p["role"]] = "up" if ps not in GONE else "down"
         durations = [r["round_s"] for r in self.rows[-50:] if r.get("round_s")]
         return {
             "run": self.run, "scenario": self.name, "n": self.n, "T_c": self.T_c, "status": st,

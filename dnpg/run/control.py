@@ -22,6 +22,7 @@ import uuid
 from pathlib import Path
 from typing import List, Optional
 
+import psutil
 import typer
 
 from dnpg.errors import UserError
@@ -31,17 +32,15 @@ ROLES = ("router", "coordinator", "envserver", "recorder")
 
 def _pid_alive(pid: int) -> bool:
     try:
-        os.kill(pid, 0)
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
+        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+    except psutil.Error:
         return False
 
 
 def _is_dnpg(pid: int) -> bool:
     try:
-        return b"dnpg" in Path(f"/proc/{pid}/cmdline").read_bytes()
-    except OSError:
+        return any("dnpg" in arg for arg in psutil.Process(pid).cmdline())
+    except psutil.Error:
         return False
 
 
