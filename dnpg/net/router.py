@@ -24,18 +24,14 @@ from pathlib import Path
 from typing import IO, Any
 
 from dnpg.net.transport import open_session, router_config, wait_until
+from dnpg.store.atomic import atomic_write
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def write_ready_file(path: str, info: dict[str, Any]) -> None:
     """Write ``info`` as JSON to ``path`` atomically: readers see nothing or all of it."""
-    tmp = f"{path}.tmp.{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(info, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write(path, json.dumps(info))
 
 
 def main(listen: str | list[str], ready_file: str | None = None, lease_ms: int | None = None,

@@ -39,6 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dnpg.errors import UserError  # light imports only: the router process loads this module (no torch)
+from dnpg.store.atomic import atomic_write
 
 SECRETS_DIR = "secrets"
 DICTIONARY = "router.dictionary"
@@ -79,19 +80,8 @@ def user_name(role: str, ident: int | str = 0) -> str:
 
 # ---- files ------------------------------------------------------------------------------------
 def _write_private(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically; the file has mode 0600 from its creation on."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    try:
-        os.fchmod(fd, 0o600)  # the creation mode is masked by the umask; never wider than 0600
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    """Write ``text`` to ``path`` atomically; the file has mode 0600 from its creation on (mkstemp's)."""
+    atomic_write(path, text, mode=0o600)
 
 
 def _private_dir(path: Path) -> Path:

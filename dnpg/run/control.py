@@ -26,6 +26,7 @@ import psutil
 import typer
 
 from dnpg.errors import UserError
+from dnpg.store.atomic import atomic_write
 
 ROLES = ("router", "coordinator", "envserver", "recorder")
 
@@ -172,9 +173,7 @@ def request_restart(h: RunHandle, who: str, timeout: float = 10.0) -> str:
         raise UserError(f"{h.path}: no dnpg run is supervising this run any more")
     ctl = h.path / "control"
     req = ctl / f"{uuid.uuid4().hex[:12]}.req"
-    tmp = ctl / f".{req.name}.tmp"
-    tmp.write_text(json.dumps({"process": key}))
-    os.replace(tmp, req)
+    atomic_write(req, json.dumps({"process": key}), fsync=False)  # the supervisor reads *.req: whole or not there
     done = req.with_suffix(".done")
     deadline = time.monotonic() + timeout
     while not done.exists():

@@ -7,32 +7,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
 from dnpg.model.config import Scenario
 from dnpg.errors import UserError
-
-
-def atomic_write(path: Path, data: bytes | str, mode: int = 0o644, fsync: bool = True) -> None:
-    """Temp file, (fsync,) rename: readers see the old content or the new, never a torn file. Without
-    fsync it is still atomic against a crash of the process, not against a power loss."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data.encode() if isinstance(data, str) else data)
-            f.flush()
-            if fsync:
-                os.fsync(f.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+from dnpg.store.atomic import atomic_write  # noqa: F401  (here for its many callers)
 
 
 def _clean(x):
