@@ -22,26 +22,26 @@ import uuid
 from pathlib import Path
 from typing import List, Optional
 
+import psutil
 import typer
 
 from dnpg.errors import UserError
+from dnpg.store.atomic import atomic_write
 
 ROLES = ("router", "coordinator", "envserver", "recorder")
 
 
 def _pid_alive(pid: int) -> bool:
     try:
-        os.kill(pid, 0)
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
+        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+    except psutil.Error:
         return False
 
 
 def _is_dnpg(pid: int) -> bool:
     try:
-        return b"dnpg" in Path(f"/proc/{pid}/cmdline").read_bytes()
-    except OSError:
+        return any("dnpg" in arg for arg in psutil.Process(pid).cmdline())
+    except psutil.Error:
         return False
 
 
@@ -173,9 +173,7 @@ def request_restart(h: RunHandle, who: str, timeout: float = 10.0) -> str:
         raise UserError(f"{h.path}: no dnpg run is supervising this run any more")
     ctl = h.path / "control"
     req = ctl / f"{uuid.uuid4().hex[:12]}.req"
-    tmp = ctl / f".{req.name}.tmp"
-    tmp.write_text(json.dumps({"process": key}))
-    os.replace(tmp, req)
+    atomic_write(req, json.dumps({"process": key}), fsync=False)  # the supervisor reads *.req: whole or not there
     done = req.with_suffix(".done")
     deadline = time.monotonic() + timeout
     while not done.exists():
