@@ -23,6 +23,7 @@ import numpy as np
 from agent import steps
 from dnpg.model.features import action_features, features
 from dnpg.model.networks import digest
+from dnpg.model.probe import fingerprint
 from dnpg.model.problem import Problem, agent_neighbours, agent_phase_neighbours
 from dnpg.wire import protocol as pr
 from dnpg.wire.machine import Checkpoint, CoreBase, Instruction, Notice, Publish, Tick
@@ -51,6 +52,7 @@ class Critic:
     gamma_next: list[float]  # the bootstrap factor of z'_t in the TD target (gamma)
     started: float           # when step 0 began (the caller's clock)
     acc: np.ndarray          # sum_t eta_{c,t} W_i(t): W_i,out's numerator (flat)
+    steps: list = field(default_factory=list)  # per t: (x_t, x'_t, r_i(z_t), eta_t, gamma_next_t, x_max_t) for the kernel
     eta_sum: float = 0.0
     td_abs: float = 0.0
 
@@ -100,7 +102,8 @@ class AgentCore(CoreBase):
         self._mixes: dict[tuple, Mix] = {}  # mixing rows by (phase, isolated, missing pairs)
         self._W_keys = [self.keys.W(agent_id, phase) for phase in range(self.period)]
         self._sender_ids = {f"agent/{j}": j for j in self.neighbours}
-        self.ws = steps.CriticStep(self.init)  # the critic step's kernel and inbox (hot path)
+        self.ws = steps.CriticStep(self.init)  # the critic step's kernel (hot path)
+        self._radius_ok = self.init.radius * (1 + 1e-9)  # the range check's radius (1e-9 relative slack)
         self.on_message.update({"round": self.on_round, "live": self.on_live, "batch": self.on_batch,
                                 "reward": self.on_reward, "W": self.on_W})
         self.checks.update({"round": self.check_round, "live": self.check_live, "batch": self.check_batch,
@@ -113,10 +116,10 @@ class AgentCore(CoreBase):
         return super().handle(event, now)
 
     def _new_W(self, values: np.ndarray) -> None:
-        """W_i := ``values``, in a free frame (``self.frame``: holding it keeps the pool from handing it out)."""
-        frame, data = self.frames.take()
-        data[:] = values
-        self.frame, self.W = frame, data
+        """W_i := ``values``, in a free frame (``self.frame``, which the pool never hands out while it is W_i's)."""
+        frame = self.frames.take(busy=getattr(self, "frame", None))
+        frame.data[:] = values
+        self.frame, self.W = frame, frame.data
 
     @property
     def round(self) -> int:
@@ -250,6 +253,8 @@ class AgentCore(CoreBase):
                                  for t in range(self.T_c)],
                            r=rs.reward.r.numpy().tolist(), gamma_next=[self.gamma] * self.T_c, started=now,
                            acc=np.zeros(self.ws.size))
+        c = rs.critic
+        c.steps = list(zip(c.X, c.X2, c.r, c.etas, c.gamma_next, c.x_max))
         rs.t, rs.waiting_since = 0, now
         return self._publish_W(self._mix(0)) + self._advance(now)
 
@@ -257,46 +262,42 @@ class AgentCore(CoreBase):
     def on_W(self, msg: pr.WMsg, now: float) -> list[Instruction]:
         """The hot path: T_c of these per neighbour and round."""
         v = self._W_verdict(msg)
-        if v is None:
-            return []
-        if type(v) is str:
-            return self._reject(v, f"W from {msg.sender}, round {msg.round} step {msg.step}")
+        if type(v) is not tuple:
+            return [] if v is None else self._reject(v, f"W from {msg.sender}, round {msg.round} step {msg.step}")
         self.stats["W_received"] += 1
-        return self._advance(now) if msg.round == self.r.k and msg.step == self.r.t else []
+        rs = self.r
+        return self._advance(now) if msg.step == rs.t and msg.round == rs.k else []
 
     def _W_verdict(self, msg: pr.WMsg, keep: bool = True) -> str | None | tuple[np.ndarray, float]:
         """A W_j(t): the rejection reason; None to drop it unread (stale: a resend, or a step already mixed without
         it); or, to keep it, (W_j(t), its distance from W(0)) -- put in the inbox with ``keep`` (without it,
         ``check_W``: a pure test, nothing changes). The range check comes first: it is also the finite check (the
         shell skips that pass), so a malformed W is counted even when it is stale."""
-        if msg.W.shape != self._W_shape or msg.W.dtype != "<f8":
+        W = msg.W
+        if W.shape != self._W_shape or W.dtype != "<f8":
             return "shape"
         j = self._sender_ids.get(msg.sender)
         if j is None:
             return "sender"
+        got = self.ws.receive(W.data)  # (a read-only view of W_j(t), its distance from W(0)): one pass
+        if not got[1] <= self._radius_ok:  # every W_j(t) a peer sends is projected onto S_B^W
+            return "range" if np.isfinite(got[0]).all() else "nonfinite"
         rnd, step, rs = msg.round, msg.step, self.r
-        reason = None
-        stale = rnd < rs.k or (rnd == rs.k and step < max(rs.t, 0))
-        if stale:
-            pass
-        elif not (rnd <= rs.k + 1 and step < self.T_c):
-            reason = "window"
-        elif j not in self.phase_nbrs[(rnd * self.T_c + step) % self.period]:
-            reason = "phase"  # published on the key of a phase in which j is our neighbour, for a step of another
-        elif j in self.inbox.get((rnd, step), ()):
-            reason = "duplicate"  # the first W_j(t) counts; a second one cannot replace it
-        got = self.ws.receive(msg.W.data)  # one pass: the range check
-        bad = self._range(msg, got[1])
-        if bad or stale or reason or not keep:
-            return bad or (None if stale else reason or got)
-        self.inbox.setdefault((rnd, step), {})[j] = got
+        if rnd < rs.k or (rnd == rs.k and step < rs.t):
+            return None  # stale
+        if rnd > rs.k + 1 or step >= self.T_c:
+            return "window"
+        if j not in self.phase_nbrs[(rnd * self.T_c + step) % self.period]:
+            return "phase"  # published on the key of a phase in which j is our neighbour, for a step of another
+        box = self.inbox.get((rnd, step))
+        if box is not None and j in box:
+            return "duplicate"  # the first W_j(t) counts; a second one cannot replace it
+        if keep:
+            if box is None:
+                self.inbox[(rnd, step)] = {j: got}
+            else:
+                box[j] = got
         return got
-
-    def _range(self, msg: pr.WMsg, dist: float) -> str | None:
-        """Every W_j(t) a peer sends is projected onto S_B^W: one outside it (or not finite) is rejected."""
-        if dist <= self.init.radius * (1 + 1e-9):
-            return None
-        return "range" if np.isfinite(np.frombuffer(msg.W.data, "<f8")).all() else "nonfinite"
 
     def _mix(self, t: int) -> Mix:
         """Agent i's row of the mixing matrix A(t): the schedule's Metropolis weights without the isolated, the
@@ -325,26 +326,38 @@ class AgentCore(CoreBase):
     def _advance(self, now: float) -> list[Instruction]:
         """Every critic step whose W_j(t) are all in, then (after step T_c - 1) the actor step."""
         rs, c, out = self.r, self.r.critic, []
-        while 0 <= rs.t < self.T_c:
-            t, mix = rs.t, self._mix(rs.t)
-            got = self.inbox.get((rs.k, t))
-            if mix.nbrs and (got is None or not all(j in got for j in mix.nbrs)):
-                break
-            got = self.inbox.pop((rs.k, t), None)
-            nbrs = [got[j] for j in mix.nbrs]
-            far = max([w[1] for w in nbrs], default=0.0)  # the neighbours' distances from W(0)
-            eta = c.etas[t]
-            self.stats["W_mixed"] += len(nbrs)
+        inbox, T_c, stats = self.inbox, self.T_c, self.stats
+        while 0 <= rs.t < T_c:
+            t = rs.t
+            mix = self._mix(t)
+            nbrs = mix.nbrs
+            key = (rs.k, t)
+            got = inbox.get(key)
+            if len(nbrs) == 1:  # the common row: one neighbour
+                w = got.get(nbrs[0]) if got is not None else None
+                if w is None:
+                    break
+                Ws, far = [w[0]], w[1]
+            elif nbrs:
+                if got is None or any(j not in got for j in nbrs):
+                    break
+                Ws, far = [got[j][0] for j in nbrs], max(got[j][1] for j in nbrs)  # far: the neighbours' distances
+            else:
+                Ws, far = [], 0.0
+            if got is not None:
+                del inbox[key]
+            x, x2, r, eta, gamma_next, x_max = c.steps[t]
+            stats["W_mixed"] += len(nbrs)
             c.eta_sum += eta
-            frame, W_next = self.frames.take()  # W_i(t+1) goes straight into the frame it travels in
-            delta = self.ws.step(W_next, c.acc, self.W, [w[0] for w in nbrs], mix.weights, mix.own_pos, c.X[t],
-                                 c.X2[t], c.r[t], eta, self.gamma, c.gamma_next[t], far, c.x_max[t])
-            self.frame, self.W = frame, W_next
+            frame = self.frames.take(busy=self.frame)  # W_i(t+1) goes straight into the frame it travels in
+            delta = self.ws.step(frame.data, c.acc, self.W, Ws, mix.weights, mix.own_pos, x, x2, r, eta, self.gamma,
+                                 gamma_next, far, x_max)
+            self.frame, self.W = frame, frame.data
             c.td_abs += abs(delta)
             rs.t, rs.waiting_since = t + 1, now
-            if rs.t < self.T_c:
-                out += self._publish_W(self._mix(rs.t))
-        if rs.t == self.T_c and self.done_round < rs.k:
+            if t + 1 < T_c:
+                out += self._publish_W(self._mix(t + 1))
+        if rs.t == T_c and self.done_round < rs.k:
             out += self._actor(now)
         return out
 
@@ -409,4 +422,4 @@ class AgentCore(CoreBase):
                 self._publish(self.keys.report(self.i), pr.Report, round=rs.k, td_error=c.td_abs / self.T_c,
                               critic_s=max(now - c.started, 0.0), missed=self.stats["missed"],
                               W_mixed=self.stats["W_mixed"], resumed_from=resumed, rejected=dict(self.rejected),
-                              theta_digest=digest(self.theta), W_digest=digest(self.W))]
+                              theta_digest=digest(self.theta), W_digest=digest(self.W), numerics=fingerprint())]

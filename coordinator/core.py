@@ -25,6 +25,7 @@ import statistics
 
 from coordinator.isolation import IsolationPlan
 from coordinator.liveness import Liveness
+from dnpg.model.probe import fingerprint
 from dnpg.model.problem import Problem
 from dnpg.wire import protocol as pr
 from dnpg.wire.machine import (Checkpoint, CoreBase, Finished, Instruction, Link, Notice, Publish, Rows, Status,
@@ -33,6 +34,7 @@ from dnpg.wire.routes import agent_of, subscriptions
 
 EXIT_PEER_LOST = 3   # not every process announced itself within runtime.start_timeout_s
 EXIT_STALLED = 4     # no round completed within runtime.round_timeout_s
+EXIT_NUMERICS = 5    # a process computes other bits than the coordinator (dnpg.model.probe)
 
 
 class CoordCore(CoreBase):
@@ -71,6 +73,8 @@ class CoordCore(CoreBase):
         self.last_J: float | None = None
         self.J_half_width = {"initial": 0.0, "final": 0.0}  # 95% Monte Carlo half-widths (0: exact J)
         self.marked: tuple | None = None  # (round, events) at the last checkpoint
+        self.numerics = fingerprint()  # what every agent and the envserver must compute alike
+        self.refused: str | None = None  # why the run was refused (status.json: ``dnpg run`` stops with it)
         self.on_message.update({"report": self.on_report, "eval": self.on_eval, "control": self.on_control})
         self.checks.update({"report": self.check_report, "eval": self.check_eval})
         self.on_event.update({Tick: self.on_tick, Token: self.on_token, Link: self.on_link})
@@ -142,8 +146,24 @@ class CoordCore(CoreBase):
             return "duplicate"  # Eval(k+1) completes row k: anything at or below a written row is old
         return "shape" if len(msg.forward_prob) not in (0, self.p.n) else None
 
+    def _same_numerics(self, msg, who: str) -> list[Instruction]:
+        """The run is refused (stopped, exit 5) when a process computes other bits than the coordinator: its digests
+        could not equal a serial run's (docs/numerics.md)."""
+        if not msg.numerics or msg.numerics == self.numerics or self.finished:
+            return []
+        self.finished = True
+        why = self.refused = (f"{who} computes other bits than the coordinator (numerics fingerprint "
+                              f"{msg.numerics}, the coordinator's {self.numerics}): the run could not equal dnpg sim; "
+                              f"run the same dnpg, numpy and numba on every host (docs/numerics.md)")
+        self._event(msg.round, 0.0, "numerics mismatch", who=who)
+        return [Notice(why), Status(self.status()), Finished(why, EXIT_NUMERICS),
+                self._publish(self.keys.stop, pr.Stop, round=msg.round, reason="numerics")]
+
     def on_report(self, msg: pr.Report, now: float) -> list[Instruction]:
         i = agent_of(msg.sender)
+        refused = self._same_numerics(msg, f"agent {i}")
+        if refused:
+            return refused
         self.reports.setdefault(msg.round, {})[i] = msg
         self.last_digests[i] = {"theta": msg.theta_digest, "W": msg.W_digest}
         self.agent_stats[i] = {"W_mixed": msg.W_mixed, "missed": msg.missed}
@@ -153,6 +173,9 @@ class CoordCore(CoreBase):
         return self._maybe_next(now)
 
     def on_eval(self, msg: pr.Eval, now: float) -> list[Instruction]:
+        refused = self._same_numerics(msg, "the envserver")
+        if refused:
+            return refused
         self.evals[msg.round] = msg
         if msg.round == 0:
             self.J_initial, self.J_star = msg.J, msg.J_star
@@ -196,7 +219,7 @@ class CoordCore(CoreBase):
                 "finished": self.finished, "last_J": self.last_J, "J_star": self.J_star, "alive": sorted(self.alive),
                 "live": self.round_live.get(self.round, []), "isolated": self.round_iso.get(self.round, []),
                 "resends": sum(1 for e in self.events if e["event"] == "resend"), "max_stall_s": self.max_stall,
-                "events": self.events[-20:]}
+                "events": self.events[-20:], "refused": self.refused}
 
     # ---- liveness: tokens and the router link (coordinator.liveness), checked on every event ----------
     def on_token(self, ev: Token, now: float) -> list[Instruction]:

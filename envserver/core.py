@@ -20,6 +20,7 @@ from dnpg.model.networks import in_critic_ball
 from dnpg.wire import protocol as pr
 from dnpg.wire.machine import Checkpoint, CoreBase, Defer, Instruction, Publish
 from dnpg.wire.routes import agent_of, subscriptions
+from dnpg.model.probe import fingerprint
 from dnpg.model.problem import Problem
 from dnpg.model.rng import stream
 from dnpg.model.exact import ExactEvaluator
@@ -179,7 +180,7 @@ class EnvCore(CoreBase):
         cons = consensus_error(np.ascontiguousarray(Ws.reshape(len(Ws), -1)))
         sc = self.p.scenario
         if k % sc.train.eval_every and not final:  # not an evaluation round: no J
-            return self._publish(self.keys.eval, pr.Eval, round=k, J=None, consensus_error=cons)
+            return self._publish(self.keys.eval, pr.Eval, round=k, J=None, consensus_error=cons, numerics=fingerprint())
         if self.evaluator is not None:
             if k % sc.train.grad_every == 0 or final:
                 J, grad, pi = self.evaluator.J_and_grad(thetas)
@@ -189,11 +190,11 @@ class EnvCore(CoreBase):
             fwd = (1.0 - pi[:, self.p.world.start_index, 0]).tolist()
             J_star = float(self.evaluator.solver.optimal_values_np()[self.p.world.start_index]) if k == 0 else None
             return self._publish(self.keys.eval, pr.Eval, round=k, J=J, grad_norm=grad_norm,
-                                 consensus_error=cons, forward_prob=fwd, J_star=J_star)
+                                 consensus_error=cons, forward_prob=fwd, J_star=J_star, numerics=fingerprint())
         mc = monte_carlo_J(self.p.world, self.p.feature_name, self.p.init, thetas,
                            stream(sc.train.seed, "env", "mc", k), episodes=self.mc_episodes)
         return self._publish(self.keys.eval, pr.Eval, round=k, J=mc.J, J_half_width=mc.half_width,
-                             consensus_error=cons)
+                             consensus_error=cons, numerics=fingerprint())
 
     def sample_round(self, k: int, thetas: np.ndarray) -> list[Publish]:
         sc, world = self.p.scenario, self.p.world

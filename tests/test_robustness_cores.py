@@ -211,15 +211,16 @@ def test_agent_sits_out_a_round_it_is_not_live_in(problem):
 def test_agent_restored_from_checkpoint_continues_from_it(problem):
     a = AgentCore(problem, 4, RUN)
     a.theta = a.theta + 0.25
-    a.W = a.W * 1.5
+    a.W[:] = a.W * 1.5  # W_i lives in its frame
     a.done_round = 7
     a.stats["W_mixed"] = 11
     b = AgentCore(problem, 4, RUN)
     b.restore(a.checkpoint())
-    assert torch.equal(b.theta, a.theta) and torch.equal(b.W, a.W) and b.round == 7
+    assert np.array_equal(b.theta, a.theta) and np.array_equal(b.W, a.W) and b.round == 7
     assert kinds(b.handle(pr.RoundStart(run=RUN, sender="coord", round=5, live=[1, 2, 3, 4, 5, 6]), 0.0)) == []  # old
     (theta,) = b.handle(pr.RoundStart(run=RUN, sender="coord", round=9, live=[1, 2, 3, 4, 5, 6]), 0.0)
-    assert torch.equal(theta.msg.theta.torch(), a.theta) and b.resumed_from == 7
+    assert np.array_equal(theta.msg.theta.numpy(), a.theta) and b.resumed_from == 7
+    assert theta.msg.W.numpy().tobytes() == a.W.tobytes()
 
 
 def test_envserver_uses_the_last_policy_of_an_agent_that_died(problem):
@@ -327,3 +328,26 @@ def test_node_write_ahead_checkpoints_what_it_publishes_before_putting_it(proble
             assert events == [("checkpoint", [3]), ("put", "eval"), ("put", "eval")]
         else:
             assert events == [("put", "eval"), ("checkpoint", [3]), ("put", "eval")]
+
+
+def test_coordinator_refuses_a_process_that_computes_other_bits(problem):
+    """A Report or an Eval whose numerics fingerprint is not the coordinator's stops the run (exit 5, Stop, one line
+    naming the process); the agents' and envserver's own fingerprint passes, and a message without one is not judged."""
+    from dnpg.model.probe import fingerprint
+    from dnpg.wire.machine import Finished
+    for who in ("agent 3", "envserver"):
+        c = CoordCore(problem, RUN)
+        pubs(announce(c, 0.0))
+        good = pr.Eval(run=RUN, sender="env", round=0, J=-0.15, consensus_error=0.0, forward_prob=[0.5] * 6,
+                       numerics=fingerprint() if who == "agent 3" else "fedcba9876543210")
+        out = c.handle(good, 0.05)
+        if who == "agent 3":
+            assert kinds(out) == []
+            assert kinds(c.handle(report(1, 0, numerics=fingerprint()), 0.1)) == []
+            assert kinds(c.handle(report(2, 0), 0.1)) == []  # no fingerprint: not judged
+            out = c.handle(report(3, 0, numerics="0123456789abcdef"), 0.2)
+        fin = [o for o in out if type(o) is Finished]
+        assert len(fin) == 1 and fin[0].code == 5 and "other bits" in fin[0].reason and "\n" not in fin[0].reason
+        assert who in fin[0].reason and kinds(out)[-1] == "Stop" and c.finished
+        assert c.events[-1]["event"] == "numerics mismatch"
+        assert kinds(c.handle(report(4, 0, numerics="0123456789abcdef"), 0.3)) == []  # refused once

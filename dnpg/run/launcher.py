@@ -115,6 +115,10 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
                 raise KeyboardInterrupt
             coord = sup.current("coordinator")
             finished = (rd.path / "summary.json").exists()  # written by the coordinator before it sends Stop
+            if coord.proc.poll() not in (None, 0):
+                refused = (rd.read_json("status.json") if (rd.path / "status.json").exists() else {}).get("refused")
+                if refused:  # the coordinator stopped the run (its processes would not compute alike)
+                    raise UserError(f"run refused: {refused}")
             sup.poll(finished)
             mpath = rd.path / "metrics.jsonl"
             size = mpath.stat().st_size if mpath.exists() else 0

@@ -26,6 +26,7 @@ VERSION = 1
 PREFIX = f"dnpg/v{VERSION}"
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # without a problem to size them (see message_cap)
 DIGEST = r"^[0-9a-f]{64}$"
+NUMERICS = r"^([0-9a-f]{16})?$"
 
 
 class ProtocolError(ValueError):
@@ -219,6 +220,7 @@ class Report(Header):
     # messages this agent's shell rejected so far, by reason
     theta_digest: str = Field(pattern=DIGEST)
     W_digest: str = Field(pattern=DIGEST)
+    numerics: str = Field("", pattern=NUMERICS)  # the sender's numerics fingerprint (dnpg.model.probe)
 
 
 class Eval(Header):
@@ -230,6 +232,7 @@ class Eval(Header):
     consensus_error: float = Field(ge=0)
     forward_prob: list[float] = Field([], max_length=4096)  # per agent, 1 - pi_i(stay | s_0)
     J_star: float | None = None  # Eval(0) of an enumerable world: the optimum (the coordinator's summary needs it)
+    numerics: str = Field("", pattern=NUMERICS)  # the envserver's numerics fingerprint (dnpg.model.probe)
 
 
 WLOG_MAX = 4096  # entries per WLog message (an agent sends one per round: T_c entries, or more often)
@@ -313,14 +316,13 @@ def w_message(run: str, sender: str, rnd: int, step: int, seq: int, data, shape:
 
 
 class WFrames:
-    """The frames one sender writes its W_i(t) into: the critic kernel writes W_i(t+1) straight into a frame's data
-    (``take``), ``message`` stamps the header and wraps it as the WMsg that travels -- no copy on the way out.
+    """The frames one sender writes its W_i(t) into, each with the W message that travels in it: the critic kernel
+    writes W_i(t+1) straight into a frame's data (``take``), ``message`` stamps round, step and seq into the frame's
+    header and its message -- no copy, no new object on the way out.
 
-    A frame is taken again only once nothing but this pool refers to it (CPython's reference count: no message on
-    an in-memory bus, no resend buffer, no WMsg holds it; the sender holds the frame of its own W_i(t), which the
-    next step reads)."""
-
-    FREE = 4  # the pool's tuple, the data view's base, the loop variable, getrefcount's own argument
+    A frame is taken again only once nothing but this pool refers to it or to its message (CPython's reference
+    counts: no message on an in-memory bus, in a resend buffer or in a receiver's inbox), and never the one the
+    caller names as busy (the frame of its own W_i(t), which the next step reads)."""
 
     def __init__(self, run: str, sender: str, shape: list[int]):
         self.shape, self.n = list(shape), math.prod(shape)
@@ -328,27 +330,46 @@ class WFrames:
         head = _W_HEAD.pack(W_MAGIC, VERSION, len(shape), len(r), len(snd), 0, 0, 0) + _DIMS[len(shape)].pack(*shape)
         self.head = head + r + snd + bytes(-(len(head) + len(r) + len(snd)) % 8)
         self.run, self.sender = run, sender
-        self.pool: list[tuple[bytearray, np.ndarray]] = []
+        self.pool: list[Frame] = []
 
-    def take(self) -> tuple[bytearray, np.ndarray]:
-        """A free frame and its data (a writable float64 view of n floats)."""
-        for frame, data in self.pool:
-            if sys.getrefcount(frame) <= self.FREE:
-                return frame, data
-        frame = bytearray(len(self.head) + 8 * self.n)
-        frame[:len(self.head)] = self.head
-        data = np.frombuffer(frame, "<f8", self.n, len(self.head))
-        self.pool.append((frame, data))
-        return frame, data
+    def take(self, busy: "Frame | None" = None) -> "Frame":
+        """A free frame (``Frame.data``: a writable float64 view of its n floats)."""
+        for f in self.pool:
+            if f is not busy and sys.getrefcount(f.buf) <= f.free_buf and sys.getrefcount(f.msg) <= f.free_msg:
+                return f
+        f = self._new()
+        f.free_buf, f.free_msg = sys.getrefcount(f.buf), sys.getrefcount(f.msg)  # what the frame alone holds
+        self.pool.append(f)
+        return f
 
-    def message(self, frame: bytearray, rnd: int, step: int, seq: int) -> WMsg:
+    def _new(self) -> "Frame":
+        buf = bytearray(len(self.head) + 8 * self.n)
+        buf[:len(self.head)] = self.head
+        return Frame(buf, np.frombuffer(buf, "<f8", self.n, len(self.head)),
+                     WMsg(self.run, self.sender, 0, 0, Vector("<f8", self.shape, memoryview(buf)[len(self.head):]), 0,
+                          frame=buf))
+
+    @staticmethod
+    def message(f: "Frame", rnd: int, step: int, seq: int) -> WMsg:
         """The W message of a taken frame, its header stamped with round, step and seq."""
-        struct.pack_into("<qqq", frame, 8, rnd, step, seq)
-        return WMsg(self.run, self.sender, rnd, step, Vector("<f8", self.shape, memoryview(frame)[len(self.head):]), seq,
-                    frame=frame)
+        struct.pack_into("<qqq", f.buf, 8, rnd, step, seq)
+        m = f.msg
+        m.round, m.step, m.seq = rnd, step, seq
+        return m
 
 
-_W_HEADS: dict[tuple, tuple[list[int], str, str, int]] = {}  # a W frame's fixed part -> (shape, run, sender, data bytes)
+@dataclass(slots=True)
+class Frame:
+    """One outgoing W frame of a :class:`WFrames` pool: its bytes, a float64 view of its data, its message."""
+    buf: bytearray
+    data: np.ndarray
+    msg: WMsg
+    free_buf: int = 0  # the reference counts of buf and msg when only the pool holds them
+    free_msg: int = 0
+
+
+# the fixed part of a W frame (its bytes after the header) -> ((rank, len(run), len(sender)), shape, run, sender, data bytes)
+_W_HEADS: dict[bytes, tuple] = {}
 _W_HEADS_MAX = 4096  # senders x shapes a receiver remembers (hostile headers beyond that are checked every time)
 
 
@@ -381,13 +402,13 @@ def _decode_W(payload: bytes, finite: bool) -> WMsg:
     start = off + lr + ls + (-(off + lr + ls) % 8)
     if len(payload) < start:
         raise ProtocolError("schema", "W frame: truncated")
-    key = (rank, lr, ls, bytes(payload[_W_HEAD.size:start]))
+    key = bytes(payload[_W_HEAD.size:start])
     fixed = _W_HEADS.get(key)
-    if fixed is None:
-        fixed = _W_fixed(payload, rank, lr, ls, off, start)
+    if fixed is None or fixed[0] != (rank, lr, ls):
+        fixed = ((rank, lr, ls), *_W_fixed(payload, rank, lr, ls, off, start))
         if len(_W_HEADS) < _W_HEADS_MAX:
             _W_HEADS[key] = fixed
-    shape, run, sender, nbytes = fixed
+    _, shape, run, sender, nbytes = fixed
     if rnd < 0 or step < 0 or seq < 0:
         raise ProtocolError("schema", "W frame: a negative round, step or seq")
     if len(payload) - start != nbytes:
