@@ -14,6 +14,7 @@ $(STAMP): pyproject.toml
 	# torch first, pinned to the CPU wheel on disk (a looser spec pulls a multi-GB CUDA build)
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e '.[dev,plot,tensorboard]'
+	$(BIN)/python -m dnpg.kernels.warm  # compile the kernels once (numba's cache), not in the first run
 	touch $(STAMP)
 
 demo: venv

@@ -18,10 +18,8 @@ import hashlib
 import struct
 
 import numpy as np
-import torch
 
 from agent import steps
-from dnpg.model.networks import ball_distance
 from dnpg.wire import protocol as pr
 from dnpg.wire import routes
 from dnpg.model.config import load_scenario
@@ -35,7 +33,8 @@ _HDR = struct.Struct("<qd")  # without the codec: step t, the sender's bound on 
 
 class FloorRing:
     """Worker i's (0-based) view: decodes and checks each W_j(t), keeps (W_j(t), its distance from W(0)) in the
-    worker's per-step buffer ``ring`` (``_ring_worker.Ring``), and makes the critic step.
+    worker's per-step buffer ``ring`` (``_ring_worker.Ring``), and makes the critic step into the frame W_i(t+1)
+    travels in (as the agent does).
 
     ``parts`` takes the floor apart: without "codec", W travels as a raw header (step, and the sender's own
     bound on its distance from W(0), which the critic step's projection bound needs) + bytes: no decode,
@@ -53,59 +52,60 @@ class FloorRing:
         self.keys, self.sender = routes.Keys(run_id), f"agent/{i + 1}"
         self.cap = pr.message_cap(self.p)
         init = self.p.init
-        self.W0 = init.W0.numpy().reshape(n, -1)
-        self.buf_np = np.empty_like(self.W0)
         self.ws = steps.CriticStep(init)
-        self.W = init.W0.clone()
-        self.shape = list(self.W.shape)
+        self.shape = list(init.W0.shape)
+        self.frames = pr.WFrames(run_id, self.sender, self.shape)
+        self.frame = self.frames.take()
+        self.frame.data[:] = init.W0_flat
+        self.W = self.frame.data
+        self.acc = np.zeros(self.W.size)  # W_i,out's numerator (eq. 29): the kernel accumulates it on the way
         world = self.p.world
         s = world.start[None]
-        X = features(self.p.feature_name, world, s, np.zeros_like(s))[0]  # (N, d): z = (s_0, stay)
-        self.xx = torch.stack([X, X], dim=-1).contiguous()
-        self.x0 = self.xx[:, None, :, 0]
-        self.x_max = float(X.norm(dim=-1).max())
+        self.x = features(self.p.feature_name, world, s, np.zeros_like(s))[0]  # (N, d): z = z' = (s_0, stay)
+        self.x_max = float(np.sqrt((self.x * self.x).sum(-1)).max()) * (1 + 1e-12)
         self.eta, self.gamma, self.r = self.p.scenario.critic.eta_c, self.p.scenario.env.gamma, -0.1 * (i + 1)
-        third = 1.0 / 3.0
-        self.row = sorted({(j + 1, third) for j in (ring.left, i, ring.right)})  # agent ids, weights
+        ids = sorted({ring.left, i, ring.right})  # the row: agent ids 0-based, sorted
+        self.others = [j for j in ids if j != i]
+        self.own_pos = ids.index(i)
+        self.weights = np.full(len(ids), 1.0 / 3.0)
         self.rejected = 0
 
     def key(self, j: int) -> str:
         return self.keys.W(j + 1, 0)  # a ring: one phase
 
     def message(self, t: int) -> bytes:
-        """W_i(t), encoded as the agent encodes it."""
+        """W_i(t), encoded as the agent encodes it (its frame: W_i(t) was written into it)."""
         if not self.codec:
-            return _HDR.pack(t, self.ws.dist) + self.W.numpy().tobytes()
-        return pr.encode(pr.w_message(self.keys.run, self.sender, 0, t, t + 1, self.W.numpy().tobytes(), self.shape))
+            return _HDR.pack(t, self.ws.dist) + self.W.tobytes()
+        return pr.encode(self.frames.message(self.frame, 0, t, t + 1))
 
     def on_sample(self, j: int, key: str, data: bytes) -> None:  # Zenoh thread
         if not self.codec:
             step, dist = _HDR.unpack_from(data)
-            W = torch.from_numpy(np.frombuffer(data, "<f8", offset=_HDR.size).reshape(self.shape))
-            return self.ring.keep(step, j, (W, dist))
+            return self.ring.keep(step, j, (np.frombuffer(data, "<f8", offset=_HDR.size), dist))
         try:
-            msg = pr.decode(data, self.cap)
+            msg = pr.decode(data, self.cap, finite_W=False)  # the range check is the finite one
             routes.check(self.keys, key, msg)
         except pr.ProtocolError:
             self.rejected += 1
             return
-        dist = ball_distance(msg.W.data, self.W0, self.buf_np)
-        if not dist <= self.p.init.radius * (1 + 1e-9):
+        got = self.ws.receive(msg.W.data)
+        if not got[1] <= self.p.init.radius * (1 + 1e-9):
             self.rejected += 1
             return
-        self.ring.keep(msg.step, j, (msg.W.view(), dist))
+        self.ring.keep(msg.step, j, got)
 
-    def step(self, got: dict[int, tuple[torch.Tensor, float]]) -> None:
+    def step(self, got: dict[int, tuple[np.ndarray, float]]) -> None:
         """W_i(t+1) by the agent's critic step, with the neighbours' W_j(t) in row order."""
-        by_id = {j + 1: v for j, v in got.items()}
-        Ws = [self.W if j == self.i + 1 else by_id[j][0] for j, _ in self.row]
+        nbrs = [got[j][0] for j in self.others]
+        frame = self.frames.take(busy=self.frame)
         if not self.critic:
-            self.W = sum(Ws[1:], Ws[0]) / len(Ws)
-            return
-        far = max(v[1] for v in got.values())
-        with torch.inference_mode():
-            self.W, _ = self.ws.step(self.row, Ws, self.W, self.xx, self.x0, self.r, self.eta, self.gamma, far,
-                                     self.x_max)
+            frame.data[:] = (sum(nbrs, self.W) / (len(nbrs) + 1))
+        else:
+            far = max(v[1] for v in got.values())
+            self.ws.step(frame.data, self.acc, self.W, nbrs, self.weights, self.own_pos, self.x, self.x, self.r,
+                         self.eta, self.gamma, self.gamma, far, self.x_max)
+        self.frame, self.W = frame, frame.data
 
     def digest(self) -> str:
-        return hashlib.sha256(self.W.numpy().tobytes()).hexdigest()
+        return hashlib.sha256(self.W.tobytes()).hexdigest()

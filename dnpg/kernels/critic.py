@@ -88,7 +88,9 @@ def ball_distance(w, W0, n_blocks):
     worst = 0.0
     for j in range(n_blocks):
         s = _block_sq(w, W0, U(j * blk), blk)
-        if not s <= worst:  # also takes a NaN, which then stays
+        if s != s:
+            return s  # NaN: a NaN anywhere in W
+        if s > worst:
             worst = s
     return math.sqrt(worst)
 

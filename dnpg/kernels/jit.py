@@ -35,7 +35,5 @@ def kernel(*signatures, inline: str = "never"):
 
 
 def device(fn):
-    """A helper inlined into the kernels that call it (compiled lazily with them; not callable from Python
-    alone in a way that matters)."""
-    return numba.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath=False,
-                      inline="always")(fn)
+    """A helper of the kernels (compiled with them for the types they call it with; LLVM inlines it)."""
+    return numba.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath=False)(fn)

@@ -2,9 +2,9 @@
 
 ``import torch`` alone is about 220 MB of RSS, 145 MB of it private to each process that imports it. The
 launcher (``dnpg run``) therefore imports what every role needs -- torch, numpy, pydantic, msgpack, mcap, the
-model, the wire, the cores -- builds the run's Problem once, calls ``gc.freeze()`` (the collector never writes to
-what the template made, so those pages stay shared) and forks each agent, the envserver, the coordinator and the
-recorder from itself. The child runs its role's command and opens its own Zenoh session: the template never
+compiled kernels, the model, the wire, the cores -- builds the run's Problem once, calls ``gc.freeze()`` (the
+collector never writes to what the template made, so those pages stay shared) and forks each agent, the envserver,
+the coordinator and the recorder from itself. The child runs its role's command and opens its own Zenoh session: the template never
 imports Zenoh (a process with a Zenoh session must not fork), which :func:`fork_role` checks. The router is
 started with ``subprocess`` as before (it needs none of this). ``DNPG_FORK=0`` starts every child with
 ``subprocess`` instead.
@@ -80,6 +80,10 @@ def warm(problem=None) -> None:
     import pydantic  # noqa: F401
     import torch  # noqa: F401
 
+    from dnpg.kernels.warm import warm as warm_kernels
+    from dnpg.model.probe import fingerprint
+    warm_kernels()  # the compiled kernels: every child inherits the machine code
+    fingerprint()  # ... and the numerics fingerprint it computes with them (the same CPU, the same bits)
     import agent.core  # noqa: F401
     import coordinator.core  # noqa: F401
     import dnpg.msglog.recorder  # noqa: F401
