@@ -21,9 +21,10 @@ def random_valid_actions(world, states: np.ndarray, rng: np.random.Generator) ->
     return (rng.random(states.shape) * world.n_actions[states]).astype(np.int64)
 
 
-def perturbed_thetas(p, seed: int, sigma: float = 3.0) -> torch.Tensor:
+def perturbed_thetas(p, seed: int, sigma: float = 3.0) -> np.ndarray:
+    """thetas (N, m, d) around the shared init, as the production code takes them (numpy)."""
     rng = np.random.default_rng(seed)
-    return p.init.W0 + sigma * randn(rng, *p.init.W0.shape)
+    return p.init.W0.numpy() + sigma * rng.standard_normal(p.init.W0.shape)
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +48,7 @@ def moving_thetas(ev321):
     sigma, push = (0.3, 3.0) if p.feature_name == "onehot-centered" else (3.0, 50.0)
     th = perturbed_thetas(p, 2, sigma)
     _, g, _ = ev.J_and_grad(th)
-    th = th + push * g / g.abs().max()
+    th = th + push * g / np.abs(g).max()
     assert ev.J(th) > uniform_J(p.world) + 0.02
     return th
 

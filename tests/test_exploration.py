@@ -32,17 +32,20 @@ def states321(ev321):
     w = p.world
     rng = np.random.default_rng(21)
     s = w.states[rng.choice(w.n_states, 40)]  # robots with 1, 2 and 3 valid actions
-    return p, action_features(p.feature_name, w, s), torch.from_numpy(w.valid(s))
+    return p, action_features(p.feature_name, w, s), w.valid(s)  # numpy, as the agent has them
 
 
 def test_entropy_gradient_is_the_gradient_of_the_mean_policy_entropy(states321, moving_thetas):
-    p, Xa, valid = states321
+    """agent.steps.entropy_gradient (the kernel) equals autograd of the mean entropy from its definition, and a small
+    step along it raises the entropy."""
+    p, Xa_np, valid_np = states321
     init = p.init
+    Xa, valid = torch.from_numpy(Xa_np), torch.from_numpy(valid_np)
     assert {int(v) for v in valid.sum(-1).unique()} == {1, 2, 3}
     for i in range(1, p.n + 1):
         k = i - 1
-        th = moving_thetas[k]
-        g = steps.entropy_gradient(th, Xa[:, k], valid[:, k], init.b[k], init.scale)
+        th = torch.from_numpy(moving_thetas[k])
+        g = torch.from_numpy(steps.entropy_gradient(i, moving_thetas[k], Xa_np, valid_np, init))
         auto = torch.func.grad(_mean_entropy)(th, Xa[:, k], valid[:, k], init.b[k], init.scale)
         assert g.shape == th.shape and float(auto.abs().max()) > 1e-6
         torch.testing.assert_close(g, auto, rtol=1e-9, atol=1e-18)
@@ -62,12 +65,13 @@ def test_entropy_gradient_vanishes_at_the_uniform_policy(problem):
     th[:, nv:] = 0.0
     th[:, :nv] = th[:, :nv].abs()  # every neuron active
     s = w.states[:25]
-    Xa, valid = action_features(p.feature_name, w, s)[:, 1], torch.from_numpy(w.valid(s))[:, 1]
+    Xa_np, valid_np = action_features(p.feature_name, w, s), w.valid(s)
+    Xa, valid = torch.from_numpy(Xa_np)[:, 1], torch.from_numpy(valid_np)[:, 1]
     assert float(nw.psi(th, Xa, init.b[1], init.scale).abs().max()) > 0
     pi = nw.policy(th, Xa, valid, init.b[1], init.scale)
     assert torch.allclose(pi, valid.double() / valid.sum(-1, keepdim=True), rtol=0, atol=1e-15)
-    g = steps.entropy_gradient(th, Xa, valid, init.b[1], init.scale)
-    assert float(g.abs().max()) <= 1e-17
+    g = steps.entropy_gradient(2, th.numpy(), Xa_np, valid_np, init)
+    assert float(np.abs(g).max()) <= 1e-17
 
 
 def test_entropy_rounds_is_a_fraction_of_the_run():

@@ -21,7 +21,7 @@ def test_onehot_centered_is_the_unit_norm_product_of_node_onehots_and_a_zero_sum
     rng = np.random.default_rng(0)
     s = w.states[rng.choice(w.n_states, 40, replace=False)]
     a = random_valid_actions(w, s, rng)
-    X = features("onehot-centered", w, s, a).numpy()
+    X = features("onehot-centered", w, s, a)
     np.testing.assert_allclose(np.linalg.norm(X, axis=-1), 1.0, rtol=0, atol=1e-15)
     for b in range(len(s)):
         u = np.array([1 / np.sqrt(n) if s[b, k] == v else 0.0 for k, v in pairs])
@@ -44,7 +44,7 @@ def test_onehot_centered_keeps_an_active_actor_neuron_at_every_state(problem):
     p = problem("path-3-2-1", "model.features=onehot-centered")
     w, init = p.world, p.init
     rng = np.random.default_rng(1)
-    Xa = action_features("onehot-centered", w, w.states)  # every reachable state
+    Xa = torch.from_numpy(action_features("onehot-centered", w, w.states))  # every reachable state
     valid = torch.from_numpy(w.valid(w.states))
     multi = torch.from_numpy(w.n_actions[w.states] >= 2)  # (S, N) robots with a choice
     for trial in range(20):
@@ -57,7 +57,7 @@ def test_onehot_centered_keeps_an_active_actor_neuron_at_every_state(problem):
             assert active[multi[:, i]].all()
     # the contrast: under ``onehot`` a parameter exists with no active neuron at the start state
     q = problem("path-3-2-1", "model.features=onehot")
-    Xs = action_features("onehot", q.world, q.world.start[None])[0, 0]  # robot 1 at its start: (A, d)
+    Xs = torch.from_numpy(action_features("onehot", q.world, q.world.start[None])[0, 0])  # robot 1 at its start: (A, d)
     theta = -torch.ones(q.scenario.model.m, q.d, dtype=torch.float64)
     assert (Xs @ theta.T <= 0).all()
     f = nw.actor_logits(theta, Xs, q.init.b[0], q.init.scale)

@@ -151,7 +151,7 @@ def test_every_reason_reaches_the_metrics_counter(problem):
     """A rejection inside a core is counted in the shared counter the shell reports (rejected in metrics)."""
     core = AgentCore(problem, 1, RUN)
     keys = routes.Keys(RUN)
-    W = pr.WMsg(run=RUN, sender="agent/2", round=0, step=0, W=pr.Tensor.of(np.full(tuple(core.W.shape), 1e6)))
+    W = pr.WMsg(run=RUN, sender="agent/2", round=0, step=0, W=pr.Tensor.of(np.full(problem.init.W0.shape, 1e6)))
     routes.check(keys, keys.W(2, 0), W)
     out = core.handle(W, 0.0)
     assert [type(o) for o in out] == [Rejected] and out[0].reason == "range" and core.rejected == {"range": 1}

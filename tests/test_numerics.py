@@ -29,7 +29,7 @@ def test_features_are_unit_norm_onehots(problem):
     rng = np.random.default_rng(0)
     s = w.states[rng.choice(w.n_states, 20, replace=False)]
     a = random_valid_actions(w, s, rng)
-    X = features(p.feature_name, w, s, a).numpy()
+    X = features(p.feature_name, w, s, a)
     assert X.shape == (20, w.n_agents, p.d) and X.dtype == np.float64
     np.testing.assert_allclose(np.linalg.norm(X, axis=-1), 1.0, rtol=0, atol=1e-15)
     c = 1 / math.sqrt(w.n_agents + 1)
@@ -39,9 +39,9 @@ def test_features_are_unit_norm_onehots(problem):
             want[np.arange(w.n_agents) * w.n_nodes + s[b]] = c
             want[w.n_agents * w.n_nodes + a[b, j]] = c
             assert np.array_equal(X[b, j], want)
-    Xa = action_features(p.feature_name, w, s).numpy()
+    Xa = action_features(p.feature_name, w, s)
     for k in range(w.a_max):
-        assert np.array_equal(Xa[:, :, k], features(p.feature_name, w, s, np.full_like(s, k)).numpy())
+        assert np.array_equal(Xa[:, :, k], features(p.feature_name, w, s, np.full_like(s, k)))
 
 
 def test_critic_and_actor_match_their_defining_sums(problem):
@@ -53,7 +53,7 @@ def test_critic_and_actor_match_their_defining_sums(problem):
     rng = np.random.default_rng(1)
     s = w.states[rng.choice(w.n_states, 6, replace=False)]
     a = random_valid_actions(w, s, rng)
-    X = features(p.feature_name, w, s, a)
+    X = torch.from_numpy(features(p.feature_name, w, s, a))
     W = init.W0 + 0.5 * randn(rng, *init.W0.shape)
     Q = nw.critic_q(W, X, init)
     for b in range(len(s)):
@@ -61,7 +61,7 @@ def test_critic_and_actor_match_their_defining_sums(problem):
                    for j in range(n) for r in range(m))
         assert float(Q[b]) == pytest.approx(want, rel=1e-12, abs=1e-15)
         assert float(nw.critic_q(W, X[b], init)) == pytest.approx(want, rel=1e-12, abs=1e-15)
-    Xa = action_features(p.feature_name, w, s)
+    Xa = torch.from_numpy(action_features(p.feature_name, w, s))
     valid = torch.from_numpy(w.valid(s))
     for i in range(n):
         th = init.W0[i] + randn(rng, m, p.d)
@@ -80,7 +80,7 @@ def test_psi_and_grad_log_pi_equal_autograd(problem):
     w, init = p.world, p.init
     rng = np.random.default_rng(3)
     s = np.vstack([w.start[None], w.states[rng.choice(w.n_states, 15, replace=False)]])
-    Xa = action_features(p.feature_name, w, s)
+    Xa = torch.from_numpy(action_features(p.feature_name, w, s))
     valid = torch.from_numpy(w.valid(s))
     a = torch.from_numpy(random_valid_actions(w, s, rng))
     for i in range(w.n_agents):
@@ -105,7 +105,7 @@ def test_critic_grad_equals_autograd(problem):
     rng = np.random.default_rng(4)
     for _ in range(3):
         s = w.states[rng.integers(w.n_states)][None]
-        x = features(p.feature_name, w, s, random_valid_actions(w, s, rng))[0]
+        x = torch.from_numpy(features(p.feature_name, w, s, random_valid_actions(w, s, rng))[0])
         W = init.W0 + 0.7 * randn(rng, *init.W0.shape)
         pre = nw.critic_preact(W, x)
         assert (pre != 0).all() and (pre > 0).any() and (pre < 0).any()
@@ -124,22 +124,22 @@ def test_exact_grad_J_matches_central_finite_differences(problem, name):
     p = problem(name, M8)
     ev = ExactEvaluator(p.world, p.feature_name, p.init)
     th = perturbed_thetas(p, 5)
-    v = ev.valid.permute(1, 0, 2).to(torch.float64)
-    assert float((ev.local_policies(th) - v / v.sum(-1, keepdim=True)).abs().max()) > 0.1  # non-uniform
+    v = ev.valid.transpose(1, 0, 2).astype(np.float64)
+    assert float(np.abs(ev.local_policies(th) - v / v.sum(-1, keepdims=True)).max()) > 0.1  # non-uniform
     J, g, _ = ev.J_and_grad(th)
     assert J == pytest.approx(ev.J(th), rel=1e-14)
-    pre = torch.einsum("nrd,snad->nsar", th, ev.Xa)  # (N, S, A, m) every pre-activation
+    pre = np.einsum("nrd,snad->nsar", th, ev.Xa)  # (N, S, A, m) every pre-activation
     h = 1e-5
     flat = g.reshape(-1)
-    cand = torch.nonzero(flat.abs() > 0.1 * flat.abs().max()).reshape(-1).numpy()
+    cand = np.flatnonzero(np.abs(flat) > 0.1 * np.abs(flat).max())
     rng = np.random.default_rng(6)
     checked = 0
     for k in rng.permutation(cand):
         i, r, _ = np.unravel_index(k, th.shape)
-        if float(pre[i, :, :, r].abs().min()) <= 2 * h:  # a ReLU kink inside [-h, h]: skip this coordinate
+        if float(np.abs(pre[i, :, :, r]).min()) <= 2 * h:  # a ReLU kink inside [-h, h]: skip this coordinate
             continue
-        e = torch.zeros_like(th)
-        e.view(-1)[k] = h
+        e = np.zeros_like(th)
+        e.reshape(-1)[k] = h
         fd = (ev.J(th + e) - ev.J(th - e)) / (2 * h)
         assert abs(fd - float(flat[k])) <= 1e-5 * abs(float(flat[k])), (k, fd, float(flat[k]))
         checked += 1
@@ -214,7 +214,7 @@ def test_policy_evaluation_equals_dense_linear_solve(problem, dense, name):
     # and the neural policy through ExactEvaluator.J
     ev = ExactEvaluator(w, p.feature_name, p.init)
     th = perturbed_thetas(p, 8)
-    Vn, _ = dense(w, ev.local_policies(th).numpy())
+    Vn, _ = dense(w, ev.local_policies(th))
     assert ev.J(th) == pytest.approx(Vn[w.start_index], abs=1e-10)
 
 

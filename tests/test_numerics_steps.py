@@ -37,7 +37,7 @@ def test_td_semigradient_is_delta_times_grad_Q(problem):
     w, init = p.world, p.init
     rng = np.random.default_rng(11)
     s = w.states[rng.choice(w.n_states, 2)]
-    X = features(p.feature_name, w, s, random_valid_actions(w, s, rng))
+    X = torch.from_numpy(features(p.feature_name, w, s, random_valid_actions(w, s, rng)))
     W = init.W0 + 0.5 * randn(rng, *init.W0.shape)
     Wc = W.clone()
     r, gam = -0.6666, 0.9
@@ -81,7 +81,7 @@ def test_consensus_mix_preserves_consensus_and_is_linear():
 def actor_setup(ev321, moving_thetas):
     p, ev = ev321
     w = p.world
-    table = ev.local_policies(moving_thetas).detach()
+    table = ev.local_policies(moving_thetas)
     pol = PolicySampler(w, p.feature_name, p.init, moving_thetas, table)
     rng_s = stream(0, "test", "actor")
     s, a = actor_batch(w, pol, 20, rng_s)
@@ -89,34 +89,41 @@ def actor_setup(ev321, moving_thetas):
     s, a = np.vstack([s0, s]), np.vstack([pol.act(s0, rng_s), a])
     rng = np.random.default_rng(13)
     W_out = p.init.W0 + 0.5 * randn(rng, *p.init.W0.shape)
-    X = features(p.feature_name, w, s, a)
-    Xa = action_features(p.feature_name, w, s)
+    X = torch.from_numpy(features(p.feature_name, w, s, a))
+    Xa = torch.from_numpy(action_features(p.feature_name, w, s))
     valid = torch.from_numpy(w.valid(s))
     return p, s, a, W_out, X, Xa, valid
 
 
+def _kernel_gradient(i, th, W_out, X, Xa, valid, a, init, estimator):
+    """agent.steps.actor_gradient (the kernel) on the torch inputs of these tests, as a torch tensor."""
+    return torch.from_numpy(steps.actor_gradient(i, np.ascontiguousarray(th.numpy()), W_out.numpy(), X.numpy(),
+                                                 Xa.numpy(), valid.numpy(), np.asarray(a), init, estimator))
+
+
 def test_actor_gradient_paper_and_baseline_estimators(actor_setup, moving_thetas):
-    """actor_gradient: paper = (1/B) sum Q_i(z_b) grad log pi_i(a_i,b|s_b); paper - baseline = (1/B) sum b_i(s_b, a_-i,b) grad log pi_i, b_i = E_{a'~pi_i} Q_i(s, a', a_-i)."""
+    """actor_gradient (the kernel): paper = (1/B) sum Q_i(z_b) grad log pi_i(a_i,b|s_b) by autograd; paper - baseline =
+    (1/B) sum b_i(s_b, a_-i,b) grad log pi_i, b_i = E_{a'~pi_i} Q_i(s, a', a_-i) by brute force."""
     p, s, a, W_out, X, Xa, valid = actor_setup
     w, init = p.world, p.init
-    at = torch.from_numpy(a)
     B = len(s)
     for i in range(1, w.n_agents + 1):
         k = i - 1
-        th = moving_thetas[k]
+        th = torch.from_numpy(moving_thetas[k])
         glp = torch.stack([torch.func.grad(lambda t: nw.masked_log_softmax(
             nw.actor_logits(t, Xa[b, k], init.b[k], init.scale), valid[b, k])[a[b, k]])(th) for b in range(B)])
         q = torch.stack([nw.critic_q(W_out, X[b], init) for b in range(B)])
-        paper = steps.actor_gradient(i, th, W_out, X, Xa, valid, at, init, "paper")
+        paper = _kernel_gradient(i, th, W_out, X, Xa, valid, a, init, "paper")
         torch.testing.assert_close(paper, torch.einsum("b,brd->rd", q, glp) / B, rtol=1e-10, atol=1e-16)
-        base = steps.actor_gradient(i, th, W_out, X, Xa, valid, at, init, "baseline")
+        base = _kernel_gradient(i, th, W_out, X, Xa, valid, a, init, "baseline")
         bval = torch.zeros(B, dtype=torch.float64)
         for b in range(B):
             pi = nw.policy(th, Xa[b, k], valid[b, k], init.b[k], init.scale)
             for ap in range(int(w.n_actions[s[b, k]])):
                 acts = a[b].copy()
                 acts[k] = ap
-                bval[b] += pi[ap] * nw.critic_q(W_out, features(p.feature_name, w, s[b][None], acts[None])[0], init)
+                bval[b] += pi[ap] * nw.critic_q(W_out, torch.from_numpy(features(p.feature_name, w, s[b][None],
+                                                                                 acts[None])[0]), init)
         torch.testing.assert_close(paper - base, torch.einsum("b,brd->rd", bval, glp) / B, rtol=1e-9, atol=1e-15)
         assert float((paper - base).abs().max()) > 1e-8  # the baseline does something
 
@@ -127,7 +134,7 @@ def test_score_has_zero_mean_so_the_baseline_is_unbiased(actor_setup, moving_the
     w, init = p.world, p.init
     for i in range(1, w.n_agents + 1):
         k = i - 1
-        th = moving_thetas[k]
+        th = torch.from_numpy(moving_thetas[k])
         for b in (0, 5, 11, 17, 23):  # zeta and sampled states
             A = int(w.n_actions[s[b, k]])
             Xs = Xa[b, k][None].expand(w.a_max, -1, -1)
@@ -139,29 +146,32 @@ def test_score_has_zero_mean_so_the_baseline_is_unbiased(actor_setup, moving_the
             acts = np.repeat(a[b][None], A, 0)
             acts[:, k] = np.arange(A)
             sb = np.repeat(s[b][None], A, 0)
-            Xb = features(p.feature_name, w, sb, acts)
-            Xab = action_features(p.feature_name, w, sb)
+            Xb = torch.from_numpy(features(p.feature_name, w, sb, acts))
+            Xab = torch.from_numpy(action_features(p.feature_name, w, sb))
             vb = torch.from_numpy(w.valid(sb))
-            at = torch.from_numpy(acts)
-            g = {e: torch.stack([steps.actor_gradient(i, th, W_out, Xb[j:j + 1], Xab[j:j + 1], vb[j:j + 1],
-                                                      at[j:j + 1], init, e) for j in range(A)])
+            g = {e: torch.stack([_kernel_gradient(i, th, W_out, Xb[j:j + 1], Xab[j:j + 1], vb[j:j + 1],
+                                                  acts[j:j + 1], init, e) for j in range(A)])
                  for e in ("paper", "baseline")}
             mean = {e: torch.einsum("a,ard->rd", pi, g[e]) for e in g}
             torch.testing.assert_close(mean["baseline"], mean["paper"], rtol=0, atol=1e-15)
 
 
 def test_actor_step_is_projected_ascent(problem):
-    """actor_step = Proj_{ball(theta0, R)}(theta + eta_a g); weighted_output = sum_t eta_t W(t) / sum_t eta_t."""
+    """actor_step (the kernel) = Proj_{ball(theta0, R)}(theta + eta_a g), with the entropy term: theta + eta_a (g + tau
+    gH); weighted_output = sum_t eta_t W(t) / sum_t eta_t."""
     rng = np.random.default_rng(14)
-    th0 = randn(rng, 8, 7)
-    th, g = th0 + 0.1 * randn(rng, 8, 7), randn(rng, 8, 7)
-    torch.testing.assert_close(steps.actor_step(th, th0, g, 1e-3, 5.0), th + 1e-3 * g, rtol=0, atol=0)
+    th0 = rng.standard_normal((8, 7))
+    th, g, gH = th0 + 0.1 * rng.standard_normal((8, 7)), rng.standard_normal((8, 7)), rng.standard_normal((8, 7))
+    assert np.array_equal(steps.actor_step(th, th0, g, 1e-3, 5.0), th + 1e-3 * g)
+    assert np.array_equal(steps.actor_step(th, th0, g, 1e-3, 5.0, gH, 0.25), th + 1e-3 * (g + 0.25 * gH))
     big = steps.actor_step(th, th0, g, 1e3, 5.0)
-    assert float((big - th0).norm()) == pytest.approx(5.0, rel=1e-12)
-    Ws = [randn(rng, 2, 3, 4) for _ in range(3)]
+    assert float(np.sqrt(((big - th0) ** 2).sum())) == pytest.approx(5.0, rel=1e-12)
+    np.testing.assert_allclose(big - th0, (th + 1e3 * g - th0) * (5.0 / np.sqrt(((th + 1e3 * g - th0) ** 2).sum())),
+                               rtol=1e-13, atol=0)
+    Ws = [rng.standard_normal((2, 3, 4)) for _ in range(3)]
     etas = [1.0, 0.5, 0.25]
     acc = sum(e * W for e, W in zip(etas, Ws))
-    torch.testing.assert_close(steps.weighted_output(acc, sum(etas)), acc / 1.75, rtol=0, atol=0)
+    assert np.array_equal(steps.weighted_output(acc, sum(etas)), acc / 1.75)
     assert steps.step_size(3, 2.0, "constant", 0.9) == 2.0
     assert steps.step_size(3, 2.0, "theory", 0.9) == pytest.approx(2.0 * 0.1 / (24 * 2.0), rel=1e-15)
 
@@ -172,7 +182,7 @@ def test_restart_chain_transitions_follow_the_world(ev321, moving_thetas):
     """restart_chain: (s2, r) = world.step(s, a) for every transition, actions valid, and each z continues from z' or restarts at zeta."""
     p, ev = ev321
     w = p.world
-    pol = PolicySampler(w, p.feature_name, p.init, moving_thetas, ev.local_policies(moving_thetas).detach())
+    pol = PolicySampler(w, p.feature_name, p.init, moving_thetas, ev.local_policies(moving_thetas))
     cb = restart_chain(w, pol, 300, stream(0, "test", "chain"))
     nxt, r = w.step(cb.s, cb.a)  # batched path, independent of the sampler's single-state path
     assert np.array_equal(cb.s2, nxt) and np.array_equal(cb.r, r)
@@ -189,7 +199,7 @@ def test_same_stream_same_draws(ev321, moving_thetas):
     """The same (seed, round) stream gives bitwise identical sampler draws; another round gives different ones; the table is only a cache."""
     p, ev = ev321
     w = p.world
-    table = ev.local_policies(moving_thetas).detach()
+    table = ev.local_policies(moving_thetas)
     pol = PolicySampler(w, p.feature_name, p.init, moving_thetas, table)
 
     def draw(k, sampler=pol):
@@ -224,9 +234,9 @@ def test_actor_batch_follows_the_discounted_visitation_measure(ev11, dense):
     """actor_batch draws s ~ nu = (1-g) zeta^T (I - g P_pi)^-1 (chi-square and TV on 20000 draws) and a_i ~ pi_i(.|s)."""
     p, ev = ev11
     w = p.world
-    thetas = p.init.W0.clone()  # the shared init: near-uniform policy
-    pi = ev.local_policies(thetas).detach()
-    _, P = dense(w, pi.numpy())
+    thetas = p.init.W0.numpy()  # the shared init: near-uniform policy
+    pi = ev.local_policies(thetas)
+    _, P = dense(w, pi)
     zeta = np.zeros(w.n_states)
     zeta[w.start_index] = 1.0
     nu = np.linalg.solve((np.eye(w.n_states) - w.gamma * P).T, (1 - w.gamma) * zeta)
@@ -239,7 +249,7 @@ def test_actor_batch_follows_the_discounted_visitation_measure(ev11, dense):
     assert 0.5 * np.abs(counts / n - nu).sum() < 0.03
     # actions: P(a_i = 1) = sum_s nu(s) pi_i(1|s), for every robot
     for i in range(w.n_agents):
-        q = float((nu * pi[i, :, 1].numpy()).sum())
+        q = float((nu * pi[i, :, 1]).sum())
         assert abs((a[:, i] == 1).mean() - q) < 4 * math.sqrt(q * (1 - q) / n)
     # the plain visitation sampler with the same stream is the state part of actor_batch
     s2 = visitation_states(w, PolicySampler(w, p.feature_name, p.init, thetas, pi), n, stream(0, "test", "nu"))
@@ -250,9 +260,9 @@ def test_restart_chain_is_stationary_at_nu(ev11, dense):
     """Every transition of restart_chain has s ~ nu_pi (it starts from an exact draw and nu is its stationary law): chi-square at t = 0 and t = 3."""
     p, ev = ev11
     w = p.world
-    thetas = p.init.W0.clone()
-    pi = ev.local_policies(thetas).detach()
-    _, P = dense(w, pi.numpy())
+    thetas = p.init.W0.numpy()
+    pi = ev.local_policies(thetas)
+    _, P = dense(w, pi)
     zeta = np.zeros(w.n_states)
     zeta[w.start_index] = 1.0
     nu = np.linalg.solve((np.eye(w.n_states) - w.gamma * P).T, (1 - w.gamma) * zeta)

@@ -195,7 +195,7 @@ def test_floor_ring_does_the_agents_work(tmp_path):
     rings = [FloorRing(str(scen), i, 3, "replay", Ring((i - 1) % 3, (i + 1) % 3)) for i in range(3)]
     W0 = rings[0].digest()
     for t in range(steps):
-        Ws = [r.W.clone() for r in rings]
+        Ws = [r.W.copy() for r in rings]
         dists = [r.ws.dist for r in rings]  # a bound on each W_j(t)'s distance from W(0): the same bits
         for r in rings:
             r.step({j: (Ws[j], dists[j]) for j in (r.ring.left, r.ring.right)})
