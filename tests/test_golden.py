@@ -1,8 +1,10 @@
 """The numbers of four reference configurations, bit for bit: any restructuring, speed-up or new option that
 changes what Algorithm 1 computes with the settings pinned in tests/golden/*.toml fails here.
 
-tests/golden/digests.json was written by ``dnpg sim`` at commit 6fc2bed (before the redesign of issue 16); a
-change that is meant to change these numbers must say so and rewrite the file in the same commit.
+tests/golden/digests.json was written by ``dnpg sim`` on the compiled kernels of dnpg.kernels (issue 24: a fixed
+operation order, the same bits on every x86-64 CPU; tests/test_portable.py runs these configurations on the lowest
+and the other CPU paths); a change that is meant to change these numbers must say so and rewrite the file in the
+same commit.
 """
 from __future__ import annotations
 
