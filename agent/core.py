@@ -82,9 +82,9 @@ class AgentCore(CoreBase):
         self.init = problem.init
         self.T_c, self.gamma, self.timeout = sc.critic.T_c, sc.env.gamma, sc.runtime.step_timeout_s
         # the parameters and what survives a round (numpy; W_i(t) lives in the frame it travels in)
-        self.theta0 = self.init.theta0(agent_id).numpy()
+        self.theta0 = self.init.theta0_np(agent_id)
         self.theta = self.theta0.copy()
-        self._W_shape = list(self.init.W0.shape)
+        self._W_shape = list(self.init.W0_np.shape)
         self.frames = pr.WFrames(run, self.sender, self._W_shape)
         self._new_W(self.init.W0_flat)
         self.done_round = -1

@@ -5,8 +5,6 @@ import logging
 import os
 from pathlib import Path
 
-import torch
-
 from agent.core import AgentCore
 from dnpg.errors import UserError
 from dnpg.net.node import Node
@@ -17,14 +15,6 @@ from dnpg.wire import protocol as pr
 from dnpg.wire.machine import Checkpoint
 
 log = logging.getLogger("dnpg")
-
-
-def _inference_mode():
-    """torch's inference mode for the rest of this thread's life (the agent process never needs autograd): one
-    guard per thread instead of one per message, about 6 us off every critic step."""
-    guard = torch.inference_mode()
-    guard.__enter__()
-    return guard
 
 
 def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None = None,
@@ -44,7 +34,7 @@ def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None
     w_keep = min(problem.schedule.period, problem.scenario.critic.T_c) + 1
     node = Node(core, connect, run, max_bytes=pr.message_cap(problem), lease_ms=lease_ms(problem),
                 extra_json5=auth, on={Checkpoint: lambda ins: ckpt.write(ins.state)}, replay=True, w_keep=w_keep,
-                per_thread=_inference_mode, w_log=list(problem.init.W0.shape))
+                w_log=list(problem.init.W0_np.shape))
     try:
         done = node.serve()
         cpu = os.times()

@@ -31,7 +31,7 @@ class CriticStep:
     """
 
     def __init__(self, init: nw.Init):
-        n, m, d = init.W0.shape
+        n, m, d = init.W0_np.shape
         self.init, self.n_blocks, self.size = init, n, n * m * d
         self.W0, self.sb, self.radius = init.W0_flat, init.sb_flat, init.radius
         self.coef = np.empty(n * m)

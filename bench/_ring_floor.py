@@ -53,7 +53,7 @@ class FloorRing:
         self.cap = pr.message_cap(self.p)
         init = self.p.init
         self.ws = steps.CriticStep(init)
-        self.shape = list(init.W0.shape)
+        self.shape = list(init.W0_np.shape)
         self.frames = pr.WFrames(run_id, self.sender, self.shape)
         self.frame = self.frames.take()
         self.frame.data[:] = init.W0_flat

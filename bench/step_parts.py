@@ -62,8 +62,8 @@ def core_steps(problem: Problem, i: int, repeat: int) -> float:
     core.handle(pr.Batch(run=RUN, sender="env", round=0, s=T(z), a=T(np.zeros_like(z)), s2=T(z),
                          a2=T(np.zeros_like(z)), bs=T(zb), ba=T(np.zeros_like(zb))), 0.0)
     core.handle(pr.Reward(run=RUN, sender="env", round=0, agent=i, r=T(np.full(T_c, -0.5))), 0.0)
-    W = problem.init.W0.numpy().tobytes()
-    shape = list(problem.init.W0.shape)
+    W = problem.init.W0_np.tobytes()
+    shape = list(problem.init.W0_np.shape)
     per_step = []
     for t in range(T_c - 1):
         phase = t % core.period
@@ -94,7 +94,7 @@ def main() -> int:
             scen = a.scenario
         problem = Problem(load_scenario(scen, ["critic.T_c=200"]))
     init = problem.init
-    n, (_, m, d) = problem.n, init.W0.shape
+    n, (_, m, d) = problem.n, init.W0_np.shape
     from agent import steps
     ws = steps.CriticStep(init)
     rng = np.random.default_rng(0)
@@ -113,8 +113,8 @@ def main() -> int:
         bufs.reverse()
 
     keys = routes.Keys(RUN)
-    Wb = init.W0.numpy().tobytes()
-    msg = pr.w_message(RUN, "agent/2", 0, 3, 4, Wb, list(init.W0.shape))
+    Wb = init.W0_np.tobytes()
+    msg = pr.w_message(RUN, "agent/2", 0, 3, 4, Wb, list(init.W0_np.shape))
     payload = pr.encode(msg)
 
     def decode_check():

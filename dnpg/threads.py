@@ -2,9 +2,8 @@
 
 ``limit_env`` sets the thread-count variables of OpenMP (torch's intra-op pool, libgomp), MKL,
 OpenBLAS (numpy) and numexpr to 1 unless the user set them; it must run before numpy or torch
-is imported (``dnpg.cli.main`` calls it first, and children inherit the environment).
-``single_thread_torch`` then pins torch's intra- and inter-op pools to one thread before any
-torch work (the inter-op pool can only be sized before it starts).
+is imported (``dnpg.cli.main`` calls it first, and children inherit the environment). The roles never import
+torch (their numerics are dnpg.kernels); the centralized baseline, which does, sets torch's own pool.
 """
 from __future__ import annotations
 
@@ -58,15 +57,6 @@ def compact_malloc(W_bytes: int) -> bool:
         if value.isdigit():  # a user's own value that glibc would ignore is left to glibc
             mallopt(param, int(value))
     return True
-
-
-def single_thread_torch() -> None:
-    import torch
-    torch.set_num_threads(1)
-    try:
-        torch.set_num_interop_threads(1)
-    except RuntimeError:  # already set, or inter-op work already ran in this process
-        pass
 
 
 # Linux's SCHED_BATCH for every process of a run (the router, envserver, coordinator, agents, recorder): the

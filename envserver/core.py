@@ -53,8 +53,8 @@ class EnvCore(CoreBase):
         self.evaluated: set[int] = set()
         self.evaluating: dict[int, Evaluate] = {}  # deferred: sampled first, evaluated next (checkpointed)
         self.sampled: set[int] = set()
-        self._W0 = problem.init.W0.numpy()
-        self._theta0 = [problem.init.theta0(i).numpy() for i in range(1, problem.n + 1)]
+        self._W0 = problem.init.W0_np
+        self._theta0 = [problem.init.theta0_np(i) for i in range(1, problem.n + 1)]
         self.on_message.update({"theta": self.on_theta, "round": self.on_round, "live": self.on_live})
         self.checks.update({"theta": self.check_theta, "round": self.check_round, "live": self.check_live})
         self.on_event[Evaluate] = self.on_evaluate
@@ -78,7 +78,7 @@ class EnvCore(CoreBase):
     def restore(self, state: dict) -> None:
         init = self.p.init
         as_t = lambda b, shape: np.frombuffer(b, "<f8").reshape(shape).copy()  # noqa: E731
-        self.last = {int(i): (as_t(th, init.W0.shape[1:]), as_t(W, init.W0.shape)) for i, (th, W) in state["last"].items()}
+        self.last = {int(i): (as_t(th, init.W0_np.shape[1:]), as_t(W, init.W0_np.shape)) for i, (th, W) in state["last"].items()}
         self.last_round = {int(i): k for i, k in state["last_round"].items()}
         self.evaluated, self.sampled = set(state["evaluated"]), set(state["sampled"])
         self.evaluating = {k: Evaluate(k, as_t(*th), as_t(*W), final) for k, th, W, final in state.get("evaluating", [])}
@@ -91,7 +91,7 @@ class EnvCore(CoreBase):
     # ---- what fits: pure checks, one per message kind (shapes, agent ids, rounds, parameter balls) ---------
     def check_theta(self, msg: pr.Theta) -> str | None:
         init = self.p.init
-        if msg.theta.shape != list(init.W0.shape[1:]) or msg.W.shape != list(init.W0.shape) \
+        if msg.theta.shape != list(init.W0_np.shape[1:]) or msg.W.shape != list(init.W0_np.shape) \
                 or msg.theta.dtype != "<f8" or msg.W.dtype != "<f8":
             return "shape"
         i = agent_of(msg.sender)

@@ -7,6 +7,7 @@ import numpy as np
 import torch
 
 from dnpg.model import networks as nw
+from tests import reference as ref
 from dnpg.model.exact import JointSolver
 from dnpg.model.features import action_features
 
@@ -23,7 +24,7 @@ class TorchExactEvaluator:
         self.b = torch.as_tensor(np.asarray(init.b))
 
     def local_policies(self, thetas: torch.Tensor) -> torch.Tensor:
-        return torch.stack([nw.policy(thetas[i], self.Xa[:, i], self.valid[:, i], self.b[i], self.init.scale)
+        return torch.stack([ref.policy(thetas[i], self.Xa[:, i], self.valid[:, i], self.b[i], self.init.scale)
                             for i in range(thetas.shape[0])])
 
     def J_and_policies(self, thetas: torch.Tensor) -> tuple[float, torch.Tensor]:
@@ -41,7 +42,7 @@ class TorchExactEvaluator:
 
 def uniform_J(world) -> float:
     solver = JointSolver(world)
-    valid = torch.from_numpy(world.valid(world.states)).to(nw.DTYPE)  # (S, N, A)
+    valid = torch.from_numpy(world.valid(world.states)).to(torch.float64)  # (S, N, A)
     pi = (valid / valid.sum(-1, keepdim=True)).permute(1, 0, 2)
     return float(solver.J(solver.product_prob(pi)))
 
@@ -50,12 +51,12 @@ def optimal_values(world) -> torch.Tensor:
     """V* by value iteration by levels, in torch (scatter_reduce amax per level)."""
     solver = JointSolver(world)
     g = world.gamma
-    V = torch.zeros(solver.n_states, dtype=nw.DTYPE)
+    V = torch.zeros(solver.n_states, dtype=torch.float64)
     for L in solver.levels:
         sl = slice(L.lo, L.hi)
         slf = solver.pair_self[sl]
         q = torch.where(slf, solver.pair_rbar[sl], (1 - g) * solver.pair_rbar[sl] + g * V[solver.pair_next[sl]])
-        best = torch.full((len(L.states),), -torch.inf, dtype=nw.DTYPE)
+        best = torch.full((len(L.states),), -torch.inf, dtype=torch.float64)
         best = best.scatter_reduce(0, L.pos, q, reduce="amax")
         V = V.index_put((L.states,), best)
     return V

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from agent import steps
-from dnpg.model import networks as nw
+from tests import reference as ref
 from dnpg.model.features import action_features
 from tests.e2e import dnpg
 from tests.numerics_common import M8, ev321, moving_thetas  # noqa: F401 (fixtures)
@@ -18,7 +18,7 @@ from tests.numerics_common import M8, ev321, moving_thetas  # noqa: F401 (fixtur
 def _mean_entropy(theta, Xa, valid, b_i, scale):
     """(1/|B|) sum_b H(pi_i(.|s_b)) from the definition, state by state over the valid actions only (the reference
     that autograd differentiates)."""
-    f = nw.actor_logits(theta, Xa, b_i, scale)
+    f = ref.actor_logits(theta, Xa, b_i, scale)
     total = 0.0
     for b in range(Xa.shape[0]):
         pi = torch.softmax(f[b][valid[b]], dim=-1)
@@ -67,8 +67,8 @@ def test_entropy_gradient_vanishes_at_the_uniform_policy(problem):
     s = w.states[:25]
     Xa_np, valid_np = action_features(p.feature_name, w, s), w.valid(s)
     Xa, valid = torch.from_numpy(Xa_np)[:, 1], torch.from_numpy(valid_np)[:, 1]
-    assert float(nw.psi(th, Xa, init.b[1], init.scale).abs().max()) > 0
-    pi = nw.policy(th, Xa, valid, init.b[1], init.scale)
+    assert float(ref.psi(th, Xa, init.b[1], init.scale).abs().max()) > 0
+    pi = ref.policy(th, Xa, valid, init.b[1], init.scale)
     assert torch.allclose(pi, valid.double() / valid.sum(-1, keepdim=True), rtol=0, atol=1e-15)
     g = steps.entropy_gradient(2, th.numpy(), Xa_np, valid_np, init)
     assert float(np.abs(g).max()) <= 1e-17

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from dnpg.model import networks as nw
+from tests import reference as ref
 from dnpg.model.features import action_features, feature_dim, features
 from tests.numerics_common import random_valid_actions
 
@@ -60,7 +60,7 @@ def test_onehot_centered_keeps_an_active_actor_neuron_at_every_state(problem):
     Xs = torch.from_numpy(action_features("onehot", q.world, q.world.start[None])[0, 0])  # robot 1 at its start: (A, d)
     theta = -torch.ones(q.scenario.model.m, q.d, dtype=torch.float64)
     assert (Xs @ theta.T <= 0).all()
-    f = nw.actor_logits(theta, Xs, q.init.b[0], q.init.scale)
+    f = ref.actor_logits(theta, Xs, q.init.b[0], q.init.scale)
     assert (f == 0).all()
 
 

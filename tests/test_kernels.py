@@ -93,7 +93,7 @@ def test_critic_step_matches_the_papers_step(problem):
         want, d_want = ref.critic_step(row, Ws, own, xx, r, eta, 0.9, init, gnext)
         got, d_got, acc = _kernel_step(ws, row, Ws, own, xx, r, eta, 0.9, gnext)
         # delta against the size of its terms (it is a difference of Q values: cancellation is the TD error's nature)
-        q_size = abs(r) + float(nw.critic_q(Ws[own], xx[:, :, 0], init).abs()) + float(nw.critic_q(Ws[own], xx[:, :, 1],
+        q_size = abs(r) + float(ref.critic_q(Ws[own], xx[:, :, 0], init).abs()) + float(ref.critic_q(Ws[own], xx[:, :, 1],
                                                                                               init).abs())
         worst = max(worst, rel(got, want.numpy().reshape(-1)), abs(d_got - d_want) / q_size)
         assert np.array_equal(acc, eta * Ws[own].numpy().reshape(-1))
@@ -117,7 +117,7 @@ def test_projection_bound_changes_no_bit(problem):
     dist = lambda w: float(np.sqrt(((w - init.W0_flat).reshape(N, -1) ** 2).sum(1)).max())  # noqa: E731
     measured = projected = 0
     for it in range(600):
-        nb = nw.project_blocks(torch.from_numpy(W.reshape(N, m, d) + (0.02 if it < 300 else 3.0)
+        nb = ref.project_blocks(torch.from_numpy(W.reshape(N, m, d) + (0.02 if it < 300 else 3.0)
                                                  * rng.standard_normal((N, m, d))), init).numpy().reshape(-1)
         xx = rng.standard_normal((2, N, d))
         xx /= np.sqrt((xx * xx).sum(-1, keepdims=True))
@@ -172,7 +172,7 @@ def test_actor_kernels_match_the_papers_steps(problem):
         for i in range(1, p.n + 1):
             k = i - 1
             th = torch.from_numpy(thetas[k])
-            want_pi = nw.policy(th, tXa[:, k], tv[:, k], init.b[k], init.scale).numpy()
+            want_pi = ref.policy(th, tXa[:, k], tv[:, k], init.b[k], init.scale).numpy()
             worst["policy"] = max(worst.get("policy", 0), rel(table[k], want_pi))
             assert (table[k][~valid[:, k]] == 0).all()
             for est in ("paper", "baseline"):

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from dnpg.model import networks as nw
+from tests import reference as ref
 from dnpg.model.features import action_features, features
 from dnpg.model.rng import stream
 from dnpg.model.exact import ExactEvaluator, JointSolver, optimal_J, uniform_J
@@ -55,20 +56,20 @@ def test_critic_and_actor_match_their_defining_sums(problem):
     a = random_valid_actions(w, s, rng)
     X = torch.from_numpy(features(p.feature_name, w, s, a))
     W = init.W0 + 0.5 * randn(rng, *init.W0.shape)
-    Q = nw.critic_q(W, X, init)
+    Q = ref.critic_q(W, X, init)
     for b in range(len(s)):
         want = sum(init.scale * float(init.b[j, r]) * max(float(W[j, r] @ X[b, j]), 0.0)
                    for j in range(n) for r in range(m))
         assert float(Q[b]) == pytest.approx(want, rel=1e-12, abs=1e-15)
-        assert float(nw.critic_q(W, X[b], init)) == pytest.approx(want, rel=1e-12, abs=1e-15)
+        assert float(ref.critic_q(W, X[b], init)) == pytest.approx(want, rel=1e-12, abs=1e-15)
     Xa = torch.from_numpy(action_features(p.feature_name, w, s))
     valid = torch.from_numpy(w.valid(s))
     for i in range(n):
         th = init.W0[i] + randn(rng, m, p.d)
-        f = nw.actor_logits(th, Xa[:, i], init.b[i], init.scale)
+        f = ref.actor_logits(th, Xa[:, i], init.b[i], init.scale)
         want = init.scale * (init.b[i] * (Xa[:, i] @ th.T).clamp_min(0)).sum(-1)
         torch.testing.assert_close(f, want, rtol=1e-12, atol=1e-15)
-        pi = nw.policy(th, Xa[:, i], valid[:, i], init.b[i], init.scale)
+        pi = ref.policy(th, Xa[:, i], valid[:, i], init.b[i], init.scale)
         e = torch.where(valid[:, i], f.exp(), 0.0)
         torch.testing.assert_close(pi, e / e.sum(-1, keepdim=True), rtol=1e-12, atol=1e-15)
         assert (pi[~valid[:, i]] == 0).all()
@@ -88,12 +89,12 @@ def test_psi_and_grad_log_pi_equal_autograd(problem):
         X, v, b_i = Xa[:, i], valid[:, i], init.b[i]
         pre = torch.einsum("rd,bad->bar", theta, X)
         assert (pre != 0).all() and (pre > 0).any() and (pre < 0).any()  # both ReLU branches, no kink
-        jac = torch.func.jacrev(lambda t: nw.actor_logits(t, X, b_i, init.scale))(theta)  # (B, A, m, d)
-        torch.testing.assert_close(nw.psi(theta, X, b_i, init.scale), jac, rtol=1e-12, atol=1e-15)
+        jac = torch.func.jacrev(lambda t: ref.actor_logits(t, X, b_i, init.scale))(theta)  # (B, A, m, d)
+        torch.testing.assert_close(ref.psi(theta, X, b_i, init.scale), jac, rtol=1e-12, atol=1e-15)
         rows = torch.arange(len(s))
         jl = torch.func.jacrev(
-            lambda t: nw.masked_log_softmax(nw.actor_logits(t, X, b_i, init.scale), v)[rows, a[:, i]])(theta)
-        glp = nw.grad_log_pi(theta, X, v, a[:, i], b_i, init.scale)
+            lambda t: ref.masked_log_softmax(ref.actor_logits(t, X, b_i, init.scale), v)[rows, a[:, i]])(theta)
+        glp = ref.grad_log_pi(theta, X, v, a[:, i], b_i, init.scale)
         assert float(glp.abs().max()) > 1e-3  # not trivially zero
         torch.testing.assert_close(glp, jl, rtol=1e-10, atol=1e-14)
 
@@ -107,11 +108,11 @@ def test_critic_grad_equals_autograd(problem):
         s = w.states[rng.integers(w.n_states)][None]
         x = torch.from_numpy(features(p.feature_name, w, s, random_valid_actions(w, s, rng))[0])
         W = init.W0 + 0.7 * randn(rng, *init.W0.shape)
-        pre = nw.critic_preact(W, x)
+        pre = ref.critic_preact(W, x)
         assert (pre != 0).all() and (pre > 0).any() and (pre < 0).any()
-        q, g = nw.critic_grad(W, x, init)
-        auto = torch.func.grad(lambda V: nw.critic_q(V, x, init))(W)
-        assert float(q) == pytest.approx(float(nw.critic_q(W, x, init)), rel=1e-13, abs=1e-16)
+        q, g = ref.critic_grad(W, x, init)
+        auto = torch.func.grad(lambda V: ref.critic_q(V, x, init))(W)
+        assert float(q) == pytest.approx(float(ref.critic_q(W, x, init)), rel=1e-13, abs=1e-16)
         assert g.shape == W.shape
         torch.testing.assert_close(g, auto, rtol=1e-12, atol=1e-15)
 
@@ -249,7 +250,7 @@ def test_project_blocks_is_the_blockwise_euclidean_projection():
     norms = (W - init.W0).flatten(1).norm(dim=1)
     assert (norms[[1, 3]] > R).all() and (norms[[0, 2, 4, 5]] <= R).all()
     Wc = W.clone()
-    out = nw.project_blocks(W, init)
+    out = ref.project_blocks(W, init)
     assert torch.equal(W, Wc), "the input was modified"
     assert ((out - init.W0).flatten(1).norm(dim=1) <= R + 1e-12).all()
     for j in range(n):
@@ -259,11 +260,11 @@ def test_project_blocks_is_the_blockwise_euclidean_projection():
         if k % 2:
             P = torch.stack([_random_in_ball(rng, init.W0[j], R) for j in range(n)])
         else:
-            P = nw.project_blocks(out + 1e-3 * randn(rng, n, m, d), init)
+            P = ref.project_blocks(out + 1e-3 * randn(rng, n, m, d), init)
         assert float((W - P).norm()) >= best - 1e-12
     # everything inside: returned unchanged
     inside = init.W0 + 0.1 * R * randn(rng, n, m, d) / math.sqrt(m * d)
-    assert torch.equal(nw.project_blocks(inside, init), inside)
+    assert torch.equal(ref.project_blocks(inside, init), inside)
 
 
 def test_project_ball_is_the_euclidean_projection():
@@ -274,14 +275,14 @@ def test_project_ball_is_the_euclidean_projection():
     for scale in (0.3, 0.99, 1.5, 40.0):
         th = theta0 + 0.123456789 + randn(rng, 8, 7)
         th = theta0 + (th - theta0) * (scale * R / float((th - theta0).norm()))
-        out = nw.project_ball(th, theta0, R)
+        out = ref.project_ball(th, theta0, R)
         assert float((out - theta0).norm()) <= R + 1e-12
         _check_radial_projection(th, theta0, out, R)
         best = float((th - out).norm())
         for k in range(200):
-            P = _random_in_ball(rng, theta0, R) if k % 2 else nw.project_ball(out + 1e-3 * randn(rng, 8, 7), theta0, R)
+            P = _random_in_ball(rng, theta0, R) if k % 2 else ref.project_ball(out + 1e-3 * randn(rng, 8, 7), theta0, R)
             assert float((th - P).norm()) >= best - 1e-12
     th = theta0 + 0.1 + randn(rng, 8, 7) * 0.01
-    assert torch.equal(nw.project_ball(th, theta0, R), th)
+    assert torch.equal(ref.project_ball(th, theta0, R), th)
 
 

@@ -42,9 +42,9 @@ def test_td_semigradient_is_delta_times_grad_Q(problem):
     Wc = W.clone()
     r, gam = -0.6666, 0.9
     g, delta = _td(W, X[0], X[1], r, gam, init)
-    want = float(nw.critic_q(W, X[0], init)) - (1 - gam) * r - gam * float(nw.critic_q(W, X[1], init))
+    want = float(ref.critic_q(W, X[0], init)) - (1 - gam) * r - gam * float(ref.critic_q(W, X[1], init))
     assert delta == pytest.approx(want, rel=1e-12, abs=1e-15) and abs(delta) > 1e-3
-    auto = torch.func.grad(lambda V: nw.critic_q(V, X[0], init))(W)
+    auto = torch.func.grad(lambda V: ref.critic_q(V, X[0], init))(W)
     torch.testing.assert_close(g, delta * auto, rtol=1e-12, atol=1e-16)
     assert torch.equal(W, Wc)
     # critic_step = Proj(sum_j a_ij W_j - eta g_i)
@@ -52,7 +52,7 @@ def test_td_semigradient_is_delta_times_grad_Q(problem):
     row = [(1, 0.5), (2, 0.25), (3, 0.25)]
     new, d2 = _critic_step(row, Ws, 1, X[0], X[1], r, 2.0, gam, init)
     assert d2 == delta
-    torch.testing.assert_close(new, nw.project_blocks(0.5 * W + 0.25 * Ws[2] + 0.25 * Ws[3] - 2.0 * g, init),
+    torch.testing.assert_close(new, ref.project_blocks(0.5 * W + 0.25 * Ws[2] + 0.25 * Ws[3] - 2.0 * g, init),
                                rtol=1e-12, atol=1e-14)
 
 
@@ -110,19 +110,19 @@ def test_actor_gradient_paper_and_baseline_estimators(actor_setup, moving_thetas
     for i in range(1, w.n_agents + 1):
         k = i - 1
         th = torch.from_numpy(moving_thetas[k])
-        glp = torch.stack([torch.func.grad(lambda t: nw.masked_log_softmax(
-            nw.actor_logits(t, Xa[b, k], init.b[k], init.scale), valid[b, k])[a[b, k]])(th) for b in range(B)])
-        q = torch.stack([nw.critic_q(W_out, X[b], init) for b in range(B)])
+        glp = torch.stack([torch.func.grad(lambda t: ref.masked_log_softmax(
+            ref.actor_logits(t, Xa[b, k], init.b[k], init.scale), valid[b, k])[a[b, k]])(th) for b in range(B)])
+        q = torch.stack([ref.critic_q(W_out, X[b], init) for b in range(B)])
         paper = _kernel_gradient(i, th, W_out, X, Xa, valid, a, init, "paper")
         torch.testing.assert_close(paper, torch.einsum("b,brd->rd", q, glp) / B, rtol=1e-10, atol=1e-16)
         base = _kernel_gradient(i, th, W_out, X, Xa, valid, a, init, "baseline")
         bval = torch.zeros(B, dtype=torch.float64)
         for b in range(B):
-            pi = nw.policy(th, Xa[b, k], valid[b, k], init.b[k], init.scale)
+            pi = ref.policy(th, Xa[b, k], valid[b, k], init.b[k], init.scale)
             for ap in range(int(w.n_actions[s[b, k]])):
                 acts = a[b].copy()
                 acts[k] = ap
-                bval[b] += pi[ap] * nw.critic_q(W_out, torch.from_numpy(features(p.feature_name, w, s[b][None],
+                bval[b] += pi[ap] * ref.critic_q(W_out, torch.from_numpy(features(p.feature_name, w, s[b][None],
                                                                                  acts[None])[0]), init)
         torch.testing.assert_close(paper - base, torch.einsum("b,brd->rd", bval, glp) / B, rtol=1e-9, atol=1e-15)
         assert float((paper - base).abs().max()) > 1e-8  # the baseline does something
@@ -139,8 +139,8 @@ def test_score_has_zero_mean_so_the_baseline_is_unbiased(actor_setup, moving_the
             A = int(w.n_actions[s[b, k]])
             Xs = Xa[b, k][None].expand(w.a_max, -1, -1)
             vs = valid[b, k][None].expand(w.a_max, -1)
-            glp = nw.grad_log_pi(th, Xs, vs, torch.arange(w.a_max), init.b[k], init.scale)[:A]
-            pi = nw.policy(th, Xa[b, k], valid[b, k], init.b[k], init.scale)[:A]
+            glp = ref.grad_log_pi(th, Xs, vs, torch.arange(w.a_max), init.b[k], init.scale)[:A]
+            pi = ref.policy(th, Xa[b, k], valid[b, k], init.b[k], init.scale)[:A]
             assert float(torch.einsum("a,ard->rd", pi, glp).abs().max()) <= 1e-15
             # exact expectation over a_i (a_-i fixed) of the two estimators on the single sample z_b
             acts = np.repeat(a[b][None], A, 0)

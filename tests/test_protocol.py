@@ -39,7 +39,7 @@ def test_roundtrip_is_exact():
     m = pr.WMsg(run=RUN, sender="agent/3", round=7, step=2, seq=9, W=pr.Tensor.of(W))
     back = pr.decode(pr.encode(m))
     assert back == pr.w_message(RUN, "agent/3", 7, 2, 9, W.numpy().tobytes(), [6, 16, 14])
-    assert torch.equal(back.W.torch(), W) and pr.encode(back) == pr.encode(m)
+    assert torch.equal(torch.from_numpy(back.W.numpy()), W) and pr.encode(back) == pr.encode(m)
 
 
 def test_W_frame_is_the_schema_fields_and_the_raw_data():

@@ -24,14 +24,17 @@ def _dot(w, base, x, xb, d):
 
 
 @device
-def _policy_at(theta, xa, xa_base, valid, v_base, A, b, scale, f, pre):
-    """pi_i(.|s) and log pi_i(.|s) at one state into f[0:A] (log pi) and returns nothing; ``pre`` (A, m) gets the
-    actor's pre-activations theta_r . x_i(s, a'). f_i(s, a') = (mN)^-p sum_r b_r ReLU(theta_r . x) (eq. 18), the
-    softmax over the valid actions (eq. 19): log pi = (f - max) - log sum exp(f - max); -inf where invalid."""
+def _policy_at(theta, xa, xa_base, valid, v_base, A, b, scale, f, pre, pi):
+    """log pi_i(.|s) into ``f`` and pi_i(.|s) into ``pi`` at one state (A actions); ``pre`` (A, m) gets the actor's
+    pre-activations theta_r . x_i(s, a') of the valid actions. f_i(s, a') = (mN)^-p sum_r b_r ReLU(theta_r . x)
+    (eq. 18), the softmax over the valid actions (eq. 19): log pi = (f - max) - log sum exp(f - max), pi = exp(log
+    pi); -inf and 0 where invalid."""
     m, d = theta.shape
     tf = theta.ravel()
     mx = -math.inf
     for c in range(A):
+        if not valid[v_base + c]:
+            continue
         s = 0.0
         for r in range(m):
             p = _dot(tf, U(r * d), xa, U(xa_base + c * d), d)
@@ -39,7 +42,7 @@ def _policy_at(theta, xa, xa_base, valid, v_base, A, b, scale, f, pre):
             if p > 0.0:
                 s += b[r] * p
         f[c] = scale * s
-        if valid[v_base + c] and f[c] > mx:
+        if f[c] > mx:
             mx = f[c]
     z = 0.0
     for c in range(A):
@@ -47,7 +50,12 @@ def _policy_at(theta, xa, xa_base, valid, v_base, A, b, scale, f, pre):
             z += exp(f[c] - mx)
     lz = log(z)
     for c in range(A):
-        f[c] = (f[c] - mx) - lz if valid[v_base + c] else -math.inf
+        if valid[v_base + c]:
+            f[c] = (f[c] - mx) - lz
+            pi[c] = exp(f[c])
+        else:
+            f[c] = -math.inf
+            pi[c] = 0.0
 
 
 @kernel(F2(F2, F4, B3, i8, F1, f8))
@@ -61,9 +69,7 @@ def policy(theta, Xa, valid, k, b, scale):
     xa = Xa.ravel()
     va = valid.ravel()
     for s in range(S):
-        _policy_at(theta, xa, (s * N + k) * A * d, va, (s * N + k) * A, A, b, scale, f, pre)
-        for c in range(A):
-            out[s, c] = exp(f[c]) if va[(s * N + k) * A + c] else 0.0
+        _policy_at(theta, xa, (s * N + k) * A * d, va, (s * N + k) * A, A, b, scale, f, pre, out[s])
     return out
 
 
@@ -103,8 +109,9 @@ def actor_gradient(theta, W_out, X, Xa, valid, a, k, sb, b, scale, baseline):
     g = np.zeros((m, d))
     qb = np.empty(N)
     f = np.empty(A)
+    pi = np.empty(A)
     pre = np.empty((A, m))
-    qa = np.empty(A)
+    mean = np.empty(d)
     xf = X.ravel()
     xa = Xa.ravel()
     va = valid.ravel()
@@ -115,7 +122,7 @@ def actor_gradient(theta, W_out, X, Xa, valid, a, k, sb, b, scale, baseline):
         for j in range(N):
             q += qb[j]
         base_a = (s * N + k) * A * d
-        _policy_at(theta, xa, base_a, va, (s * N + k) * A, A, b, scale, f, pre)
+        _policy_at(theta, xa, base_a, va, (s * N + k) * A, A, b, scale, f, pre, pi)
         if baseline:
             expect = 0.0
             for c in range(A):
@@ -129,18 +136,20 @@ def actor_gradient(theta, W_out, X, Xa, valid, a, k, sb, b, scale, baseline):
                 t = 0.0
                 for j in range(N):
                     t += qi if j == k else qb[j]
-                expect += exp(f[c]) * t
+                expect += pi[c] * t
             q = q - expect
         at = a[s, k]
         for r in range(m):
             cr = scale * b[r]
+            mean[:] = 0.0  # E_pi[psi_r] (eq. 25), summed over the actions in order
+            for c in range(A):
+                if va[(s * N + k) * A + c] and pre[c, r] > 0.0:
+                    for e in range(d):
+                        mean[e] += pi[c] * (cr * xa[base_a + c * d + e])
+            active = pre[at, r] > 0.0
             for e in range(d):
-                mean = 0.0
-                for c in range(A):
-                    if va[(s * N + k) * A + c] and pre[c, r] > 0.0:
-                        mean += exp(f[c]) * (cr * xa[base_a + c * d + e])
-                taken = cr * xa[base_a + at * d + e] if pre[at, r] > 0.0 else 0.0
-                g[r, e] += q * (taken - mean)
+                taken = cr * xa[base_a + at * d + e] if active else 0.0
+                g[r, e] += q * (taken - mean[e])
     for r in range(m):
         for e in range(d):
             g[r, e] = g[r, e] / B
@@ -155,20 +164,21 @@ def entropy_gradient(theta, Xa, valid, k, b, scale):
     m = theta.shape[0]
     g = np.zeros((m, d))
     f = np.empty(A)
+    pi = np.empty(A)
     pre = np.empty((A, m))
     w = np.empty(A)
     xa = Xa.ravel()
     va = valid.ravel()
     for s in range(B):
         base_a = (s * N + k) * A * d
-        _policy_at(theta, xa, base_a, va, (s * N + k) * A, A, b, scale, f, pre)
+        _policy_at(theta, xa, base_a, va, (s * N + k) * A, A, b, scale, f, pre, pi)
         H = 0.0
         for c in range(A):
             if va[(s * N + k) * A + c]:
-                H += exp(f[c]) * f[c]
+                H += pi[c] * f[c]
         H = -H
         for c in range(A):
-            w[c] = -exp(f[c]) * (f[c] + H) if va[(s * N + k) * A + c] else 0.0
+            w[c] = -pi[c] * (f[c] + H) if va[(s * N + k) * A + c] else 0.0
         for r in range(m):
             cr = scale * b[r]
             for c in range(A):

@@ -14,9 +14,9 @@ centralized.py); tests/exact_reference.py keeps the former torch evaluator (auto
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
-import torch
 
 from dnpg.kernels import actor as ka
 from dnpg.kernels import exact as kx
@@ -25,12 +25,29 @@ from dnpg.model.features import action_features
 from dnpg.model.world import PathNetwork
 
 
+class _TorchView:
+    """A torch view of a numpy attribute, made on first use (torch is imported then, by the torch methods only)."""
+
+    def __init__(self, name: str):
+        self.name = name
+
+    def __set_name__(self, owner, attr: str) -> None:
+        self.attr = attr
+
+    def __get__(self, obj, cls=None):
+        if obj is None:
+            return self
+        import torch
+        view = obj.__dict__[self.attr] = torch.from_numpy(getattr(obj, self.name))
+        return view
+
+
 @dataclass(frozen=True)
 class _Level:
     lo: int  # pair slice [lo, hi) of this level
     hi: int
-    states: torch.Tensor  # (L,) state indices
-    pos: torch.Tensor  # (hi-lo,) position of each pair's state in ``states``
+    states: "torch.Tensor"  # noqa: F821 (L,) state indices
+    pos: "torch.Tensor"  # noqa: F821 (hi-lo,) position of each pair's state in ``states``
 
 
 class JointSolver:
@@ -61,17 +78,7 @@ class JointSolver:
             raise ValueError("every joint state needs one contiguous run of valid pairs")
         self.state_run = np.empty(self.n_states, dtype=np.int64)
         self.state_run[self.run_state] = np.arange(self.n_states)
-        self.pair_state = torch.from_numpy(self.state_np)
-        self.pair_action = torch.from_numpy(self.action_np)
-        self.pair_next = torch.from_numpy(self.next_np)
-        self.pair_rbar = torch.from_numpy(self.rbar_np)
-        self.pair_self = torch.from_numpy(self.self_np)
-        self.levels: list[_Level] = []
-        lv = t.potential[s_idx]
-        bounds = np.flatnonzero(np.diff(lv)) + 1
-        for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(lv)]):
-            st, pos = np.unique(s_idx[lo:hi], return_inverse=True)
-            self.levels.append(_Level(int(lo), int(hi), torch.from_numpy(st), torch.from_numpy(pos)))
+        self.level_bounds = np.flatnonzero(np.diff(t.potential[s_idx])) + 1  # where each level's pairs start
 
     @property
     def n_pairs(self) -> int:
@@ -97,13 +104,30 @@ class JointSolver:
         return kx.optimal_values(self.run_lo, self.run_state, self.next_np, self.rbar_np, self.self_np,
                                  float(self.world.gamma))
 
-    def optimal_values(self) -> torch.Tensor:
+    # ---- torch, differentiable (the tabular baseline; the tests' reference): torch is imported here only ------------
+    def optimal_values(self):
         """V* (S,) as a torch tensor (the kernel's numbers: V(s) = max(best move, value of staying forever))."""
+        import torch
         return torch.from_numpy(self.optimal_values_np())
 
-    # ---- torch, differentiable (the tabular baseline; the tests' reference) ------------------------------------
-    def values(self, prob: torch.Tensor) -> torch.Tensor:
-        """V^pi (S,) from pair probabilities pi(a|s) (P,): exact, differentiable."""
+    @cached_property
+    def levels(self) -> list[_Level]:
+        import torch
+        out, s_idx = [], self.state_np
+        for lo, hi in zip(np.r_[0, self.level_bounds], np.r_[self.level_bounds, len(s_idx)]):
+            st, pos = np.unique(s_idx[lo:hi], return_inverse=True)
+            out.append(_Level(int(lo), int(hi), torch.from_numpy(st), torch.from_numpy(pos)))
+        return out
+
+    pair_state = _TorchView("state_np")
+    pair_action = _TorchView("action_np")
+    pair_next = _TorchView("next_np")
+    pair_rbar = _TorchView("rbar_np")
+    pair_self = _TorchView("self_np")
+
+    def values(self, prob):
+        """V^pi (S,) from pair probabilities pi(a|s) (P,), torch: exact, differentiable."""
+        import torch
         g = self.world.gamma
         V = torch.zeros(self.n_states, dtype=prob.dtype)
         for L in self.levels:
@@ -117,10 +141,10 @@ class JointSolver:
             V = V.index_put((L.states,), ((1 - g) * rew + g * move) / (1 - g * stay))
         return V
 
-    def J(self, prob: torch.Tensor) -> torch.Tensor:
+    def J(self, prob):
         return self.values(prob)[self.world.start_index]
 
-    def product_prob(self, pi: torch.Tensor) -> torch.Tensor:
+    def product_prob(self, pi):
         """Pair probabilities of the product policy: pi (N, S, A) local policies -> (P,)."""
         prob = None
         for i in range(pi.shape[0]):
@@ -128,8 +152,9 @@ class JointSolver:
             prob = pi_i if prob is None else prob * pi_i
         return prob
 
-    def segment_softmax(self, logits: torch.Tensor) -> torch.Tensor:
+    def segment_softmax(self, logits):
         """Per-state softmax over that state's valid joint actions (tabular baseline)."""
+        import torch
         mx = torch.full((self.n_states,), -torch.inf, dtype=logits.dtype)
         mx = mx.scatter_reduce(0, self.pair_state, logits.detach(), reduce="amax")
         e = (logits - mx[self.pair_state]).exp()
@@ -148,6 +173,7 @@ class ExactEvaluator:
         self.Xa = action_features(feature_name, world, world.states)  # (S, N, A, d)
         self.valid = world.valid(world.states)  # (S, N, A)
         self.b, self.scale = init.b_np, init.scale  # (N, m)
+        self._last: tuple[np.ndarray, np.ndarray] | None = None  # (thetas, pi): a round samples and evaluates one theta
 
     def _thetas(self, thetas) -> np.ndarray:
         th = np.ascontiguousarray(np.asarray(thetas), dtype=np.float64)
@@ -156,8 +182,14 @@ class ExactEvaluator:
         return th
 
     def local_policies(self, thetas: np.ndarray) -> np.ndarray:
-        """(N, S, A) pi_i(a_i | s) for thetas (N, m, d): the envserver's kernel, dnpg.kernels.actor.local_policies."""
-        return ka.local_policies(self._thetas(thetas), self.Xa, self.valid, self.b, self.scale)
+        """(N, S, A) pi_i(a_i | s) for thetas (N, m, d): the envserver's kernel, dnpg.kernels.actor.local_policies
+        (the last table is kept: the envserver samples round k and then evaluates J with the same theta(k))."""
+        th = self._thetas(thetas)
+        if self._last is not None and np.array_equal(self._last[0], th):
+            return self._last[1]
+        pi = ka.local_policies(th, self.Xa, self.valid, self.b, self.scale)  # shared: callers only read it
+        self._last = (th.copy(), pi)
+        return pi
 
     def J(self, thetas: np.ndarray) -> float:
         return self.J_and_policies(thetas)[0]
@@ -172,7 +204,7 @@ class ExactEvaluator:
         """J(theta), grad_theta J (N, m, d) (eqs. 6, 24: dnpg.kernels.exact.policy_gradient) and pi (N, S, A)."""
         th = self._thetas(thetas)
         sv = self.solver
-        pi = ka.local_policies(th, self.Xa, self.valid, self.b, self.scale)
+        pi = self.local_policies(th)
         prob = sv.pair_probs(pi)
         V = sv.exact_values(prob)
         grad = kx.policy_gradient(th, self.Xa, self.valid, self.b, self.scale, pi, prob, V, sv.visits(prob),

@@ -48,9 +48,9 @@ def fingerprint() -> str:
     X, Xa, valid = features(p.feature_name, w, s, a), action_features(p.feature_name, w, s), w.valid(s)
     put(X, Xa)
     n, size = p.n, init.W0_flat.size
-    thetas = init.W0.numpy() + 0.7 * rng.standard_normal(init.W0.shape)
+    thetas = init.W0_np + 0.7 * rng.standard_normal(init.W0_np.shape)
     Ws = [init.W0_flat + 0.3 * rng.standard_normal(size) for _ in range(5)]
-    coef, pre, pre2 = np.empty(n * init.W0.shape[1]), np.empty(n * init.W0.shape[1]), np.empty(n * init.W0.shape[1])
+    coef, pre, pre2 = np.empty(n * init.W0_np.shape[1]), np.empty(n * init.W0_np.shape[1]), np.empty(n * init.W0_np.shape[1])
     for k, eta in ((1, 0.5), (2, 0.5), (3, 0.5), (5, 0.5), (3, 400.0)):  # every row length path; a projection
         out, acc = np.empty(size), np.zeros(size)
         weights = np.full(k, 1.0 / k)
@@ -64,10 +64,10 @@ def fingerprint() -> str:
     put(table, np.cumsum(table, axis=-1))
     for k in range(n):
         for baseline in (False, True):
-            put(ka.actor_gradient(thetas[k], Ws[1].reshape(init.W0.shape), X, Xa, valid, a, k, init.sb_flat,
+            put(ka.actor_gradient(thetas[k], Ws[1].reshape(init.W0_np.shape), X, Xa, valid, a, k, init.sb_flat,
                                   init.b_np[k], init.scale, baseline))
         gH = ka.entropy_gradient(thetas[k], Xa, valid, k, init.b_np[k], init.scale)
-        put(gH, ka.actor_step(thetas[k], init.W0.numpy()[k], gH, gH, 0.01, 50.0, init.radius))
+        put(gH, ka.actor_step(thetas[k], init.W0_np[k], gH, gH, 0.01, 50.0, init.radius))
     J, grad, _ = ExactEvaluator(w, p.feature_name, init).J_and_grad(thetas)
     put(J, grad)
     ret = rng.standard_normal(64)  # the Monte Carlo evaluator's statistics

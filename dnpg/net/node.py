@@ -21,8 +21,6 @@ import time
 from collections import deque
 from typing import Callable
 
-import torch
-
 from dnpg.errors import UserError
 from dnpg.net.transport import Shell, client_config, shm_pool_bytes
 from dnpg.net.wlog import WLogTap
@@ -65,9 +63,8 @@ class Node:
     def __init__(self, core: Core, connect: list[str], run: str, *, max_bytes: int = pr.MAX_MESSAGE_BYTES,
                  lease_ms: int | None = None, extra_json5: dict | None = None,
                  on: dict[type, Callable] | None = None, replay: bool = False, w_keep: int = 2, write_ahead: bool = False,
-                 watch_tokens: bool = False, tick_s: float = 0.1, per_thread: Callable[[], object] | None = None,
+                 watch_tokens: bool = False, tick_s: float = 0.1,
                  w_log: list[int] | None = None):
-        torch.set_num_threads(1)
         # Zenoh delivers on its own threads, which need the GIL to hand a sample over: a short switch
         # interval (default 5 ms) keeps that hand-over from waiting behind another thread's compute.
         sys.setswitchinterval(0.0002)
@@ -84,9 +81,6 @@ class Node:
         self.write_ahead = write_ahead
         self.resent = 0
         self.link_up: bool | None = None
-        # once in every thread that calls the core (Zenoh's delivery threads, the main thread's ticks), e.g. the
-        # agent's thread-wide torch inference mode; what it returns is kept alive with the thread
-        self.per_thread, self._tls = per_thread, threading.local()
         user = (extra_json5 or {}).get("transport/auth/usrpwd/user")
         check_connect(connect, extra_json5 or {}, core.role, core.ident)
         self.shell = join(client_config(connect, lease_ms=lease_ms, shm_pool=shm_pool_bytes(max_bytes),
@@ -105,13 +99,8 @@ class Node:
         return time.monotonic() - self.t0
 
     # ---- delivery (Zenoh threads) ------------------------------------------------------------
-    def _thread_ready(self) -> None:
-        if self.per_thread is not None and not hasattr(self._tls, "kept"):
-            self._tls.kept = self.per_thread()
-
     def _on_sample(self, sample) -> None:
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
-        self._thread_ready()
         with self.lock:
             if self.serving:
                 self._deliver(key, payload)
@@ -133,7 +122,6 @@ class Node:
         self._run(self.core.handle(msg, self.now()))
 
     def _event(self, ev) -> None:
-        self._thread_ready()
         with self.lock:
             if self.serving:
                 self._run(self.core.handle(ev, self.now()))
@@ -208,7 +196,6 @@ class Node:
         """Declare the liveliness token, carry out ``first``, then deliver and tick until Finished (returned) or a
         signal (None)."""
         self.shell.token(self.keys.alive(self.core.role, self.core.ident))
-        self._thread_ready()
         with self.lock:
             self.serving = True
             self._run(list(first))

@@ -32,8 +32,7 @@ def preload(problem: Problem) -> None:
 
 
 def load_run(run_dir: Path, run: str | None) -> tuple[Problem, str]:
-    from dnpg.threads import batch_scheduling, single_thread_torch
-    single_thread_torch()  # before any torch work (the Problem's init, the cores)
+    from dnpg.threads import batch_scheduling
     batch_scheduling()  # every role's process (dnpg.threads), before its Zenoh session
     cfg = run_dir / "config.toml"
     if not cfg.is_file():

@@ -79,7 +79,7 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
         sec = provision(rd.path, problem, run, test_channel=os.environ.get(TEST_CHANNEL_ENV) == "1",
                         tls_names=router_names([endpoint, connect]) if tls else None) if auth else None
         secret = (lambda user: ["--secret", str(sec.secret(user))]) if sec else (lambda user: [])
-        compact_malloc(problem.init.W0.numel() * 8)  # a rule from W_i's size (dnpg.threads), before any child
+        compact_malloc(problem.init.W0_np.size * 8)  # a rule from W_i's size (dnpg.threads), before any child
         if zygote.enabled():  # the template every other child is forked from (never Zenoh in this process)
             zygote.warm(problem)
         router = spawn("router", 0, ["--listen", endpoint, "--ready-file", str(ready), *lease]

@@ -11,8 +11,6 @@ import time
 import uuid
 from pathlib import Path
 
-import torch
-
 from agent.core import AgentCore
 from coordinator.core import CoordCore
 from dnpg.store.summary import build_summary
@@ -32,7 +30,6 @@ def run_serial(problem: Problem, out: str | Path, run: str | None = None, progre
     """Run to the end and write the run directory. ``wire``: encode/decode every message with the
     real codec (slower; the result is the same bits, asserted by the tests). ``record`` (sample | all |
     off) and ``record_every``: the message log RUN_DIR/messages.mcap (dnpg.msglog.recorder)."""
-    torch.set_num_threads(1)
     run = run or f"sim-{uuid.uuid4().hex[:8]}"
     rd = RunDir(out).create(problem.scenario)
     bus = Bus()

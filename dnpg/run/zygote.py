@@ -1,12 +1,12 @@
-"""``dnpg run``'s children forked from a warm template: shared pages instead of N copies of torch.
+"""``dnpg run``'s children forked from a warm template: shared pages instead of N copies of the libraries.
 
-``import torch`` alone is about 220 MB of RSS, 145 MB of it private to each process that imports it. The
-launcher (``dnpg run``) therefore imports what every role needs -- torch, numpy, pydantic, msgpack, mcap, the
-compiled kernels, the model, the wire, the cores -- builds the run's Problem once, calls ``gc.freeze()`` (the
-collector never writes to what the template made, so those pages stay shared) and forks each agent, the envserver,
-the coordinator and the recorder from itself. The child runs its role's command and opens its own Zenoh session: the template never
-imports Zenoh (a process with a Zenoh session must not fork), which :func:`fork_role` checks. The router is
-started with ``subprocess`` as before (it needs none of this). ``DNPG_FORK=0`` starts every child with
+The launcher (``dnpg run``) imports what every role needs -- numpy, numba and the compiled kernels (their machine
+code), pydantic, msgpack, mcap, the model, the wire, the cores -- builds the run's Problem once, calls
+``gc.freeze()`` (the collector never writes to what the template made, so those pages stay shared) and forks each
+agent, the envserver, the coordinator and the recorder from itself. (No role imports torch: its numerics are the
+kernels.) The child runs its role's command and opens its own Zenoh session: the template never imports Zenoh
+(a process with a Zenoh session must not fork), which :func:`fork_role` checks. The router is started with
+``subprocess`` as before (it needs none of this). ``DNPG_FORK=0`` starts every child with
 ``subprocess`` instead.
 
 :class:`Forked` is the part of ``subprocess.Popen`` the supervisor uses (poll, wait, signals), for a forked child.
@@ -78,7 +78,6 @@ def warm(problem=None) -> None:
     import msgpack  # noqa: F401
     import numpy  # noqa: F401
     import pydantic  # noqa: F401
-    import torch  # noqa: F401
 
     from dnpg.kernels.warm import warm as warm_kernels
     from dnpg.model.probe import fingerprint

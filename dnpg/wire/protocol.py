@@ -11,7 +11,6 @@ plain slotted record, :class:`WMsg`, checked by hand by :func:`decode` exactly a
 from __future__ import annotations
 
 import math
-import warnings
 import struct
 import sys
 from dataclasses import dataclass, field
@@ -56,7 +55,7 @@ class Tensor(BaseModel):
 
     @classmethod
     def of(cls, x) -> "Tensor":
-        """From a torch tensor or a numpy array (float64 or int64)."""
+        """From a numpy array (float64 or int64) or a torch tensor."""
         arr = x.detach().numpy() if hasattr(x, "detach") else np.asarray(x)
         dt = "<f8" if arr.dtype.kind == "f" else "<i8"
         arr = np.ascontiguousarray(arr, dtype=dt)
@@ -64,29 +63,6 @@ class Tensor(BaseModel):
 
     def numpy(self) -> np.ndarray:
         return np.frombuffer(self.data, self.dtype).reshape(self.shape).copy()
-
-    def torch(self):
-        return _torch().from_numpy(self.numpy())
-
-    def view(self):
-        """A zero-copy, read-only torch view of ``data`` (a float64 tensor's hot path: the receiver only reads it)."""
-        return _torch().from_numpy(np.frombuffer(self.data, self.dtype).reshape(self.shape))
-
-
-def _torch():
-    """torch, imported on first use: the router, the CLI's control commands and the message log never need it."""
-    global _torch_module
-    if _torch_module is None:
-        import torch
-        with warnings.catch_warnings():  # torch warns once per process about read-only views; view never writes
-            warnings.simplefilter("ignore", UserWarning)
-            torch.from_numpy(np.frombuffer(bytes(8), "<f8"))
-        _torch_module = torch
-    return _torch_module
-
-
-_torch_module = None
-
 
 
 # ---- messages ---------------------------------------------------------------------------------
@@ -188,8 +164,6 @@ class Vector:
     data: bytes | memoryview
 
     numpy = Tensor.numpy
-    torch = Tensor.torch
-    view = Tensor.view
 
 
 @dataclass(slots=True)
@@ -423,7 +397,7 @@ def message_cap(problem) -> int:
     """The largest payload any message of this problem can need, with generous headroom: anything
     bigger is rejected (reason "size") before msgpack sees it."""
     sc, n = problem.scenario, problem.n
-    W = problem.init.W0.numel()
+    W = problem.init.W0_np.size
     floats = max(W + W // n, 4 * sc.critic.T_c * n + 2 * sc.actor.batch * n, sc.critic.T_c, 3 * n)
     return 2 * 8 * floats + 64 * 1024
 
