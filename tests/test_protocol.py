@@ -52,7 +52,7 @@ def test_W_frame_is_the_schema_fields_and_the_raw_data():
     back = pr.decode(frame)
     assert back == rec and (back.run, back.sender, back.round, back.step, back.seq) == ("run-x", "agent/3", 4, 5, 6)
     assert back.W.data.obj is frame  # a view into the received bytes
-    assert torch.equal(back.W.view(), torch.from_numpy(W))
+    assert np.array_equal(np.frombuffer(back.W.data, "<f8").reshape(W.shape), W)  # a view of the frame: no copy
     model = pr.WSchema(run="run-x", sender="agent/3", round=4, step=5, seq=6,
                        W=pr.Tensor(dtype="<f8", shape=[2, 3], data=W.tobytes()))
     with pytest.raises(pr.ProtocolError, match="schema"):
