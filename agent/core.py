@@ -44,15 +44,11 @@ class Mix:
 @dataclass
 class Critic:
     """The round's critic data, fixed once its batch and reward are in (eqs. 28a-28c, 29)."""
-    X: np.ndarray            # (T_c, N, d): features of z_t
-    X2: np.ndarray           # (T_c, N, d): features of z'_t
-    x_max: list[float]       # max_j ||x_j(z_t)||: bounds the TD step's size
-    etas: list[float]        # eta_{c,t}
-    r: list[float]           # r_i(z_t), the agent's own reward
-    gamma_next: list[float]  # the bootstrap factor of z'_t in the TD target (gamma)
+    # per step t: (x_t (N, d) the features of z_t, x'_t those of z'_t, r_i(z_t) the agent's own reward, eta_{c,t},
+    # the bootstrap factor of z'_t in the TD target (gamma), max_j ||x_j(z_t)|| (bounds the TD step's size))
+    steps: list[tuple[np.ndarray, np.ndarray, float, float, float, float]]
     started: float           # when step 0 began (the caller's clock)
     acc: np.ndarray          # sum_t eta_{c,t} W_i(t): W_i,out's numerator (flat)
-    steps: list = field(default_factory=list)  # per t: (x_t, x'_t, r_i(z_t), eta_t, gamma_next_t, x_max_t) for the kernel
     eta_sum: float = 0.0
     td_abs: float = 0.0
 
@@ -248,13 +244,9 @@ class AgentCore(CoreBase):
             self._new_W(self.init.W0_flat)
             self.ws.dist = 0.0
         x_max = (np.sqrt((X * X).sum(-1)).max(-1) * (1 + 1e-12)).tolist()  # a bound only: rounded up
-        rs.critic = Critic(X=X, X2=X2, x_max=x_max,
-                           etas=[steps.step_size(t, sc.critic.eta_c, sc.critic.schedule, self.gamma)
-                                 for t in range(self.T_c)],
-                           r=rs.reward.r.numpy().tolist(), gamma_next=[self.gamma] * self.T_c, started=now,
-                           acc=np.zeros(self.ws.size))
-        c = rs.critic
-        c.steps = list(zip(c.X, c.X2, c.r, c.etas, c.gamma_next, c.x_max))
+        etas = [steps.step_size(t, sc.critic.eta_c, sc.critic.schedule, self.gamma) for t in range(self.T_c)]
+        rs.critic = Critic(list(zip(X, X2, rs.reward.r.numpy().tolist(), etas, [self.gamma] * self.T_c, x_max)),
+                           started=now, acc=np.zeros(self.ws.size))
         rs.t, rs.waiting_since = 0, now
         return self._publish_W(self._mix(0)) + self._advance(now)
 
