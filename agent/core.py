@@ -26,6 +26,7 @@ from dnpg.model.networks import digest
 from dnpg.model.probe import fingerprint
 from dnpg.model.problem import Problem, agent_neighbours, agent_phase_neighbours
 from dnpg.wire import protocol as pr
+from dnpg.wire.wframe import WFrames
 from dnpg.wire.machine import Checkpoint, CoreBase, Instruction, Notice, Publish, Tick
 from dnpg.wire.routes import agent_of, subscriptions
 
@@ -81,7 +82,7 @@ class AgentCore(CoreBase):
         self.theta0 = self.init.theta0_np(agent_id)
         self.theta = self.theta0.copy()
         self._W_shape = list(self.init.W0_np.shape)
-        self.frames = pr.WFrames(run, self.sender, self._W_shape)
+        self.frames = WFrames(run, self.sender, self._W_shape)
         self._new_W(self.init.W0_flat)
         self.done_round = -1
         self.resumed_from = -1  # the checkpointed round this process resumed from (-1: a fresh start)

@@ -21,6 +21,7 @@ import numpy as np
 
 from agent import steps
 from dnpg.wire import protocol as pr
+from dnpg.wire.wframe import WFrames
 from dnpg.wire import routes
 from dnpg.model.config import load_scenario
 from dnpg.model.features import features
@@ -54,7 +55,7 @@ class FloorRing:
         init = self.p.init
         self.ws = steps.CriticStep(init)
         self.shape = list(init.W0_np.shape)
-        self.frames = pr.WFrames(run_id, self.sender, self.shape)
+        self.frames = WFrames(run_id, self.sender, self.shape)
         self.frame = self.frames.take()
         self.frame.data[:] = init.W0_flat
         self.W = self.frame.data

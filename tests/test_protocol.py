@@ -274,3 +274,26 @@ def test_agent_core_rejects_a_batch_with_a_robot_where_it_cannot_be():
     assert rejected(core.handle(pr.Batch(run=RUN, sender="env", round=0, s=T(far), a=T(zero), s2=T(far), a2=T(zero),
                                          bs=T(far), ba=T(zero)), 0.0)) == ["range"]
     assert core.rejected == {"range": 1} and core.r.batch is None
+
+
+def test_W_frames_are_reused_only_when_nothing_holds_them():
+    """WFrames hands a frame out again only once no message, payload or view of it is held anywhere, never the busy
+    one; a frame's message is the encoded frame itself, stamped with round, step and seq."""
+    from dnpg.wire.wframe import WFrames
+    frames = WFrames(RUN, "agent/1", [2, 3])
+    a = frames.take()
+    a.data[:] = np.arange(6.0)
+    msg = frames.message(a, 4, 5, 6)
+    assert frames.take() is not a  # its message is held
+    back = pr.decode(bytes(pr.encode(msg)))
+    assert (back.round, back.step, back.seq, back.sender) == (4, 5, 6, "agent/1")
+    assert np.array_equal(np.frombuffer(back.W.data, "<f8"), np.arange(6.0))
+    del msg
+    payload = pr.encode(frames.message(a, 0, 0, 0))  # a resend buffer holds the payload: the frame's bytes
+    assert frames.take() is not a
+    del payload
+    view = np.frombuffer(a.msg.W.data, "<f8")  # a receiver's inbox holds a view of it (serial mode)
+    assert frames.take() is not a
+    del view
+    assert frames.take() is a and frames.take(busy=a) is not a
+    assert len(frames.pool) == 2

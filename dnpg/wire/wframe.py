@@ -1,0 +1,64 @@
+"""The frames a sender writes its W_i(t) into (the hot path's outgoing side; the frame format: dnpg.wire.protocol)."""
+from __future__ import annotations
+
+import math
+import struct
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+
+from dnpg.wire.protocol import _DIMS, _W_HEAD, VERSION, W_MAGIC, Vector, WMsg
+
+
+class WFrames:
+    """The frames one sender writes its W_i(t) into, each with the W message that travels in it: the critic kernel
+    writes W_i(t+1) straight into a frame's data (``take``), ``message`` stamps round, step and seq into the frame's
+    header and its message -- no copy, no new object on the way out.
+
+    A frame is taken again only once nothing but this pool refers to it or to its message (CPython's reference
+    counts: no message on an in-memory bus, in a resend buffer or in a receiver's inbox), and never the one the
+    caller names as busy (the frame of its own W_i(t), which the next step reads)."""
+
+    def __init__(self, run: str, sender: str, shape: list[int]):
+        self.shape, self.n = list(shape), math.prod(shape)
+        r, snd = run.encode(), sender.encode()
+        head = _W_HEAD.pack(W_MAGIC, VERSION, len(shape), len(r), len(snd), 0, 0, 0) + _DIMS[len(shape)].pack(*shape)
+        self.head = head + r + snd + bytes(-(len(head) + len(r) + len(snd)) % 8)
+        self.run, self.sender = run, sender
+        self.pool: list[Frame] = []
+
+    def take(self, busy: "Frame | None" = None) -> "Frame":
+        """A free frame (``Frame.data``: a writable float64 view of its n floats)."""
+        for f in self.pool:
+            if f is not busy and sys.getrefcount(f.buf) <= f.free_buf and sys.getrefcount(f.msg) <= f.free_msg:
+                return f
+        f = self._new()
+        f.free_buf, f.free_msg = sys.getrefcount(f.buf), sys.getrefcount(f.msg)  # what the frame alone holds
+        self.pool.append(f)
+        return f
+
+    def _new(self) -> "Frame":
+        buf = bytearray(len(self.head) + 8 * self.n)
+        buf[:len(self.head)] = self.head
+        return Frame(buf, np.frombuffer(buf, "<f8", self.n, len(self.head)),
+                     WMsg(self.run, self.sender, 0, 0, Vector("<f8", self.shape, memoryview(buf)[len(self.head):]), 0,
+                          frame=buf))
+
+    @staticmethod
+    def message(f: "Frame", rnd: int, step: int, seq: int) -> WMsg:
+        """The W message of a taken frame, its header stamped with round, step and seq."""
+        struct.pack_into("<qqq", f.buf, 8, rnd, step, seq)
+        m = f.msg
+        m.round, m.step, m.seq = rnd, step, seq
+        return m
+
+
+@dataclass(slots=True)
+class Frame:
+    """One outgoing W frame of a :class:`WFrames` pool: its bytes, a float64 view of its data, its message."""
+    buf: bytearray
+    data: np.ndarray
+    msg: WMsg
+    free_buf: int = 0  # the reference counts of buf and msg when only the pool holds them
+    free_msg: int = 0
