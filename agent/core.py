@@ -89,8 +89,8 @@ class AgentCore(CoreBase):
         self.stats = {"W_sent": 0, "W_received": 0, "W_mixed": 0, "missed": 0}
         self.r = RoundState(-1, frozenset(), frozenset(), t=self.T_c)
         # W_j(t) received for steps not yet mixed, also of the next round: (round, step) -> j -> (W_j(t), a view of
-        # the bytes it came in; its distance from W(0))
-        self.inbox: dict[tuple[int, int], dict[int, tuple[np.ndarray, float]]] = {}
+        # the bytes it came in; its distance from W(0); the message)
+        self.inbox: dict[tuple[int, int], dict[int, tuple[np.ndarray, float, pr.WMsg]]] = {}
         # the topology: whose W this agent ever mixes, and in which phase of the schedule
         sched = problem.schedule
         self.period = sched.period
@@ -285,11 +285,12 @@ class AgentCore(CoreBase):
         box = self.inbox.get((rnd, step))
         if box is not None and j in box:
             return "duplicate"  # the first W_j(t) counts; a second one cannot replace it
-        if keep:
+        if keep:  # the message is kept with its view: in dnpg sim it is the sender's frame, which it must not reuse
+            entry = (got[0], got[1], msg)
             if box is None:
-                self.inbox[(rnd, step)] = {j: got}
+                self.inbox[(rnd, step)] = {j: entry}
             else:
-                box[j] = got
+                box[j] = entry
         return got
 
     def _mix(self, t: int) -> Mix:

@@ -292,8 +292,8 @@ def test_W_frames_are_reused_only_when_nothing_holds_them():
     payload = pr.encode(frames.message(a, 0, 0, 0))  # a resend buffer holds the payload: the frame's bytes
     assert frames.take() is not a
     del payload
-    view = np.frombuffer(a.msg.W.data, "<f8")  # a receiver's inbox holds a view of it (serial mode)
+    inbox = (np.frombuffer(a.msg.W.data, "<f8"), a.msg)  # a receiver's inbox (serial mode): a view and the message
     assert frames.take() is not a
-    del view
+    del inbox
     assert frames.take() is a and frames.take(busy=a) is not a
     assert len(frames.pool) == 2

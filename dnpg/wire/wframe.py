@@ -16,9 +16,11 @@ class WFrames:
     writes W_i(t+1) straight into a frame's data (``take``), ``message`` stamps round, step and seq into the frame's
     header and its message -- no copy, no new object on the way out.
 
-    A frame is taken again only once nothing but this pool refers to it or to its message (CPython's reference
-    counts: no message on an in-memory bus, in a resend buffer or in a receiver's inbox), and never the one the
-    caller names as busy (the frame of its own W_i(t), which the next step reads)."""
+    A frame is taken again only once nothing but this pool refers to its bytes or its message (CPython's reference
+    counts: no message on an in-memory bus or in a receiver's inbox, no payload in a resend buffer), and never the
+    one the caller names as busy (the frame of its own W_i(t), which the next step reads). A numpy view of the data
+    holds neither (numpy keeps the buffer alive by other means): whoever keeps such a view keeps the message too, as
+    the agent's inbox does."""
 
     def __init__(self, run: str, sender: str, shape: list[int]):
         self.shape, self.n = list(shape), math.prod(shape)
