@@ -1,13 +1,13 @@
 """The per-step work a dnpg agent cannot skip, on the raw ring (``_ring_worker.py --scenario FILE``).
 
 The raw ring averages bare vectors. This variant does, per step and neighbour, what every dnpg agent
-must do with a W_j(t) whatever its protocol: decode it with dnpg's codec (msgpack, the W model's field
-checks, isfinite), check it against its key (run, sender), measure its distance from W(0) (the range
-check of S_B^W), and, once both neighbours are in, the critic step of ``agent.steps.CriticStep``
-(the TD semi-gradient, the mix in row order, the bound or the projection) and the encoding of
-W_i(t+1). It leaves out the agent's protocol state machine (rounds, inbox, deadlines, W_out, stats):
+must do with a W_j(t) whatever its protocol: decode it with dnpg's codec (the W frame's header checks),
+check it against its key (run, sender), measure its distance from W(0) (the range check of S_B^W, also the
+finite check), and, once both neighbours are in, the critic step of ``agent.steps.CriticStep`` (the TD
+semi-gradient, the mix in row order, the bound or the projection, W_i,out's accumulator) written into the frame
+W_i(t+1) travels in. It leaves out the agent's protocol state machine (rounds, inbox, deadlines, stats):
 ``bench/consensus.py`` reports dnpg against this floor and the floor against the raw ring, which
-splits the gap between the stack (torch, msgpack, validation) and dnpg's own glue.
+splits the gap between the stack (the kernels, the codec, validation) and dnpg's own glue.
 
 The features are those of the scenario's start state (a fixed z = z'), the reward a constant of the
 worker (-0.1 (i+1): the W_i differ, so the mix matters): the operations and shapes are the agent's.

@@ -110,9 +110,7 @@ def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
     prefix = f"bench/{run_id}"
     ring, floor = Ring(left, right), None
     if scenario is not None:
-        import torch
         from _ring_floor import PARTS, FloorRing
-        torch.set_num_threads(1)
         floor = FloorRing(scenario, i, n, run_id, ring, parts or PARTS)
     alive, done = Members(), Members()
     with Shell(client_config([connect])) as sh:  # BLOCK, express

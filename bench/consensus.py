@@ -14,7 +14,7 @@ agent's protocol state machine; with ``--floor-parts`` (5, 6) the floor with onl
 critic step; with ``--no-auth-too`` (7) the same ``dnpg run --no-auth`` (what authentication and access
 control cost); with ``--tls-too`` (2b, right after (2)) the same ``dnpg run --tls`` (every link TLS
 with a per-run CA and client certificates: what encryption costs on top of auth + ACL); with ``--dashboard-too``
-(2c) the same ``dnpg run --dashboard`` with an SSE client reading its page's events (what watching costs). floor / raw is what the stack (torch, msgpack, the checks) costs; dnpg / floor is what
+(2c) the same ``dnpg run --dashboard`` with an SSE client reading its page's events (what watching costs). floor / raw is what the stack (the kernels, the codec, the checks) costs; dnpg / floor is what
 dnpg's own glue costs. dnpg's steps/s is T_c / critic time of a round (median
 over rounds, round 0 excluded), read from the agents' reports; the ratio is against the mean of
 the two raw runs. RSS of every process is sampled while the run goes on. Prints one JSON object.
