@@ -42,6 +42,7 @@ class Critic:
     r: list[float]           # r_i(z_t), the agent's own reward
     started: float           # when step 0 began (the caller's clock)
     acc: torch.Tensor        # sum_t eta_{c,t} W_i(t): W_i,out's numerator
+    gn: list[float | None]   # gamma of the TD target's bootstrap term: 0.0 after an episode's end, else None (gamma)
     eta_sum: float = 0.0
     td_abs: float = 0.0
 
@@ -91,6 +92,7 @@ class AgentCore(CoreBase):
         self._ball_buf = np.empty_like(self._W0)
         self.ws = steps.CriticStep(self.init)
         self._W_shape = list(self.W.shape)
+        self._path = problem.scenario.env.kind == "path"  # the batch's range check: node indices, or float vectors
         self.on_message.update({"round": self.on_round, "live": self.on_live, "batch": self.on_batch,
                                 "reward": self.on_reward, "W": self.on_W})
         self.checks.update({"round": self.check_round, "live": self.check_live, "batch": self.check_batch,
@@ -145,21 +147,55 @@ class AgentCore(CoreBase):
         return None if self._agent_set(msg.live) else "range"
 
     def check_batch(self, msg: pr.Batch) -> str | None:
-        n, T_c, world = self.p.n, self.T_c, self.p.world
-        want = {"s": [T_c, n], "a": [T_c, n], "s2": [T_c, n], "a2": [T_c, n],
-                "bs": [self.p.scenario.actor.batch, n], "ba": [self.p.scenario.actor.batch, n]}
-        if any(getattr(msg, f).shape != shp or getattr(msg, f).dtype != "<i8" for f, shp in want.items()):
+        n, T_c, world, B = self.p.n, self.T_c, self.p.world, self.p.scenario.actor.batch
+        D, A = world.state_dim, world.a_max
+        want = {"s": ([T_c, D], "<f8"), "a": ([T_c, n], "<i8"), "s2": ([T_c, D], "<f8"), "a2": ([T_c, n], "<i8"),
+                "done": ([T_c], "<i8"), "bs": ([B, D], "<f8"), "ba": ([B, n], "<i8"), "bm": ([B, n, A], "<i8")}
+        if any(getattr(msg, f).shape != shp or getattr(msg, f).dtype != dt for f, (shp, dt) in want.items()):
             return "shape"
         if msg.round != self.round:
             return "window"
         if self.r.batch is not None:
             return "duplicate"
+        done, bm = msg.done.numpy(), msg.bm.numpy()
+        if not (np.isin(done, (0, 1)).all() and np.isin(bm, (0, 1)).all() and bm.any(-1).all()):
+            return "range"  # flags are 0 or 1; every agent may take some action
+        if any(not np.isfinite(getattr(msg, f).numpy()).all() for f in ("s", "s2", "bs")):
+            return "nonfinite"  # a Tensor from the wire is checked already; this is the in-memory bus's check
+        return self._path_range(msg, done, bm) if self._path else self._vector_range(msg, bm)
+
+    def _path_range(self, msg: pr.Batch, done: np.ndarray, bm: np.ndarray) -> str | None:
+        """The path network: node indices, integral and in range, where the robot can be; valid actions; its episodes
+        never end; the masks are the network's."""
+        n, world = self.p.n, self.p.world
+        if done.any():
+            return "range"
         for sf, af in (("s", "a"), ("s2", "a2"), ("bs", "ba")):
-            st, ac = getattr(msg, sf).numpy(), getattr(msg, af).numpy()
-            if st.min() < 0 or st.max() >= world.n_nodes or ac.min() < 0 or (ac >= world.n_actions[st]).any():
+            sv, ac = getattr(msg, sf).numpy(), getattr(msg, af).numpy()
+            if sv.min() < 0 or sv.max() >= world.n_nodes or (sv != np.floor(sv)).any():
+                return "range"
+            st = sv.astype(np.int64)
+            if ac.min() < 0 or (ac >= world.n_actions[st]).any():
                 return "range"
             if not world.reachable_mask[np.arange(n), st].all():
                 return "range"  # a robot where it can never be (no draw of the samplers puts it there)
+            if sf == "bs" and not np.array_equal(bm.astype(bool), world.valid(st)):
+                return "range"
+        return None
+
+    def _vector_range(self, msg: pr.Batch, bm: np.ndarray) -> str | None:
+        """Any other env: every action below its agent's action count, the actor batch's allowed by its mask."""
+        world = self.p.world
+        ok = world.action_range()  # (N, A)
+        for af in ("a", "a2", "ba"):
+            ac = getattr(msg, af).numpy()
+            if ac.min() < 0 or (ac >= world.n_actions_agent).any():
+                return "range"
+        if (bm.astype(bool) & ~ok).any():
+            return "range"  # a mask allows an action the agent does not have
+        ba = msg.ba.numpy()
+        if not np.take_along_axis(bm, ba[..., None], -1).all():
+            return "range"  # an action its mask forbids
         return None
 
     def check_reward(self, msg: pr.Reward) -> str | None:
@@ -171,10 +207,13 @@ class AgentCore(CoreBase):
             return "window"
         if self.r.reward is not None:
             return "duplicate"
-        c = self.p.scenario.env
         r = msg.r.numpy()
-        if r.size and (r.max() > 0.0 or r.min() < -(c.r_cost + c.r_collision)):
-            return "range"  # r_i is 0, -r_cost or -r_cost - (p/N) r_collision
+        if not np.isfinite(r).all():
+            return "nonfinite"
+        if self._path:
+            c = self.p.scenario.env
+            if r.size and (r.max() > 0.0 or r.min() < -(c.r_cost + c.r_collision)):
+                return "range"  # r_i is 0, -r_cost or -r_cost - (p/N) r_collision
         return None
 
     def check_W(self, msg: pr.WMsg) -> str | None:
@@ -234,7 +273,8 @@ class AgentCore(CoreBase):
         rs.critic = Critic(XX=XX, X0=XX[:, :, None, :, 0], x_max=X.norm(dim=-1).amax(-1).tolist(),
                            etas=[steps.step_size(t, sc.critic.eta_c, sc.critic.schedule, self.gamma)
                                  for t in range(self.T_c)],
-                           r=rs.reward.r.numpy().tolist(), started=now, acc=torch.zeros_like(self.W))
+                           r=rs.reward.r.numpy().tolist(), started=now, acc=torch.zeros_like(self.W),
+                           gn=[0.0 if d else None for d in b.done.numpy().tolist()])
         rs.t, rs.waiting_since = 0, now
         return self._publish_W(self._row(0)) + self._advance(now)
 
@@ -308,7 +348,8 @@ class AgentCore(CoreBase):
             self.stats["W_mixed"] += len(nbrs)
             c.acc.add_(self.W, alpha=eta)  # W_i,out accumulates W_i(t), t = 0..T_c-1 (eq. 29)
             c.eta_sum += eta
-            self.W, delta = self.ws.step(row, Ws, self.W, c.XX[t], c.X0[t], c.r[t], eta, self.gamma, far, c.x_max[t])
+            self.W, delta = self.ws.step(row, Ws, self.W, c.XX[t], c.X0[t], c.r[t], eta, self.gamma, far, c.x_max[t],
+                                         c.gn[t])
             c.td_abs += abs(delta)
             rs.t, rs.waiting_since = t + 1, now
             if rs.t < self.T_c:
@@ -363,7 +404,7 @@ class AgentCore(CoreBase):
         W_out = steps.weighted_output(c.acc, c.eta_sum)
         X = features(self.p.feature_name, world, bs, ba)
         Xa = action_features(self.p.feature_name, world, bs)
-        valid = torch.from_numpy(world.valid(bs))
+        valid = torch.from_numpy(rs.batch.bm.numpy().astype(bool))  # the masks of the s_b (checked: the path's own)
         g = steps.actor_gradient(self.i, self.theta, W_out, X, Xa, valid, torch.from_numpy(ba), self.init,
                                  sc.actor.estimator)
         if rs.k >= sc.actor.warmup:  # warm-up rounds evaluate the initial policy only

@@ -48,16 +48,18 @@ class CriticStep:
 
     def step(self, row: list[tuple[int, float]], Ws: list[torch.Tensor], own: torch.Tensor, xx: torch.Tensor,
              x0: torch.Tensor, r: float, eta: float, gamma: float, far: float = math.inf,
-             x_max: float = math.inf) -> tuple[torch.Tensor, float]:
+             x_max: float = math.inf, gamma_next: float | None = None) -> tuple[torch.Tensor, float]:
         """One critic step of agent i: ``row`` its (j, a_ij(t)) in sorted j order, ``Ws`` the W_j(t) in ``row`` order
         (``own`` = W_i(t) among them), ``xx`` (N, d, 2) the features of z and z', ``x0`` = ``xx[:, None, :, 0]``,
         ``r`` its own reward r_i(z), ``far`` >= the neighbours' max_j ||W_k,j - W(0)_j|| and ``x_max`` >=
-        max_j ||x_j|| (their defaults always run the projection test). Returns (W_i(t+1), delta_i(t))."""
+        max_j ||x_j|| (their defaults always run the projection test); ``gamma_next`` the weight of the bootstrap term
+        Q_i(z') (default ``gamma``; 0.0 for an episode's last transition: its TD target is (1-gamma) r_i(z) alone).
+        Returns (W_i(t+1), delta_i(t))."""
         # td_semigradient (eq. 28a): delta_i = Q_i(z) - (1-gamma) r_i(z) - gamma Q_i(z'), g_i = coef (outer) x
         pre = torch.bmm(own, xx, out=self.pre)
         relu = torch.clamp_min(pre, 0.0, out=self.relu).mul_(self.sb3)
         q, q2 = torch.sum(relu, (0, 1), out=self.q).tolist()
-        delta = q - (1.0 - gamma) * r - gamma * q2
+        delta = q - (1.0 - gamma) * r - (gamma if gamma_next is None else gamma_next) * q2
         torch.mul(self.init.sb, torch.gt(self.pre0, 0, out=self.mask), out=self.coef).mul_(delta)
         # consensus_mix (eq. 28b), in row order, then the TD step -eta_{c,t} g_i(t)
         out = self.mix[1] if own is self.mix[0] else self.mix[0]

@@ -60,8 +60,9 @@ def core_steps(problem: Problem, i: int, repeat: int) -> float:
     core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, n + 1))), 0.0)
     b = problem.scenario.actor.batch
     zb = np.repeat(problem.world.start[None], b, 0)
-    core.handle(pr.Batch(run=RUN, sender="env", round=0, s=T(z), a=T(np.zeros_like(z)), s2=T(z),
-                         a2=T(np.zeros_like(z)), bs=T(zb), ba=T(np.zeros_like(zb))), 0.0)
+    core.handle(pr.Batch(run=RUN, sender="env", round=0, s=T(z * 1.0), a=T(np.zeros_like(z)), s2=T(z * 1.0),
+                         a2=T(np.zeros_like(z)), done=T(np.zeros(T_c, dtype=np.int64)), bs=T(zb * 1.0),
+                         ba=T(np.zeros_like(zb)), bm=T(problem.world.valid(zb).astype(np.int64))), 0.0)
     core.handle(pr.Reward(run=RUN, sender="env", round=0, agent=i, r=T(np.full(T_c, -0.5))), 0.0)
     W = problem.init.W0.numpy().tobytes()
     shape = list(problem.init.W0.shape)

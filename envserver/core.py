@@ -15,9 +15,11 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from dnpg.envs import make_env
+from dnpg.model.env import EnvError
 from dnpg.model.networks import in_critic_ball
 from dnpg.wire import protocol as pr
-from dnpg.wire.machine import Checkpoint, CoreBase, Defer, Instruction, Publish
+from dnpg.wire.machine import Checkpoint, CoreBase, Defer, Finished, Instruction, Notice, Publish
 from dnpg.wire.routes import agent_of, subscriptions
 from dnpg.model.problem import Problem
 from dnpg.model.rng import stream
@@ -36,9 +38,12 @@ class Evaluate:
 
 
 class EnvCore(CoreBase):
-    def __init__(self, problem: Problem, run: str, mc_episodes: int | None = None):
+    def __init__(self, problem: Problem, run: str, mc_episodes: int | None = None, env=None):
         super().__init__(run, "env")
         self.p = problem
+        self.env = env if env is not None else make_env(problem)  # the live env (dnpg.model.env's protocol)
+        self.failed: str | None = None  # the env misbehaved: the run stops with this line
+        self.reward_scale = getattr(problem.world, "reward_scale", 1.0)
         self.mc_episodes = mc_episodes or problem.scenario.train.mc_episodes
         self.evaluator = ExactEvaluator(problem.world, problem.feature_name, problem.init) \
             if problem.world.enumerable else None
@@ -145,6 +150,20 @@ class EnvCore(CoreBase):
         return k in self.evaluated and (k in self.sampled or (start is not None and start.final))
 
     def _progress(self) -> list[Instruction]:
+        if self.failed:
+            return []
+        try:
+            return self._progress_rounds()
+        except EnvError as e:
+            return self._fail(str(e))
+
+    def _fail(self, why: str) -> list[Instruction]:
+        """The env broke (NaN in its state, an agent that joined mid-episode, ...): nothing is published for the
+        round; the process stops with this line (exit 2). Finished rounds and checkpoints stay as they are."""
+        self.failed = f"the env failed: {why}"
+        return [Notice(self.failed), Finished(self.failed, 2)]
+
+    def _progress_rounds(self) -> list[Instruction]:
         out: list[Instruction] = []
         later: list[Instruction] = []
         n = self.p.n
@@ -168,11 +187,15 @@ class EnvCore(CoreBase):
         return out + ([Checkpoint(self.checkpoint())] if out else []) + later
 
     def on_evaluate(self, ev: Evaluate, now: float) -> list[Instruction]:
-        if ev.k in self.evaluated:
+        if ev.k in self.evaluated or self.failed:
             return []
+        try:
+            done = self.evaluate(ev.k, ev.thetas, ev.Ws, ev.final)
+        except EnvError as e:
+            return self._fail(f"round {ev.k}, evaluating J: {e}")
         self.evaluating.pop(ev.k, None)
         self.evaluated.add(ev.k)
-        return [self.evaluate(ev.k, ev.thetas, ev.Ws, ev.final), Checkpoint(self.checkpoint())]
+        return [done, Checkpoint(self.checkpoint())]
 
     def evaluate(self, k: int, thetas: torch.Tensor, Ws: torch.Tensor, final: bool) -> Publish:
         cons = float(((Ws - Ws.mean(0)) ** 2).flatten(1).sum(1).mean().sqrt())
@@ -189,8 +212,8 @@ class EnvCore(CoreBase):
             J_star = float(self.evaluator.solver.optimal_values()[self.p.world.start_index]) if k == 0 else None
             return self._publish(self.keys.eval, pr.Eval, round=k, J=J, grad_norm=grad_norm,
                                  consensus_error=cons, forward_prob=fwd, J_star=J_star)
-        mc = monte_carlo_J(self.p.world, self.p.feature_name, self.p.init, thetas,
-                           stream(sc.train.seed, "env", "mc", k), episodes=self.mc_episodes)
+        pol = PolicySampler(self.p.world, self.p.feature_name, self.p.init, thetas)
+        mc = monte_carlo_J(self.env, pol, stream(sc.train.seed, "env", "mc", k), episodes=self.mc_episodes)
         return self._publish(self.keys.eval, pr.Eval, round=k, J=mc.J, J_half_width=mc.half_width,
                              consensus_error=cons)
 
@@ -199,11 +222,15 @@ class EnvCore(CoreBase):
         table = self.evaluator.local_policies(thetas).detach() if self.evaluator is not None else None
         pol = PolicySampler(world, self.p.feature_name, self.p.init, thetas, table)
         rng = stream(sc.train.seed, "env", "round", k)
-        cb = restart_chain(world, pol, sc.critic.T_c, rng)
-        bs, ba = actor_batch(world, pol, sc.actor.batch, rng)
+        try:
+            cb = restart_chain(self.env, pol, sc.critic.T_c, rng)
+            bs, ba, bm = actor_batch(self.env, pol, sc.actor.batch, rng)
+        except EnvError as e:
+            raise EnvError(f"round {k}, sampling: {e}") from None
+        r = cb.r if self.reward_scale == 1.0 else cb.r / self.reward_scale  # the spec's rule (docs/environments.md)
         T = pr.Tensor.of
         out = [self._publish(self.keys.batch, pr.Batch, round=k, s=T(cb.s), a=T(cb.a), s2=T(cb.s2), a2=T(cb.a2),
-                         bs=T(bs), ba=T(ba))]
+                             done=T(cb.done.astype(np.int64)), bs=T(bs), ba=T(ba), bm=T(bm.astype(np.int64)))]
         for i in range(1, self.p.n + 1):  # private: r_i goes to agent i's key only
-            out.append(self._publish(self.keys.reward(i), pr.Reward, round=k, agent=i, r=T(cb.r[:, i - 1])))
+            out.append(self._publish(self.keys.reward(i), pr.Reward, round=k, agent=i, r=T(r[:, i - 1])))
         return out

@@ -4,6 +4,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from dnpg.errors import UserError
 from dnpg.net.node import Node
 from dnpg.net.process import lease_ms, load_run, setup_logging
 from dnpg.net.security import client_auth
@@ -36,4 +37,6 @@ def envserver_main(run_dir: Path, connect: list[str], run: str | None = None, se
         log.info("stopped (%s)", done.reason if done else "signal")
     finally:
         node.close()
+    if done is not None and done.code:  # the env failed: one line, exit 2 (dnpg run stops the run on it)
+        raise UserError(done.reason)
     return 0

@@ -53,7 +53,7 @@ def frame(d: dict) -> bytes | None:
     return head + r + snd + bytes(-(len(head) + len(r) + len(snd)) % 8) + t["data"]
 
 SWAPS = [None, True, 0, -1, 2**63, -2**63, 1.5, math.nan, "x", "", b"\x00", [], [1, "a"], {}, {"v": 1}]
-TENSOR_FIELDS = ("W", "theta", "r", "s", "a", "s2", "a2", "bs", "ba")
+TENSOR_FIELDS = ("W", "theta", "r", "s", "a", "s2", "a2", "done", "bs", "ba", "bm")
 
 
 def _tensors(d: dict) -> list[str]:

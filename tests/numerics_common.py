@@ -21,6 +21,23 @@ def random_valid_actions(world, states: np.ndarray, rng: np.random.Generator) ->
     return (rng.random(states.shape) * world.n_actions[states]).astype(np.int64)
 
 
+def path_batch(run: str, world, s, a, s2=None, a2=None, bs=None, ba=None, round: int = 0, done=None, bm=None):
+    """A Batch message of a path network (states: node indices (T, N), sent as float64 vectors); the parts not given
+    repeat ``s`` / ``a``; ``done`` all 0, ``bm`` the network's masks of ``bs`` unless given."""
+    from dnpg.wire import protocol as pr
+    T = pr.Tensor.of
+    s2 = s if s2 is None else s2
+    a2 = a if a2 is None else a2
+    bs = s if bs is None else bs
+    ba = a if ba is None else ba
+    bm = np.asarray(world.valid(np.clip(bs, 0, world.n_nodes - 1))) if bm is None else bm
+    done = np.zeros(len(s), dtype=np.int64) if done is None else done
+    f = lambda x: T(np.asarray(x, dtype=np.float64))  # noqa: E731
+    i = lambda x: T(np.asarray(x, dtype=np.int64))  # noqa: E731
+    return pr.Batch(run=run, sender="env", round=round, s=f(s), a=i(a), s2=f(s2), a2=i(a2), done=i(done), bs=f(bs),
+                    ba=i(ba), bm=i(bm))
+
+
 def perturbed_thetas(p, seed: int, sigma: float = 3.0) -> torch.Tensor:
     rng = np.random.default_rng(seed)
     return p.init.W0 + sigma * randn(rng, *p.init.W0.shape)

@@ -30,6 +30,7 @@ from dnpg.wire import routes
 from dnpg.wire.bus import key_matches
 from dnpg.wire.machine import Defer, Publish, Rejected
 from dnpg.model.config import load_scenario
+from tests.numerics_common import path_batch
 from dnpg.model.problem import Problem
 from dnpg.run.serial import announce, run_serial
 from envserver.core import EnvCore
@@ -169,8 +170,7 @@ def templates(run_dir, run: str) -> dict:
         keys.round: pr.RoundStart(run=run, sender="coord", round=1, live=list(range(1, n + 1))),
         keys.stop: pr.Stop(run=run, sender="coord", round=0, reason="done"),
         keys.theta(1): pr.Theta(run=run, sender="agent/1", round=1, theta=T(init.theta0(1)), W=T(init.W0)),
-        keys.batch: pr.Batch(run=run, sender="env", round=1, s=T(zi(c, n)), a=T(zi(c, n)), s2=T(zi(c, n)),
-                             a2=T(zi(c, n)), bs=T(zi(b, n)), ba=T(zi(b, n))),
+        keys.batch: path_batch(run, problem.world, zi(c, n), zi(c, n), bs=zi(b, n), ba=zi(b, n), round=1),
         keys.reward(1): pr.Reward(run=run, sender="env", round=1, agent=1, r=T(np.full(c, -0.5))),
         keys.W(2, 1): pr.WMsg(run=run, sender="agent/2", round=1, step=0, W=T(init.W0)),
         keys.report(1): pr.Report(run=run, sender="agent/1", round=1, td_error=0.1, critic_s=0.1,

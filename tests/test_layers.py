@@ -32,7 +32,7 @@ def tree(tmp_path):
 def test_the_contracts_hold():
     got = lint(ROOT)
     assert got.returncode == 0, got.stdout[-3000:]
-    assert "4 kept, 0 broken" in got.stdout
+    assert "6 kept, 0 broken" in got.stdout
 
 
 @pytest.mark.parametrize("module,line,contract", [
@@ -42,6 +42,11 @@ def test_the_contracts_hold():
     ("envserver/sampler.py", "import coordinator.isolation", "never import each other"),
     ("dnpg/wire/routes.py", "import zenoh", "never touch the network"),
     ("dnpg/run/launcher.py", "import dnpg.dashboard.state", "layers"),       # dnpg run starts it as a command
+    ("agent/core.py", "import pettingzoo", "the environment packages only below"),  # an agent and the env
+    ("agent/steps.py", "import dnpg.envs.pettingzoo", "the environment packages only below"),
+    ("coordinator/core.py", "import mpe2", "the environment packages only below"),
+    ("dnpg/model/features.py", "import gymnasium", "the model, the wire and the store never import"),
+    ("dnpg/envs/path.py", "import envserver.core", "layers"),                 # the envs sit below the envserver
 ])
 def test_a_forbidden_import_breaks_its_contract(tree, module, line, contract):
     path = tree / module

@@ -16,7 +16,8 @@ from dnpg.model import networks as nw
 from dnpg.model.features import action_features, features
 from dnpg.model.rng import stream
 from dnpg.model.exact import ExactEvaluator, JointSolver, optimal_J, uniform_J
-from envserver.sampler import monte_carlo_J
+from dnpg.envs.path import PathEnv
+from envserver.sampler import PolicySampler, monte_carlo_J
 from tests.numerics_common import M8, ev11, ev321, moving_thetas, perturbed_thetas, randn, random_valid_actions  # noqa: F401 (fixtures)
 
 
@@ -152,7 +153,8 @@ def test_exact_J_agrees_with_monte_carlo(ev321, moving_thetas):
     """ExactEvaluator.J equals the Monte Carlo return of the same policy: |J_exact - J_mc| < 4 half-widths (4000 episodes)."""
     p, ev = ev321
     J = ev.J(moving_thetas)
-    mc = monte_carlo_J(p.world, p.feature_name, p.init, moving_thetas, stream(0, "test", "mc"), episodes=4000)
+    pol = PolicySampler(p.world, p.feature_name, p.init, moving_thetas)
+    mc = monte_carlo_J(PathEnv(p.world), pol, stream(0, "test", "mc"), episodes=4000)
     assert 0 < mc.half_width < 0.005 and mc.episodes == 4000
     assert abs(J - mc.J) < 4 * mc.half_width, (J, mc)
     assert abs(uniform_J(p.world) - mc.J) > 4 * mc.half_width  # the check can tell policies apart

@@ -13,6 +13,7 @@ from agent import steps
 from dnpg.model import networks as nw
 from dnpg.model.features import action_features, features
 from dnpg.model.rng import stream
+from dnpg.envs.path import PathEnv
 from envserver.sampler import PolicySampler, actor_batch, restart_chain, visitation_states
 from tests import reference as ref
 from tests.numerics_common import M8, ev11, ev321, moving_thetas, randn, random_valid_actions  # noqa: F401 (fixtures)
@@ -84,9 +85,10 @@ def actor_setup(ev321, moving_thetas):
     table = ev.local_policies(moving_thetas).detach()
     pol = PolicySampler(w, p.feature_name, p.init, moving_thetas, table)
     rng_s = stream(0, "test", "actor")
-    s, a = actor_batch(w, pol, 20, rng_s)
+    s, a, _ = actor_batch(PathEnv(w), pol, 20, rng_s)
+    s = w.native(s)
     s0 = np.repeat(w.start[None], 4, 0)  # z_b at zeta too: every robot there has >= 2 actions
-    s, a = np.vstack([s0, s]), np.vstack([pol.act(s0, rng_s), a])
+    s, a = np.vstack([s0, s]), np.vstack([pol.act(s0, w.valid(s0), rng_s), a])
     rng = np.random.default_rng(13)
     W_out = p.init.W0 + 0.5 * randn(rng, *p.init.W0.shape)
     X = features(p.feature_name, w, s, a)
@@ -173,12 +175,14 @@ def test_restart_chain_transitions_follow_the_world(ev321, moving_thetas):
     p, ev = ev321
     w = p.world
     pol = PolicySampler(w, p.feature_name, p.init, moving_thetas, ev.local_policies(moving_thetas).detach())
-    cb = restart_chain(w, pol, 300, stream(0, "test", "chain"))
-    nxt, r = w.step(cb.s, cb.a)  # batched path, independent of the sampler's single-state path
-    assert np.array_equal(cb.s2, nxt) and np.array_equal(cb.r, r)
-    assert (cb.a < w.n_actions[cb.s]).all() and (cb.a >= 0).all() and (cb.a2 < w.n_actions[cb.s2]).all()
-    cont = (cb.s[1:] == cb.s2[:-1]).all(1)
-    restart = (cb.s[1:] == w.start).all(1)
+    cb = restart_chain(PathEnv(w), pol, 300, stream(0, "test", "chain"))
+    S, S2 = w.native(cb.s), w.native(cb.s2)
+    assert np.array_equal(S, cb.s) and not cb.done.any()  # node indices as exact floats; its episodes never end
+    nxt, r = w.step(S, cb.a)  # batched path, independent of the sampler's single-state path
+    assert np.array_equal(S2, nxt) and np.array_equal(cb.r, r)
+    assert (cb.a < w.n_actions[S]).all() and (cb.a >= 0).all() and (cb.a2 < w.n_actions[S2]).all()
+    cont = (S[1:] == S2[:-1]).all(1)
+    restart = (S[1:] == w.start).all(1)
     assert (cont | restart).all()
     keep = cont & ~restart
     assert np.array_equal(cb.a[1:][keep], cb.a2[:-1][keep])
@@ -194,8 +198,9 @@ def test_same_stream_same_draws(ev321, moving_thetas):
 
     def draw(k, sampler=pol):
         rng = stream(0, "env", "round", k)
-        cb = restart_chain(w, sampler, 40, rng)
-        return (cb.s, cb.a, cb.s2, cb.a2, cb.r) + actor_batch(w, sampler, 30, rng)
+        env = PathEnv(w)
+        cb = restart_chain(env, sampler, 40, rng)
+        return (cb.s, cb.a, cb.s2, cb.a2, cb.r, cb.done) + actor_batch(env, sampler, 30, rng)
 
     one, two = draw(3), draw(3)
     assert all(np.array_equal(x, y) for x, y in zip(one, two))
@@ -232,7 +237,9 @@ def test_actor_batch_follows_the_discounted_visitation_measure(ev11, dense):
     nu = np.linalg.solve((np.eye(w.n_states) - w.gamma * P).T, (1 - w.gamma) * zeta)
     assert nu.sum() == pytest.approx(1.0, abs=1e-12) and (nu >= -1e-15).all()
     n = 20000
-    s, a = actor_batch(w, PolicySampler(w, p.feature_name, p.init, thetas, pi), n, stream(0, "test", "nu"))
+    s, a, m = actor_batch(PathEnv(w), PolicySampler(w, p.feature_name, p.init, thetas, pi), n, stream(0, "test", "nu"))
+    s = w.native(s)
+    assert np.array_equal(m, w.valid(s))
     counts = np.bincount(w.state_index(s), minlength=w.n_states)
     stat, df = _chi2(counts, nu)
     assert stat < _chi2_threshold(df), stat
@@ -242,7 +249,7 @@ def test_actor_batch_follows_the_discounted_visitation_measure(ev11, dense):
         q = float((nu * pi[i, :, 1].numpy()).sum())
         assert abs((a[:, i] == 1).mean() - q) < 4 * math.sqrt(q * (1 - q) / n)
     # the plain visitation sampler with the same stream is the state part of actor_batch
-    s2 = visitation_states(w, PolicySampler(w, p.feature_name, p.init, thetas, pi), n, stream(0, "test", "nu"))
+    s2 = visitation_states(PathEnv(w), PolicySampler(w, p.feature_name, p.init, thetas, pi), n, stream(0, "test", "nu"))
     assert np.array_equal(s, s2)
 
 
@@ -259,9 +266,10 @@ def test_restart_chain_is_stationary_at_nu(ev11, dense):
     pol = PolicySampler(w, p.feature_name, p.init, thetas, pi)
     n = 3000
     rng = stream(0, "test", "stationary")
-    chains = [restart_chain(w, pol, 4, rng) for _ in range(n)]
+    env = PathEnv(w)
+    chains = [restart_chain(env, pol, 4, rng) for _ in range(n)]
     for t in (0, 3):
-        counts = np.bincount(w.state_index(np.stack([c.s[t] for c in chains])), minlength=w.n_states)
+        counts = np.bincount(w.state_index(w.native(np.stack([c.s[t] for c in chains]))), minlength=w.n_states)
         stat, df = _chi2(counts, nu)
         assert stat < _chi2_threshold(df), (t, stat)
 

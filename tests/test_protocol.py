@@ -16,6 +16,7 @@ from dnpg.wire.machine import Checkpoint, Publish, Rejected
 from dnpg.model.config import load_scenario
 from dnpg.model.problem import Problem
 from dnpg.run.serial import run_serial
+from tests.numerics_common import path_batch
 
 RUN = "t-run"
 
@@ -191,8 +192,7 @@ def test_agent_core_emits_exact_messages(problem):
     out = core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, 7))), 0.0)
     assert [(o.key, type(o.msg).__name__) for o in out] == [(core.keys.theta(1), "Theta")]
     z = np.zeros((3, 6), dtype=np.int64)
-    batch = pr.Batch(run=RUN, sender="env", round=0, s=pr.Tensor.of(z), a=pr.Tensor.of(z), s2=pr.Tensor.of(z),
-                     a2=pr.Tensor.of(z), bs=pr.Tensor.of(z), ba=pr.Tensor.of(z))
+    batch = path_batch(RUN, problem.world, z, z)
     assert core.handle(batch, 0.1) == []
     out = core.handle(pr.Reward(run=RUN, sender="env", round=0, agent=1, r=pr.Tensor.of(-0.5 * np.ones(3))), 0.2)
     assert [(o.key, o.msg.step) for o in out] == [(core.keys.W(1, 0), 0)]  # step 0: matching {1-2}, phase 0
@@ -225,7 +225,7 @@ def test_give_up_mixes_without_missing_neighbour(problem):
     core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, 7))), 0.0)
     z = np.zeros((3, 6), dtype=np.int64)
     T = pr.Tensor.of
-    core.handle(pr.Batch(run=RUN, sender="env", round=0, s=T(z), a=T(z), s2=T(z), a2=T(z), bs=T(z), ba=T(z)), 1.0)
+    core.handle(path_batch(RUN, problem.world, z, z), 1.0)
     core.handle(pr.Reward(run=RUN, sender="env", round=0, agent=1, r=T(-0.5 * np.ones(3))), 1.0)
     assert core.handle(Tick(), 1.0 + timeout) == []  # not yet: the deadline is step 0's start + timeout
     out = core.handle(Tick(), 1.0 + timeout + 0.01)
@@ -253,8 +253,7 @@ def test_agent_core_rejects_misfits(problem):
     assert rejected(core.handle(W(round=0, step=1, W=T(problem.init.W0)), 0)) == ["phase"]  # 2 mixes with 1 at step 0
     assert rejected(core.handle(W(sender="agent/4", round=0, step=0, W=T(problem.init.W0)), 0)) == ["sender"]
     bad = np.full((3, 6), 7, dtype=np.int64)  # node 7 does not exist
-    assert rejected(core.handle(pr.Batch(run=RUN, sender="env", round=0, s=T(bad), a=T(bad), s2=T(bad), a2=T(bad),
-                                         bs=T(bad), ba=T(bad)), 0)) == ["range"]
+    assert rejected(core.handle(path_batch(RUN, problem.world, bad, bad), 0)) == ["range"]
     assert rejected(core.handle(pr.Reward(run=RUN, sender="env", round=0, agent=1, r=T(np.zeros(4))), 0)) == ["shape"]
     assert core.rejected == {"shape": 2, "window": 2, "range": 1, "phase": 1, "sender": 1}
     assert core.inbox == {} and core.r.batch is None and core.r.reward is None
@@ -271,6 +270,5 @@ def test_agent_core_rejects_a_batch_with_a_robot_where_it_cannot_be():
     far[:, 0] = p.scenario.env.nodes.index("c2")
     assert not w.reachable_mask[0, far[0, 0]]
     zero = np.zeros_like(far)  # "stay" is valid everywhere
-    assert rejected(core.handle(pr.Batch(run=RUN, sender="env", round=0, s=T(far), a=T(zero), s2=T(far), a2=T(zero),
-                                         bs=T(far), ba=T(zero)), 0.0)) == ["range"]
+    assert rejected(core.handle(path_batch(RUN, w, far, zero), 0.0)) == ["range"]
     assert core.rejected == {"range": 1} and core.r.batch is None

@@ -7,10 +7,11 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal, Union
 
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationError, field_validator,
+                      model_validator)
 
 from dnpg.errors import UserError
 from dnpg.tomlfile import read_toml
@@ -21,8 +22,9 @@ class _Section(BaseModel):
 
 
 class EnvConfig(_Section):
-    """The path network (the paper, Section VI-A). Exactly these keys."""
+    """The path network (the paper, Section VI-A), ``kind = "path"`` (the default). Exactly these keys."""
 
+    kind: Literal["path"] = Field("path", description='the environment: "path" (this network) or "pettingzoo"')
     nodes: list[str] = Field(description="node names of the directed acyclic path network")
     edges: list[tuple[str, str]] = Field(
         description="directed edges [from, to]; a node's outgoing edges in this order are its actions 1..k (0 = stay)")
@@ -97,6 +99,74 @@ class EnvConfig(_Section):
     @property
     def n_agents(self) -> int:
         return len(self.starts)
+
+
+class EnvSpec(_Section):
+    """What every process needs to know of a PettingZoo env without importing it: sizes and the feature scaling.
+    Computed by dnpg (``dnpg.envs.probe``: a seeded probe of the env) and written into the run's config.toml."""
+
+    agents: list[str] = Field(description="the env's possible_agents, in order: agent i is agents[i-1]")
+    n_actions: list[int] = Field(description="Discrete action count of every agent")
+    state_dim: int = Field(ge=1, description="length of the global state vector")
+    masks: bool = Field(False, description="the env gives action masks (infos or observations 'action_mask')")
+    center: list[float] = Field(description="per coordinate of the state: its mean under the probe")
+    scale: list[float] = Field(description="per coordinate of the state: its spread under the probe (> 0)")
+    reward_scale: float = Field(1.0, gt=0, description="max |r| seen by the probe (1 if none): rewards reach the "
+                                "agents divided by it")
+    probe: dict[str, int] = Field(default_factory=dict, description="how the probe ran (episodes, steps, seed)")
+
+    @model_validator(mode="after")
+    def _sizes(self) -> "EnvSpec":
+        if not self.agents or len(self.n_actions) != len(self.agents):
+            raise ValueError("spec: one action count per agent")
+        if any(k < 1 for k in self.n_actions):
+            raise ValueError("spec: every agent needs at least one action")
+        if len(self.center) != self.state_dim or len(self.scale) != self.state_dim:
+            raise ValueError("spec: center and scale need state_dim entries")
+        if not all(v > 0 and v < float("inf") for v in self.scale):
+            raise ValueError("spec: every scale must be positive and finite")
+        return self
+
+
+class PettingZooConfig(_Section):
+    """A PettingZoo ``ParallelEnv`` with discrete actions (docs/environments.md), ``kind = "pettingzoo"``."""
+
+    kind: Literal["pettingzoo"] = Field(description='"pettingzoo"')
+    factory: str = Field(description='"module:callable" (importable from PYTHONPATH) returning a ParallelEnv')
+    kwargs: dict[str, Any] = Field(default_factory=dict, description="keyword arguments of the factory")
+    gamma: float = Field(0.9, description="discount factor, in (0, 1)")
+    state: Literal["state", "observations"] | None = Field(
+        None, description='the global state: "state" (the env\'s state(); the default where it has one) or '
+                          '"observations" (the agents\' observations concatenated)')
+    spec: EnvSpec | None = Field(None, description="written by dnpg (the probe's result): not for the user to set")
+
+    @field_validator("gamma")
+    @classmethod
+    def _gamma(cls, v: float) -> float:
+        return EnvConfig._gamma(v)
+
+    @field_validator("factory")
+    @classmethod
+    def _factory(cls, v: str) -> str:
+        mod, _, fn = v.partition(":")
+        if not mod or not fn or not all(p.isidentifier() for p in mod.split(".") + fn.split(".")):
+            raise ValueError(f'factory {v!r}: expected "module:callable", e.g. "mpe2.simple_spread_v4:parallel_env"')
+        return v
+
+    @property
+    def n_agents(self) -> int:
+        if self.spec is None:
+            raise ValueError("the env spec is not known yet (dnpg probes the env first)")
+        return len(self.spec.agents)
+
+
+def _env_kind(v: Any) -> str:
+    return v.get("kind", "path") if isinstance(v, dict) else getattr(v, "kind", "path")
+
+
+AnyEnv = Annotated[Union[Annotated[EnvConfig, Tag("path")], Annotated[PettingZooConfig, Tag("pettingzoo")]],
+                   Discriminator(_env_kind, custom_error_type="env_kind",
+                                 custom_error_message='kind must be "path" or "pettingzoo"')]
 
 
 class ModelConfig(_Section):
@@ -211,7 +281,7 @@ class Fault(_Section):
 
 
 class Scenario(_Section):
-    env: EnvConfig
+    env: AnyEnv
     model: ModelConfig = Field(default_factory=ModelConfig)
     critic: CriticConfig = Field(default_factory=CriticConfig)
     actor: ActorConfig = Field(default_factory=ActorConfig)
@@ -225,6 +295,8 @@ class Scenario(_Section):
 
     @model_validator(mode="after")
     def _cross(self) -> "Scenario":
+        if self.env.kind == "pettingzoo" and self.env.spec is None:
+            return self  # N is known once the env is probed (dnpg.envs.resolve), then checked again
         n = self.env.n_agents
         for i in self.topology.isolate:
             if not 1 <= i <= n:
@@ -246,7 +318,10 @@ class Scenario(_Section):
 
 def _format_error(err: ValidationError, source: str) -> str:
     e = err.errors()[0]
-    loc = ".".join(str(x) for x in e["loc"] if not isinstance(x, int) or True)
+    loc = [str(x) for x in e["loc"]]
+    if loc[:1] == ["env"] and loc[1:2] in (["path"], ["pettingzoo"]):
+        loc = loc[:1] + loc[2:]  # the env's kind is the tag of a union, not a key of the file
+    loc = ".".join(loc)
     msg = e["msg"].removeprefix("Value error, ")
     return f"{source}: {loc + ': ' if loc else ''}{msg}"
 

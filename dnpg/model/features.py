@@ -1,7 +1,9 @@
 """Feature maps x_i = phi_i(s, a_i) with ||x_i||_2 = 1 (Section IV-A). Pluggable by name.
 
-A feature map takes joint states (B, N) and joint actions (B, N) (ints) and returns the
-float64 features of every robot, (B, N, d): row j is x_j = phi_j(s, a_j).
+A feature map takes joint states and joint actions (B, N) (ints) and returns the float64 features of every agent,
+(B, N, d): row j is x_j = phi_j(s, a_j). The states are the world's own form (``world.native``): the path network's
+(B, N) node indices, or the (B, D) float vectors of any other env (``dnpg.model.env.VectorWorld``). Every map is
+numpy elementwise arithmetic and ``.sum()``: no BLAS kernel, so the same bits on every CPU.
 """
 from __future__ import annotations
 
@@ -9,6 +11,8 @@ from typing import Callable, Protocol
 
 import numpy as np
 import torch
+
+from dnpg.model.env import VectorWorld
 
 
 class World(Protocol):
@@ -19,17 +23,23 @@ class World(Protocol):
 
 FeatureMap = Callable[[World, np.ndarray, np.ndarray], np.ndarray]
 _REGISTRY: dict[str, tuple[FeatureMap, Callable[[World], int]]] = {}
+_KIND: dict[str, str] = {}  # feature map -> the kind of world it reads: "path" (node indices) or "vector"
 
 
-def register(name: str, dim: Callable[[World], int]):
+def register(name: str, dim: Callable[[World], int], kind: str = "path"):
     def deco(fn: FeatureMap) -> FeatureMap:
         _REGISTRY[name] = (fn, dim)
+        _KIND[name] = kind
         return fn
     return deco
 
 
-def names() -> list[str]:
-    return sorted(_REGISTRY)
+def names(kind: str | None = None) -> list[str]:
+    return sorted(n for n in _REGISTRY if kind is None or _KIND[n] == kind)
+
+
+def kind_of(world) -> str:
+    return "vector" if isinstance(world, VectorWorld) else "path"
 
 
 def feature_dim(name: str, world: World) -> int:
@@ -105,6 +115,38 @@ def onehot_centered(world: World, states: np.ndarray, actions: np.ndarray) -> np
     return x.reshape(b, n, n_pairs * a_max)
 
 
+def _vector_codes(world: VectorWorld) -> np.ndarray:
+    """(N, A_max, A_max): agent j's zero-sum unit code of action a, c_j(a) = e_a - mean of e_0..e_{A_j-1}, unit norm
+    (e_0 for an agent with one action). Cached on the world (it is immutable)."""
+    got = world.__dict__.get("_vector_codes")
+    if got is None:
+        A = world.a_max
+        got = np.zeros((world.n_agents, A, A))
+        for j, k in enumerate(world.n_actions_agent.tolist()):
+            if k == 1:
+                got[j, :, 0] = 1.0
+                continue
+            got[j, :, :k] = -1.0 / k
+            got[j] += np.eye(A)
+            got[j] /= np.sqrt((got[j] * got[j]).sum(-1, keepdims=True))
+        world.__dict__["_vector_codes"] = got
+    return got
+
+
+@register("vector-centered", dim=lambda w: (w.state_dim + 1) * w.a_max, kind="vector")
+def vector_centered(world: VectorWorld, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """u(s) (x) c_j(a_j): u = [(s - center) / scale, 1] scaled to unit norm (the spec's per-coordinate centre and
+    spread, from the env's probe; the constant 1 lets a neuron act on the action alone), times agent j's zero-sum unit
+    code c_j of its action (the idea of ``onehot-centered``: the pre-activations of a neuron over an agent's actions sum
+    to zero, so every neuron is active for some action of every state). Dimension (D + 1) A_max."""
+    b, n, A = states.shape[0], world.n_agents, world.a_max
+    u = np.ones((b, world.state_dim + 1))
+    u[:, :-1] = (states - world.center) / world.scale
+    u /= np.sqrt((u * u).sum(-1, keepdims=True))
+    c = _vector_codes(world)[np.arange(n)[None, :], actions]  # (B, N, A)
+    return (u[:, None, :, None] * c[:, :, None, :]).reshape(b, n, (world.state_dim + 1) * A)
+
+
 AUTO = "auto"
 AUTO_MAX_W_FLOATS = 2 ** 17  # 1 MiB of float64: the largest critic parameter W_i for which "auto" is onehot-centered
 
@@ -113,9 +155,12 @@ def resolve(name: str, world: World, m: int) -> str:
     """The feature map a scenario's ``model.features`` names; ``"auto"`` is decided from the world's size:
     ``onehot-centered`` while its critic parameter W_i (N x m x d floats) is at most ``AUTO_MAX_W_FLOATS``
     (1 MiB), else ``onehot``, whose d = N|V| + A_max grows slower (the 48-robot runs of bench/scale.py
-    only fit with it)."""
+    only fit with it). A world whose state is a float vector (any env but the path network) gets
+    ``vector-centered``."""
     if name != AUTO:
         return name
+    if kind_of(world) == "vector":
+        return "vector-centered"
     return "onehot-centered" if world.n_agents * m * feature_dim("onehot-centered", world) <= AUTO_MAX_W_FLOATS \
         else "onehot"
 
@@ -126,12 +171,12 @@ def features(name: str, world: World, states: np.ndarray, actions: np.ndarray) -
         fn = _REGISTRY[name][0]
     except KeyError:
         raise ValueError(f"unknown feature map {name!r} (known: {', '.join(names())})") from None
-    return torch.from_numpy(np.ascontiguousarray(fn(world, np.asarray(states), np.asarray(actions))))
+    return torch.from_numpy(np.ascontiguousarray(fn(world, world.native(states), np.asarray(actions))))
 
 
 def action_features(name: str, world: World, states: np.ndarray) -> torch.Tensor:
     """(B, N, A_max, d): x_j(s_b, a') for every robot j and every local action a' (actor, baseline)."""
-    b, n = states.shape
+    b, n = states.shape[0], world.n_agents
     s = np.repeat(states, world.a_max, axis=0)  # (B*A, N)
     a = np.tile(np.arange(world.a_max), b)[:, None].repeat(n, 1)
     x = features(name, world, s, a)  # (B*A, N, d)

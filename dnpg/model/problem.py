@@ -6,7 +6,8 @@ from functools import cached_property
 
 from dnpg.model import networks as nw
 from dnpg.model.config import Scenario
-from dnpg.model.features import AUTO, feature_dim, names, resolve
+from dnpg.model.env import VectorWorld
+from dnpg.model.features import AUTO, feature_dim, kind_of, names, resolve
 from dnpg.errors import UserError
 from dnpg.model.rng import stream
 from dnpg.model.world import PathNetwork
@@ -17,8 +18,14 @@ class Problem:
     scenario: Scenario
 
     @cached_property
-    def world(self) -> PathNetwork:
-        return PathNetwork(self.scenario.env)
+    def world(self) -> PathNetwork | VectorWorld:
+        """The path network, or an env's sizes and feature scaling (its spec: ``[env] kind = "pettingzoo"``)."""
+        env = self.scenario.env
+        if env.kind == "path":
+            return PathNetwork(env)
+        if env.spec is None:
+            raise UserError("[env] kind = \"pettingzoo\": the env has not been probed (dnpg.envs.resolve)")
+        return VectorWorld.of(env.spec, env.gamma)
 
     @property
     def n(self) -> int:
@@ -28,8 +35,12 @@ class Problem:
     def feature_name(self) -> str:
         """The feature map in use: ``model.features``, with ``"auto"`` resolved from the world's size."""
         name = self.scenario.model.features
-        if name != AUTO and name not in names():
-            raise UserError(f"model.features: unknown feature map {name!r} (known: {AUTO}, {', '.join(names())})")
+        kind = kind_of(self.world)
+        if name != AUTO and name not in names(kind):
+            known = f"{AUTO}, {', '.join(names(kind))}"
+            if name in names():
+                raise UserError(f"model.features: {name!r} is not a feature map of {kind} states (known: {known})")
+            raise UserError(f"model.features: unknown feature map {name!r} (known: {known})")
         return resolve(name, self.world, self.scenario.model.m)
 
     @cached_property

@@ -53,6 +53,15 @@ class PathNetwork:
     def gamma(self) -> float:
         return self.cfg.gamma
 
+    @property
+    def state_dim(self) -> int:
+        """The global state as the protocol's float vector (dnpg.model.env): the robots' node indices."""
+        return self.n_agents
+
+    def native(self, states: np.ndarray) -> np.ndarray:
+        """States as the path's code reads them: node indices, int64 (the wire's float64 vector holds them exactly)."""
+        return np.asarray(states).astype(np.int64, copy=False)
+
     @cached_property
     def dest(self) -> int:
         return self.cfg.nodes.index(self.cfg.destination)

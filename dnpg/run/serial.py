@@ -14,6 +14,7 @@ from pathlib import Path
 import torch
 
 from agent.core import AgentCore
+from dnpg.errors import UserError
 from coordinator.core import CoordCore
 from dnpg.store.summary import build_summary
 from dnpg.wire import protocol as pr
@@ -64,6 +65,8 @@ def run_serial(problem: Problem, out: str | Path, run: str | None = None, progre
                 execute(core.handle(ins.event, clock()), core)
             elif type(ins) is Finished and ins.result:  # the coordinator's: row K-1 and J(theta(K)) are in
                 result.update(ins.result)
+            elif type(ins) is Finished and ins.code:  # the envserver's env failed: one line, exit 2 (rows so far kept)
+                raise UserError(ins.reason)
 
     def connect(core) -> None:
         def handler(key: str, payload) -> None:

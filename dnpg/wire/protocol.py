@@ -153,14 +153,19 @@ class Theta(Header):
 
 
 class Batch(Header):
-    """envserver -> agents: the round's critic transitions (z, z') and actor batch z_b (no rewards)."""
+    """envserver -> agents: the round's critic transitions (z, z') and actor batch z_b (no rewards). States are the
+    env's global state vectors, float64 (T, D) (the path network: the robots' node indices); actions int64 (T, N);
+    ``done`` (T_c,) int64 1 where the episode ended with that transition (no bootstrap term); ``bm`` (|B|, N, A_max)
+    int64 1 where agent j may take action a in state bs_b (its action mask)."""
     kind: Literal["batch"] = "batch"
     s: Tensor
     a: Tensor
     s2: Tensor
     a2: Tensor
+    done: Tensor
     bs: Tensor
     ba: Tensor
+    bm: Tensor
 
 
 class Reward(Header):
@@ -342,9 +347,10 @@ def _decode_W(payload: bytes, finite: bool) -> WMsg:
 def message_cap(problem) -> int:
     """The largest payload any message of this problem can need, with generous headroom: anything
     bigger is rejected (reason "size") before msgpack sees it."""
-    sc, n = problem.scenario, problem.n
+    sc, n, D, A = problem.scenario, problem.n, problem.world.state_dim, problem.world.a_max
     W = problem.init.W0.numel()
-    floats = max(W + W // n, 4 * sc.critic.T_c * n + 2 * sc.actor.batch * n, sc.critic.T_c, 3 * n)
+    batch = sc.critic.T_c * (2 * D + 2 * n + 1) + sc.actor.batch * (D + n + n * A)
+    floats = max(W + W // n, batch, sc.critic.T_c, 3 * n)
     return 2 * 8 * floats + 64 * 1024
 
 
