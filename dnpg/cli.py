@@ -17,9 +17,10 @@ SetOpt = typer.Option(None, "--set", help="override a scenario value: section.ke
 
 
 def _problem(scenario: Path, overrides: list[str] | None):
+    from dnpg.envs.probe import resolve
     from dnpg.model.config import load_scenario
     from dnpg.model.problem import Problem
-    p = Problem(load_scenario(scenario, overrides or []))
+    p = Problem(resolve(load_scenario(scenario, overrides or []), in_process=True))  # a PettingZoo env: probed here
     _ = p.d, p.schedule  # validate features and topology now: errors are one line
     return p
 
@@ -63,6 +64,8 @@ def optimum(scenario: Path, as_json: bool = typer.Option(False, "--json", help="
     from dnpg.model.exact import optimal_J, uniform_J
     problem = _problem(scenario, set_)
     w = problem.world
+    if problem.scenario.env.kind != "path":
+        raise UserError(f"{scenario}: not a path network: no exact optimum (J is a Monte Carlo estimate)")
     if not w.enumerable:
         raise UserError(f"{scenario}: {w.n_states} joint states are too many to enumerate; no exact optimum")
     res = {"states": w.n_states, "J_uniform": uniform_J(w), "J_star": optimal_J(w)}

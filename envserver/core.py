@@ -37,6 +37,16 @@ class Evaluate:
     final: bool = False  # round k is the last (always evaluated, with its gradient)
 
 
+def eval_rule(train, exact: bool, mc_episodes: int, k: int, final: bool) -> tuple[int, int]:
+    """(every, episodes): J every ``train.eval_every`` rounds, by default every round where J is exact and every
+    max(1, K // 10) rounds for a Monte Carlo J, whose rounds between the first and the last then get a quarter of the
+    episodes (at least 100): an evaluation of a PettingZoo env costs its episodes' steps (docs/environments.md)."""
+    if train.eval_every is not None or exact:
+        return train.eval_every or 1, mc_episodes
+    full = final or k == 0
+    return max(1, train.rounds // 10), mc_episodes if full else min(mc_episodes, max(100, mc_episodes // 4))
+
+
 class EnvCore(CoreBase):
     def __init__(self, problem: Problem, run: str, mc_episodes: int | None = None, env=None):
         super().__init__(run, "env")
@@ -200,7 +210,8 @@ class EnvCore(CoreBase):
     def evaluate(self, k: int, thetas: torch.Tensor, Ws: torch.Tensor, final: bool) -> Publish:
         cons = float(((Ws - Ws.mean(0)) ** 2).flatten(1).sum(1).mean().sqrt())
         sc = self.p.scenario
-        if k % sc.train.eval_every and not final:  # not an evaluation round: no J
+        every, episodes = eval_rule(sc.train, self.evaluator is not None, self.mc_episodes, k, final)
+        if k % every and not final:  # not an evaluation round: no J
             return self._publish(self.keys.eval, pr.Eval, round=k, J=None, consensus_error=cons)
         if self.evaluator is not None:
             if k % sc.train.grad_every == 0 or final:
@@ -213,7 +224,7 @@ class EnvCore(CoreBase):
             return self._publish(self.keys.eval, pr.Eval, round=k, J=J, grad_norm=grad_norm,
                                  consensus_error=cons, forward_prob=fwd, J_star=J_star)
         pol = PolicySampler(self.p.world, self.p.feature_name, self.p.init, thetas)
-        mc = monte_carlo_J(self.env, pol, stream(sc.train.seed, "env", "mc", k), episodes=self.mc_episodes)
+        mc = monte_carlo_J(self.env, pol, stream(sc.train.seed, "env", "mc", k), episodes=episodes)
         return self._publish(self.keys.eval, pr.Eval, round=k, J=mc.J, J_half_width=mc.half_width,
                              consensus_error=cons)
 

@@ -60,26 +60,32 @@ def draw(cdf: np.ndarray, masks: np.ndarray, rng: np.random.Generator) -> np.nda
     return np.minimum(a, cdf.shape[-1] - 1 - np.argmax(masks[..., ::-1], -1))
 
 
-def visitation_states(env: Env, pol, count: int, rng: np.random.Generator) -> np.ndarray:
-    """``count`` exact draws of s ~ nu_pi in lanes 0..count-1: T ~ Geometric(1-gamma) on {0,1,..}, s_T of a rollout
-    from zeta (env.reset). An episode that ends within its first T steps is redrawn (new T, new episode): the draw is
-    then exact for the discounted visitation measure of the episodic task, normalised (docs/environments.md). Every
-    lane is left at its s_T (the restart chain goes on from lane 0)."""
-    lanes = np.arange(count)
-    left = rng.geometric(1.0 - env.gamma, size=count) - 1
-    env.reset(lanes, rng)
-    while True:
-        go = np.flatnonzero(left > 0)
-        if not len(go):
-            break
-        a = pol.act(env.states(go), env.masks(go), rng)
-        ended = env.step(go, a).ended
-        left[go] -= 1
-        if ended.any():  # s_T must be a state of the episode before its end: draw this lane again
-            cut = go[ended]
-            left[cut] = rng.geometric(1.0 - env.gamma, size=len(cut)) - 1
-            env.reset(cut, rng)
-    return env.states(lanes)
+def visitation_states(env: Env, pol, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` exact draws of s ~ nu_pi and their masks: T ~ Geometric(1-gamma) on {0,1,..}, s_T of a rollout from
+    zeta (env.reset). An episode that ends within its first T steps is redrawn (new T, new episode): the draw is then
+    exact for the discounted visitation measure of the episodic task, normalised (docs/environments.md). In waves of
+    ``env.max_lanes`` lanes (the path network: one); the lanes of the last wave are left at their s_T (the restart
+    chain goes on from lane 0 of a draw of one)."""
+    wave = count if env.max_lanes is None else max(1, min(count, env.max_lanes))
+    states, masks = [], []
+    for lo in range(0, count, wave):
+        lanes = np.arange(min(wave, count - lo))
+        left = rng.geometric(1.0 - env.gamma, size=len(lanes)) - 1
+        env.reset(lanes, rng)
+        while True:
+            go = np.flatnonzero(left > 0)
+            if not len(go):
+                break
+            a = pol.act(env.states(go), env.masks(go), rng)
+            ended = env.step(go, a).ended
+            left[go] -= 1
+            if ended.any():  # s_T must be a state of the episode before its end: draw this lane again
+                cut = go[ended]
+                left[cut] = rng.geometric(1.0 - env.gamma, size=len(cut)) - 1
+                env.reset(cut, rng)
+        states.append(env.states(lanes))
+        masks.append(env.masks(lanes))
+    return (states[0], masks[0]) if len(states) == 1 else (np.concatenate(states), np.concatenate(masks))
 
 
 @dataclass(frozen=True)
@@ -99,8 +105,8 @@ def restart_chain(env: Env, pol, T_c: int, rng: np.random.Generator) -> CriticBa
     out = {k: np.empty((T_c, env.state_dim)) for k in ("s", "s2")} | \
         {k: np.empty((T_c, n), dtype=np.int64) for k in ("a", "a2")}
     r_all, done = np.empty((T_c, n)), np.zeros(T_c, dtype=bool)
-    s = visitation_states(env, pol, 1, rng)
-    a = pol.act(s, env.masks(lane), rng)
+    s, m = visitation_states(env, pol, 1, rng)
+    a = pol.act(s, m, rng)
     for t in range(T_c):
         step = env.step(lane, a)
         s2, ended = env.states(lane), bool(step.ended[0])
@@ -118,8 +124,7 @@ def restart_chain(env: Env, pol, T_c: int, rng: np.random.Generator) -> CriticBa
 
 def actor_batch(env: Env, pol, size: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """|B| draws z_b = (s_b, a_b) from the state-action visitation measure sigma_k, and the masks of the s_b."""
-    s = visitation_states(env, pol, size, rng)
-    m = env.masks(np.arange(size))
+    s, m = visitation_states(env, pol, size, rng)
     return s, pol.act(s, m, rng), m
 
 

@@ -249,8 +249,8 @@ def test_actor_batch_follows_the_discounted_visitation_measure(ev11, dense):
         q = float((nu * pi[i, :, 1].numpy()).sum())
         assert abs((a[:, i] == 1).mean() - q) < 4 * math.sqrt(q * (1 - q) / n)
     # the plain visitation sampler with the same stream is the state part of actor_batch
-    s2 = visitation_states(PathEnv(w), PolicySampler(w, p.feature_name, p.init, thetas, pi), n, stream(0, "test", "nu"))
-    assert np.array_equal(s, s2)
+    s2, m2 = visitation_states(PathEnv(w), PolicySampler(w, p.feature_name, p.init, thetas, pi), n, stream(0, "test", "nu"))
+    assert np.array_equal(s, s2) and np.array_equal(m, m2)
 
 
 def test_restart_chain_is_stationary_at_nu(ev11, dense):

@@ -238,7 +238,11 @@ class RunView:
                 ps = pid_state(p["pid"])
                 services[p["role"]] = "up" if ps not in (None, "Z", "X") else "down"
         durations = [r["round_s"] for r in self.rows[-50:] if r.get("round_s")]
+        ev = next((r for r in reversed(self.rows) if r.get("J") is not None), None)
         return {
+            # the last J with its 95% Monte Carlo half-width (0: exact): what the page shows where there is no J*
+            "last_eval": {"round": ev["round"], "J": ev["J"], "half_width": ev.get("J_half_width") or 0.0}
+            if ev else None,
             "run": self.run, "scenario": self.name, "n": self.n, "T_c": self.T_c, "status": st,
             "finished": self.finished(), "controls": self.controls and not self.finished(),
             "agents": agents, "live_count": sum(1 for a in agents if a["state"] in ("live", "isolated")),

@@ -228,11 +228,16 @@ class TopologyConfig(_Section):
 
 
 class TrainConfig(_Section):
+    """Rounds, seed and the evaluation cadence (docs/environments.md: the cost of a Monte Carlo J)."""
+
     rounds: int = Field(1000, ge=0, description="K, rounds of Algorithm 1")
     seed: int = Field(0, ge=0, description="seed of every RNG stream (init, samplers)")
-    eval_every: int = Field(1, ge=1, description="evaluate J exactly every this many rounds (always the last)")
+    eval_every: int | None = Field(None, ge=1, description="evaluate J every this many rounds (always the first and "
+                                   "the last); default: 1 where J is exact, K // 10 for a Monte Carlo J")
     grad_every: int = Field(10, ge=1, description="also compute ||grad J|| exactly every this many rounds (and the last)")
-    mc_episodes: int = Field(2000, ge=2, description="Monte Carlo episodes per J estimate (worlds too large to enumerate)")
+    mc_episodes: int = Field(2000, ge=2, description="Monte Carlo episodes per J estimate (worlds too large to "
+                             "enumerate); with the default eval_every, the rounds between the first and the last get "
+                             "a quarter of them (at least 100)")
 
 
 class BaselineConfig(_Section):

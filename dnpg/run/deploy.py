@@ -49,7 +49,8 @@ def prepare(scenario: Path, out: Path, router: str, overrides: list[str], run: s
     for name in names or []:
         if not re.fullmatch(r"[A-Za-z0-9_.:-]{1,253}", name):
             raise UserError(f"--tls-name {name!r}: a host name or an IP address")
-    problem = Problem(load_scenario(scenario, overrides))
+    from dnpg.envs.probe import resolve
+    problem = Problem(resolve(load_scenario(scenario, overrides)))  # a PettingZoo env's spec: into config.toml
     _ = problem.d, problem.schedule
     rd = RunDir(out).create(problem.scenario)
     for stale in ("summary.json", "status.json", "metrics.jsonl"):

@@ -44,7 +44,9 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
         raise UserError("--tls needs the run's users and their certificates: not with --no-auth")
     if listen is not None:
         check_endpoints([listen], tls, "--listen")
-    problem = Problem(load_scenario(scenario, overrides))
+    from dnpg.envs.probe import resolve
+    # a PettingZoo env is probed in a child process: this one (the template of every role) never imports it
+    problem = Problem(resolve(load_scenario(scenario, overrides)))
     _ = problem.d, problem.schedule
     sc = problem.scenario
     run = f"run-{uuid.uuid4().hex[:8]}"

@@ -92,6 +92,15 @@ def stop_children(children: list[Child], grace: float = 3.0) -> None:
             c.proc.wait(2)
 
 
+def last_error(log_path: Path) -> str:
+    """The one line a process that exited with status 2 left in its log ("error: ...")."""
+    try:
+        lines = [ln for ln in log_path.read_text(errors="replace").splitlines() if ln.startswith("error: ")]
+    except OSError:
+        lines = []
+    return lines[-1].removeprefix("error: ") if lines else "exited with status 2"
+
+
 def exit_status(code: int) -> str:
     if code < 0:
         try:
@@ -163,6 +172,12 @@ class Supervisor:
             if c.proc.poll() is None or c.reported or (finished and c.proc.returncode == 0):
                 continue
             c.reported, c.died_at = True, now
+            if c.role == "envserver" and c.proc.returncode == 2 and c is self.current(c.key) and not finished:
+                # its env failed (NaN in a state, an env that does not match its spec, ...): a restart would fail
+                # the same way, so the run stops here; finished rounds and every checkpoint stay as they are
+                self._event("exited", c.key, pid=c.proc.pid, status=c.proc.returncode)
+                raise UserError(f"envserver: {last_error(c.log_path)}; run stopped in round {self.k} "
+                                f"(log: {c.log_path})")
             if c is self.current(c.key):
                 self.say(f"dnpg run: {c.name} (pid {c.proc.pid}) exited with status {exit_status(c.proc.returncode)} "
                          f"in round {self.k}; the run goes on (log: {c.log_path})")

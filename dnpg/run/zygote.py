@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Callable
 
 FORK_ENV = "DNPG_FORK"
+ENV_PACKAGES = ("pettingzoo", "gymnasium", "mpe2", "dnpg.envs.pettingzoo")  # never in the template (agents fork from it)
 _command: Callable[[list[str]], int] | None = None  # runs one dnpg command in a child: set by dnpg.cli
 
 
@@ -106,6 +107,9 @@ def fork_role(role: str, args: list[str], log_path: Path, env: dict[str, str]) -
     """Fork a child that runs ``dnpg ROLE ARGS`` with stdout and stderr appended to ``log_path``, in its own session."""
     if "zenoh" in sys.modules:
         raise RuntimeError("dnpg run imported zenoh: it must not fork (start children with subprocess)")
+    loaded = [m for m in ENV_PACKAGES if m in sys.modules]
+    if loaded:  # the agents would inherit them: only the envserver builds the env (dnpg.envs)
+        raise RuntimeError(f"dnpg run imported {', '.join(loaded)}: the template of every role must not load an env")
     sys.stdout.flush()
     sys.stderr.flush()
     pid = os.fork()

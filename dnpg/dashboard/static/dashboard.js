@@ -28,8 +28,8 @@ function chart(id, series, opts = {}) {
 function makeCharts(n) {
   for (const c of Object.values(charts)) c.destroy();
   charts = {
-    J: chart("chart-J", [{ label: "J", stroke: "#2563eb", width: 2 }, { label: "J*", stroke: "#111827", dash: [6, 4] },
-      { label: "J - MC 95%", stroke: "#93c5fd" }, { label: "J + MC 95%", stroke: "#93c5fd" }]),
+    J: chart("chart-J", [{ label: "J", stroke: "#2563eb", width: 2, spanGaps: true }, { label: "J*", stroke: "#111827", dash: [6, 4] },
+      { label: "J - MC 95%", stroke: "#93c5fd", spanGaps: true }, { label: "J + MC 95%", stroke: "#93c5fd", spanGaps: true }]),
     cons: chart("chart-cons", [{ label: "consensus error", stroke: "#7c3aed" }], { log: true }),
     td: chart("chart-td", [{ label: "TD error", stroke: "#059669" }], { log: true }),
     grad: chart("chart-grad", [{ label: "grad norm", stroke: "#d97706", spanGaps: true }], { log: true }),
@@ -168,8 +168,11 @@ function drawHeader() {
   $("round").textContent = S.finished && last ? last.round : (st.round ?? (last ? last.round : "-"));
   $("rounds").textContent = st.rounds ?? (S.summary ? S.summary.rounds : "-");
   $("live-count").textContent = S.live_count; $("n-agents").textContent = S.n;
-  $("last-j").textContent = fmt(st.last_J ?? (last ? last.J : null), 6);
-  $("j-star").textContent = fmt(st.J_star ?? (S.summary ? S.summary.J_star : null), 6);
+  const ev = S.last_eval, star = st.J_star ?? (S.summary ? S.summary.J_star : null);
+  // a Monte Carlo J (no J*: a PettingZoo env, a world too large to enumerate) is shown with its 95% interval
+  $("last-j").textContent = ev && ev.half_width > 0 ? `${fmt(ev.J, 4)} \u00b1 ${fmt(ev.half_width, 4)} (round ${ev.round}, MC 95%)`
+    : fmt(st.last_J ?? (last ? last.J : null), 6);
+  $("j-star").textContent = star === null || star === undefined ? "none (Monte Carlo J)" : fmt(star, 6);
   $("round-s").textContent = S.median_round_s ? (1000 * S.median_round_s).toFixed(0) + " ms" : "-";
   const rs = $("run-state");
   rs.textContent = S.finished ? (S.summary && S.summary.gap !== null ? `finished, gap ${(100 * S.summary.gap).toFixed(2)}%` : "finished") : "running";
