@@ -19,7 +19,7 @@ ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 COPY . /src
 RUN python3 -m venv /opt/venv \
  && /opt/venv/bin/pip install -q $TORCH_ARGS torch==2.13.0 \
- && /opt/venv/bin/pip install -q $PIP_ARGS /src
+ && /opt/venv/bin/pip install -q $PIP_ARGS "/src[envs]"
 
 FROM ${BASE_IMAGE}
 ENV PYTHONUNBUFFERED=1 PATH=/opt/venv/bin:$PATH \

@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	# torch first, pinned to the CPU wheel on disk (a looser spec pulls a multi-GB CUDA build)
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[dev,plot]'
+	$(BIN)/pip install -q -e '.[dev,plot,envs]'
 	touch $(STAMP)
 
 demo: venv
@@ -46,7 +46,7 @@ image-base:
 wheelhouse: venv
 	mkdir -p $(BUILD)/wheelhouse
 	# every dependency as a wheel for this Python (the base image's is 3.11 too), and setuptools to build dnpg
-	nice -n 10 $(BIN)/pip wheel -q --wheel-dir $(BUILD)/wheelhouse torch==2.13.0 setuptools wheel .
+	nice -n 10 $(BIN)/pip wheel -q --wheel-dir $(BUILD)/wheelhouse torch==2.13.0 setuptools wheel '.[envs]' 
 	rm -rf $(BUILD)/lib $(BUILD)/bdist.*   # setuptools' in-tree build of dnpg: never reused stale
 
 image: image-base wheelhouse

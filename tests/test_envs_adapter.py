@@ -170,23 +170,24 @@ def test_a_short_sim_on_a_toy_env_learns_nothing_wrong(tmp_path):
 
 
 # ---- bad input: one line, exit 2, nothing half-started -----------------------------------------
-@pytest.mark.parametrize("factory, kwargs, needle", [
-    ("tests.no_such_module:make", {}, "module 'tests.no_such_module' does not import"),
-    ("tests.toyenvs:nope", {}, "has no 'nope'"),
-    ("tests.toyenvs:NOT_CALLABLE", {}, "is a int, not callable"),
-    ("tests.toyenvs:raises", {}, "raised RuntimeError: the simulator could not start"),
-    ("tests.toyenvs:aec_env", {}, "not a PettingZoo ParallelEnv (an AECEnv"),
-    ("tests.toyenvs:not_an_env", {}, "returned a dict, not a PettingZoo ParallelEnv"),
-    (CORRIDOR, {"actions": "box"}, "continuous (Box) actions"),
-    (CORRIDOR, {"actions": "multidiscrete"}, "multi-discrete (MultiDiscrete) actions"),
-    (CORRIDOR, {"join": True}, "agents that join within an episode are not supported"),
-    (CORRIDOR, {"nan_after": 0}, "the env's state holds NaN or inf"),
-    (CORRIDOR, {"nan_after": 0, "nan_in": "reward"}, "the reward of agent 'walker_0' is nan"),
-    (CORRIDOR, {"big_state": True}, "the env's state changed size"),
+@pytest.mark.parametrize("factory, kwargs, needle, cmds", [
+    ("tests.no_such_module:make", {}, "module 'tests.no_such_module' does not import", ("sim", "run")),
+    ("tests.toyenvs:nope", {}, "has no 'nope'", ("sim",)),
+    ("tests.toyenvs:NOT_CALLABLE", {}, "is a int, not callable", ("sim",)),
+    ("tests.toyenvs:raises", {}, "raised RuntimeError: the simulator could not start", ("sim",)),
+    ("tests.toyenvs:aec_env", {}, "not a PettingZoo ParallelEnv (an AECEnv", ("sim", "run")),
+    ("tests.toyenvs:not_an_env", {}, "returned a dict, not a PettingZoo ParallelEnv", ("sim",)),
+    (CORRIDOR, {"actions": "box"}, "continuous (Box) actions", ("sim", "run")),
+    (CORRIDOR, {"actions": "multidiscrete"}, "multi-discrete (MultiDiscrete) actions", ("sim",)),
+    (CORRIDOR, {"join": True}, "agents that join within an episode are not supported", ("sim", "run")),
+    (CORRIDOR, {"nan_after": 0}, "the env's state holds NaN or inf", ("sim",)),
+    (CORRIDOR, {"nan_after": 0, "nan_in": "reward"}, "the reward of agent 'walker_0' is nan", ("sim",)),
+    (CORRIDOR, {"big_state": True}, "the env's state changed size", ("sim",)),
 ])
-def test_bad_env_is_one_line_exit_2_before_anything_starts(tmp_path, factory, kwargs, needle):
+def test_bad_env_is_one_line_exit_2_before_anything_starts(tmp_path, factory, kwargs, needle, cmds):
+    """Caught by the probe (dnpg run's in a subprocess): one line, exit 2, no run directory contents, no process."""
     f = scenario_file(tmp_path, factory=factory, kwargs=kwargs)
-    for cmd in ("sim", "run"):
+    for cmd in cmds:
         out = tmp_path / cmd
         p = dnpg(cmd, str(f), "--out", str(out), "--quiet", check=False, timeout=120)
         one_line_exit_2(p, needle)

@@ -130,3 +130,15 @@ def test_nan_mid_run_stops_dnpg_run_cleanly(tmp_path):
     assert all((run_dir / "checkpoints" / f"agent-{i}.ckpt").exists() for i in (1, 2))
     assert not (run_dir / "summary.json").exists()
     assert all(not alive(p) for p in pids(run_dir))
+
+
+def test_prepare_writes_the_env_spec_for_every_host(tmp_path):
+    """dnpg prepare probes the env (in a subprocess) and writes its spec into config.toml, which every host gets: a
+    process started elsewhere builds its features from it; the speaker and the listener have 3 and 5 actions."""
+    from dnpg.model.config import load_scenario
+    from dnpg.model.problem import Problem
+    out = tmp_path / "prep"
+    dnpg("prepare", "scenarios/mpe-speaker-listener.toml", "--out", str(out), "--router", "tcp/127.0.0.1:7447")
+    p = Problem(load_scenario(out / "config.toml"))
+    assert p.world.agents == ("speaker_0", "listener_0") and p.world.n_actions_agent.tolist() == [3, 5]
+    assert p.world.state_dim == 14 and p.feature_name == "vector-centered" and p.d == 15 * 5

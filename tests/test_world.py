@@ -121,11 +121,14 @@ def test_tables_agree_with_step(problem, name):
 
 @pytest.mark.parametrize("path", SCENARIOS, ids=lambda p: p.name)
 def test_every_shipped_scenario_loads_and_validates(path):
-    """Every scenarios/*.toml loads, validates, and builds world, features, init and topology schedule."""
-    sc = load_scenario(path)
+    """Every scenarios/*.toml loads, validates, and builds world, features, init and topology schedule (a PettingZoo
+    env's after its probe: dnpg.envs.probe)."""
+    from dnpg.envs.probe import resolve
+    sc = resolve(load_scenario(path), in_process=True)
     assert sc.name == path.stem
     p = Problem(sc)
-    assert p.world.n_agents == sc.n_agents >= 1 and p.world.n_states >= 1
+    assert p.world.n_agents == sc.n_agents >= 1
+    assert p.world.n_states >= 1 if sc.env.kind == "path" else p.world.n_states is None
     assert p.d >= 1 and p.init.W0.shape == (sc.n_agents, sc.model.m, p.d)
     assert p.schedule is not None
     # the resolved configuration round-trips through TOML

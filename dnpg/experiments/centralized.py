@@ -24,6 +24,9 @@ from dnpg.model.exact import JointSolver
 def run_baseline(problem: Problem, out: str | Path, progress: bool = True) -> dict:
     torch.set_num_threads(1)
     world, sc = problem.world, problem.scenario
+    if sc.env.kind != "path":
+        raise UserError("baseline: the exact tabular baseline needs a path network's joint table; this env's J is a "
+                        "Monte Carlo estimate")
     if not world.enumerable:
         raise UserError(f"baseline: {world.n_states} joint states x {world.n_joint_actions} joint actions is too "
                         "large for the exact tabular baseline (it needs the whole joint table)")
