@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from agent import steps
+from agent import checks, steps
 from dnpg.model.features import action_features, features
 from dnpg.model.networks import ball_distance, digest
 from dnpg.model.problem import Problem, agent_neighbours, agent_phase_neighbours
@@ -162,41 +162,7 @@ class AgentCore(CoreBase):
             return "range"  # flags are 0 or 1; every agent may take some action
         if any(not np.isfinite(getattr(msg, f).numpy()).all() for f in ("s", "s2", "bs")):
             return "nonfinite"  # a Tensor from the wire is checked already; this is the in-memory bus's check
-        return self._path_range(msg, done, bm) if self._path else self._vector_range(msg, bm)
-
-    def _path_range(self, msg: pr.Batch, done: np.ndarray, bm: np.ndarray) -> str | None:
-        """The path network: node indices, integral and in range, where the robot can be; valid actions; its episodes
-        never end; the masks are the network's."""
-        n, world = self.p.n, self.p.world
-        if done.any():
-            return "range"
-        for sf, af in (("s", "a"), ("s2", "a2"), ("bs", "ba")):
-            sv, ac = getattr(msg, sf).numpy(), getattr(msg, af).numpy()
-            if sv.min() < 0 or sv.max() >= world.n_nodes or (sv != np.floor(sv)).any():
-                return "range"
-            st = sv.astype(np.int64)
-            if ac.min() < 0 or (ac >= world.n_actions[st]).any():
-                return "range"
-            if not world.reachable_mask[np.arange(n), st].all():
-                return "range"  # a robot where it can never be (no draw of the samplers puts it there)
-            if sf == "bs" and not np.array_equal(bm.astype(bool), world.valid(st)):
-                return "range"
-        return None
-
-    def _vector_range(self, msg: pr.Batch, bm: np.ndarray) -> str | None:
-        """Any other env: every action below its agent's action count, the actor batch's allowed by its mask."""
-        world = self.p.world
-        ok = world.action_range()  # (N, A)
-        for af in ("a", "a2", "ba"):
-            ac = getattr(msg, af).numpy()
-            if ac.min() < 0 or (ac >= world.n_actions_agent).any():
-                return "range"
-        if (bm.astype(bool) & ~ok).any():
-            return "range"  # a mask allows an action the agent does not have
-        ba = msg.ba.numpy()
-        if not np.take_along_axis(bm, ba[..., None], -1).all():
-            return "range"  # an action its mask forbids
-        return None
+        return checks.path_batch(self.p.world, msg, done, bm) if self._path else checks.vector_batch(self.p.world, msg, bm)
 
     def check_reward(self, msg: pr.Reward) -> str | None:
         if msg.r.shape != [self.T_c] or msg.r.dtype != "<f8":
