@@ -127,7 +127,15 @@ def main() -> int:
     extra = [x for s in a.sets for x in ("--set", s)]
     seeds = list(range(a.first_seed, a.first_seed + a.seeds))
     t0 = time.monotonic()
-    ref = references(a.scenario, a.reference_episodes)
+    cached = a.runs / "references.json" if a.runs else None
+    key = {"scenario": str(a.scenario), "episodes": a.reference_episodes}
+    if cached and cached.exists() and json.loads(cached.read_text()).get("key") == key:
+        ref = json.loads(cached.read_text())["references"]
+    else:
+        ref = references(a.scenario, a.reference_episodes)
+        if cached:
+            a.runs.mkdir(parents=True, exist_ok=True)
+            cached.write_text(json.dumps({"key": key, "references": ref}))
     Ju, Js = ref["uniform"]["J"], ref["scripted"]["J"]
     score = lambda J: (J - Ju) / (Js - Ju)  # noqa: E731
     from dnpg.envs.probe import resolve

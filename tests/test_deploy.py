@@ -56,7 +56,7 @@ def test_compose_services_one_image_own_secret_own_volume_tls():
     docker = (ROOT / "Dockerfile").read_text()
     assert re.search(r"^ARG BASE_IMAGE=python:3\.11-slim$", docker, re.M) and "FROM ${BASE_IMAGE}" in docker
     assert 'ARG TORCH_ARGS="--index-url https://download.pytorch.org/whl/cpu"' in docker and "torch==2.13.0" in docker
-    assert "ARG PIP_ARGS=" in docker and "$PIP_ARGS /src" in docker
+    assert "ARG PIP_ARGS=" in docker and '$PIP_ARGS "/src[envs]"' in docker  # with the PettingZoo extra
 
 
 def test_prepare_writes_run_directory(tmp_path):
