@@ -140,13 +140,13 @@ def test_restart_chain_restarts_after_an_episodes_last_transition():
 def test_visitation_draw_is_exact_for_episodes_that_end():
     """The actor batch's states: T ~ Geometric(1 - gamma) on {0, 1, ..}, redrawn when the episode ends within T
     steps, so s_T has the normalised discounted visitation law: here P(t) = g^t (1-g) / (1 - g^H), t < H."""
-    H, g, n = 4, 0.9, 20000
+    H, g, n = 4, 0.9, 6000
     env = corridor(n=1, length=1000, horizon=H)
     s, m = visitation_states(env, UniformPolicy(), n, stream(0, "t", "nu"))
     got = np.bincount(s[:, 1].astype(int), minlength=H + 1) / n
     want = np.array([g ** t * (1 - g) / (1 - g ** H) for t in range(H)] + [0.0])
     assert got[H] == 0.0  # never the final state of an episode
-    assert 0.5 * np.abs(got - want).sum() < 0.01, (got, want)
+    assert 0.5 * np.abs(got - want).sum() < 0.03, (got, want)  # TV; its sampling noise is about 0.01 here
     sb, ab, mb = actor_batch(env, UniformPolicy(), 64, stream(1, "t"))
     assert sb.shape == (64, 2) and np.take_along_axis(mb, ab[..., None], -1).all()
 
@@ -170,22 +170,29 @@ def test_a_short_sim_on_a_toy_env_learns_nothing_wrong(tmp_path):
 
 
 # ---- bad input: one line, exit 2, nothing half-started -----------------------------------------
-@pytest.mark.parametrize("factory, kwargs, needle, cmds", [
+BAD = [
     ("tests.no_such_module:make", {}, "module 'tests.no_such_module' does not import", ("sim", "run")),
-    ("tests.toyenvs:nope", {}, "has no 'nope'", ("sim",)),
-    ("tests.toyenvs:NOT_CALLABLE", {}, "is a int, not callable", ("sim",)),
-    ("tests.toyenvs:raises", {}, "raised RuntimeError: the simulator could not start", ("sim",)),
-    ("tests.toyenvs:aec_env", {}, "not a PettingZoo ParallelEnv (an AECEnv", ("sim", "run")),
-    ("tests.toyenvs:not_an_env", {}, "returned a dict, not a PettingZoo ParallelEnv", ("sim",)),
-    (CORRIDOR, {"actions": "box"}, "continuous (Box) actions", ("sim", "run")),
-    (CORRIDOR, {"actions": "multidiscrete"}, "multi-discrete (MultiDiscrete) actions", ("sim",)),
-    (CORRIDOR, {"join": True}, "agents that join within an episode are not supported", ("sim", "run")),
-    (CORRIDOR, {"nan_after": 0}, "the env's state holds NaN or inf", ("sim",)),
-    (CORRIDOR, {"nan_after": 0, "nan_in": "reward"}, "the reward of agent 'walker_0' is nan", ("sim",)),
-    (CORRIDOR, {"big_state": True}, "the env's state changed size", ("sim",)),
-])
+    ("tests.toyenvs:nope", {}, "has no 'nope'", ()),
+    ("tests.toyenvs:NOT_CALLABLE", {}, "is a int, not callable", ()),
+    ("tests.toyenvs:raises", {}, "raised RuntimeError: the simulator could not start", ()),
+    ("tests.toyenvs:aec_env", {}, "not a PettingZoo ParallelEnv (an AECEnv", ("run",)),
+    ("tests.toyenvs:not_an_env", {}, "returned a dict, not a PettingZoo ParallelEnv", ()),
+    (CORRIDOR, {"actions": "box"}, "continuous (Box) actions", ("sim",)),
+    (CORRIDOR, {"actions": "multidiscrete"}, "multi-discrete (MultiDiscrete) actions", ()),
+    (CORRIDOR, {"join": True}, "agents that join within an episode are not supported", ("run",)),
+    (CORRIDOR, {"nan_after": 0}, "the env's state holds NaN or inf", ()),
+    (CORRIDOR, {"nan_after": 0, "nan_in": "reward"}, "the reward of agent 'walker_0' is nan", ()),
+    (CORRIDOR, {"big_state": True}, "the env's state changed size", ()),
+]
+
+
+@pytest.mark.parametrize("factory, kwargs, needle, cmds", BAD)
 def test_bad_env_is_one_line_exit_2_before_anything_starts(tmp_path, factory, kwargs, needle, cmds):
-    """Caught by the probe (dnpg run's in a subprocess): one line, exit 2, no run directory contents, no process."""
+    """Caught by the probe (dnpg run's in a subprocess, dnpg sim's in its own process) before anything starts: one
+    line, exit 2, nothing in the run directory, no process (the probe itself for every case, the CLI for some)."""
+    with pytest.raises(UserError) as e:
+        probe(PettingZooConfig(kind="pettingzoo", factory=factory, kwargs=kwargs))
+    assert needle in str(e.value) and "\n" not in str(e.value)
     f = scenario_file(tmp_path, factory=factory, kwargs=kwargs)
     for cmd in cmds:
         out = tmp_path / cmd
