@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent import steps
+from agent import checks, steps
 from dnpg.model.features import action_features, features
 from dnpg.model.networks import digest
 from dnpg.model.probe import fingerprint
@@ -101,6 +101,7 @@ class AgentCore(CoreBase):
         self._sender_ids = {f"agent/{j}": j for j in self.neighbours}
         self.ws = steps.CriticStep(self.init)  # the critic step's kernel (hot path)
         self._radius_ok = self.init.radius * (1 + 1e-9)  # the range check's radius (1e-9 relative slack)
+        self._path = problem.scenario.env.kind == "path"  # the batch's range check: node indices, or float vectors
         self.on_message.update({"round": self.on_round, "live": self.on_live, "batch": self.on_batch,
                                 "reward": self.on_reward, "W": self.on_W})
         self.checks.update({"round": self.check_round, "live": self.check_live, "batch": self.check_batch,
@@ -158,22 +159,22 @@ class AgentCore(CoreBase):
         return None if self._agent_set(msg.live) else "range"
 
     def check_batch(self, msg: pr.Batch) -> str | None:
-        n, T_c, world = self.p.n, self.T_c, self.p.world
-        want = {"s": [T_c, n], "a": [T_c, n], "s2": [T_c, n], "a2": [T_c, n],
-                "bs": [self.p.scenario.actor.batch, n], "ba": [self.p.scenario.actor.batch, n]}
-        if any(getattr(msg, f).shape != shp or getattr(msg, f).dtype != "<i8" for f, shp in want.items()):
+        n, T_c, world, B = self.p.n, self.T_c, self.p.world, self.p.scenario.actor.batch
+        D, A = world.state_dim, world.a_max
+        want = {"s": ([T_c, D], "<f8"), "a": ([T_c, n], "<i8"), "s2": ([T_c, D], "<f8"), "a2": ([T_c, n], "<i8"),
+                "done": ([T_c], "<i8"), "bs": ([B, D], "<f8"), "ba": ([B, n], "<i8"), "bm": ([B, n, A], "<i8")}
+        if any(getattr(msg, f).shape != shp or getattr(msg, f).dtype != dt for f, (shp, dt) in want.items()):
             return "shape"
         if msg.round != self.round:
             return "window"
         if self.r.batch is not None:
             return "duplicate"
-        for sf, af in (("s", "a"), ("s2", "a2"), ("bs", "ba")):
-            st, ac = getattr(msg, sf).numpy(), getattr(msg, af).numpy()
-            if st.min() < 0 or st.max() >= world.n_nodes or ac.min() < 0 or (ac >= world.n_actions[st]).any():
-                return "range"
-            if not world.reachable_mask[np.arange(n), st].all():
-                return "range"  # a robot where it can never be (no draw of the samplers puts it there)
-        return None
+        done, bm = msg.done.numpy(), msg.bm.numpy()
+        if not (np.isin(done, (0, 1)).all() and np.isin(bm, (0, 1)).all() and bm.any(-1).all()):
+            return "range"  # flags are 0 or 1; every agent may take some action
+        if any(not np.isfinite(getattr(msg, f).numpy()).all() for f in ("s", "s2", "bs")):
+            return "nonfinite"  # a Tensor from the wire is checked already; this is the in-memory bus's check
+        return checks.path_batch(self.p.world, msg, done, bm) if self._path else checks.vector_batch(self.p.world, msg, bm)
 
     def check_reward(self, msg: pr.Reward) -> str | None:
         if msg.r.shape != [self.T_c] or msg.r.dtype != "<f8":
@@ -184,10 +185,13 @@ class AgentCore(CoreBase):
             return "window"
         if self.r.reward is not None:
             return "duplicate"
-        c = self.p.scenario.env
         r = msg.r.numpy()
-        if r.size and (r.max() > 0.0 or r.min() < -(c.r_cost + c.r_collision)):
-            return "range"  # r_i is 0, -r_cost or -r_cost - (p/N) r_collision
+        if not np.isfinite(r).all():
+            return "nonfinite"
+        if self._path:
+            c = self.p.scenario.env
+            if r.size and (r.max() > 0.0 or r.min() < -(c.r_cost + c.r_collision)):
+                return "range"  # r_i is 0, -r_cost or -r_cost - (p/N) r_collision
         return None
 
     def check_W(self, msg: pr.WMsg) -> str | None:
@@ -246,8 +250,9 @@ class AgentCore(CoreBase):
             self.ws.dist = 0.0
         x_max = (np.sqrt((X * X).sum(-1)).max(-1) * (1 + 1e-12)).tolist()  # a bound only: rounded up
         etas = [steps.step_size(t, sc.critic.eta_c, sc.critic.schedule, self.gamma) for t in range(self.T_c)]
-        rs.critic = Critic(list(zip(X, X2, rs.reward.r.numpy().tolist(), etas, [self.gamma] * self.T_c, x_max)),
-                           started=now, acc=np.zeros(self.ws.size))
+        gamma_next = [0.0 if d else self.gamma for d in b.done.numpy().tolist()]  # no bootstrap after an episode's end
+        r = rs.reward.r.numpy().tolist()
+        rs.critic = Critic(list(zip(X, X2, r, etas, gamma_next, x_max)), started=now, acc=np.zeros(self.ws.size))
         rs.t, rs.waiting_since = 0, now
         return self._publish_W(self._mix(0)) + self._advance(now)
 
@@ -403,7 +408,7 @@ class AgentCore(CoreBase):
             W_out = steps.weighted_output(c.acc, c.eta_sum).reshape(self._W_shape)
             X = features(self.p.feature_name, world, bs, ba)
             Xa = action_features(self.p.feature_name, world, bs)
-            valid = world.valid(bs)
+            valid = rs.batch.bm.numpy().astype(bool)  # the masks of the s_b (checked: the path's own)
             g = steps.actor_gradient(self.i, self.theta, W_out, X, Xa, valid, ba, self.init, sc.actor.estimator)
             tau = steps.entropy_temperature(rs.k, sc.actor.entropy,
                                             steps.entropy_rounds(sc.train.rounds, sc.actor.entropy_anneal))

@@ -1,4 +1,4 @@
-"""What every role's process main does first: read the run directory, set up logging, pin torch threads.
+"""What every role's process main does first: read the run directory, set up logging and the scheduling policy.
 
 The mains themselves are in each role's ``shell.py`` (``dnpg agent``, ``dnpg envserver``, ``dnpg coordinator``).
 Each reads the resolved scenario from RUN_DIR/config.toml and the run id from RUN_DIR/run.json (written by
