@@ -1,10 +1,51 @@
-"""The range checks of a Batch message, per env kind (pure functions of the world and the message): the agent's core
-rejects, counts and logs a batch that fails them (``AgentCore.check_batch``), and never uses it."""
+"""The checks of a Batch and a Reward message (pure functions of the problem, the message and what the agent has
+of its round), the batch's range checks per env kind: the agent's core rejects, counts and logs a message that fails
+them (``AgentCore.check_batch``, ``check_reward``), and never uses it."""
 from __future__ import annotations
 
 import numpy as np
 
 from dnpg.wire import protocol as pr
+
+
+def batch(p, msg: pr.Batch, k: int, have: bool, path: bool) -> str | None:
+    """Agent's check of Batch(k) (``have``: it has the round's batch already)."""
+    n, T_c, world, B = p.n, p.scenario.critic.T_c, p.world, p.scenario.actor.batch
+    D, A = world.state_dim, world.a_max
+    want = {"s": ([T_c, D], "<f8"), "a": ([T_c, n], "<i8"), "s2": ([T_c, D], "<f8"), "a2": ([T_c, n], "<i8"),
+            "done": ([T_c], "<i8"), "bs": ([B, D], "<f8"), "ba": ([B, n], "<i8"), "bm": ([B, n, A], "<i8")}
+    if any(getattr(msg, f).shape != shp or getattr(msg, f).dtype != dt for f, (shp, dt) in want.items()):
+        return "shape"
+    if msg.round != k:
+        return "window"
+    if have:
+        return "duplicate"
+    done, bm = msg.done.numpy(), msg.bm.numpy()
+    if not (np.isin(done, (0, 1)).all() and np.isin(bm, (0, 1)).all() and bm.any(-1).all()):
+        return "range"  # flags are 0 or 1; every agent may take some action
+    if any(not np.isfinite(getattr(msg, f).numpy()).all() for f in ("s", "s2", "bs")):
+        return "nonfinite"  # a Tensor from the wire is checked already; this is the in-memory bus's check
+    return path_batch(world, msg, done, bm) if path else vector_batch(world, msg, bm)
+
+
+def reward(p, msg: pr.Reward, i: int, k: int, have: bool, path: bool) -> str | None:
+    """Agent i's check of its Reward(k) (``have``: it has the round's reward already)."""
+    if msg.r.shape != [p.scenario.critic.T_c] or msg.r.dtype != "<f8":
+        return "shape"
+    if msg.agent != i:
+        return "sender"
+    if msg.round != k:
+        return "window"
+    if have:
+        return "duplicate"
+    r = msg.r.numpy()
+    if not np.isfinite(r).all():
+        return "nonfinite"
+    if path:
+        c = p.scenario.env
+        if r.size and (r.max() > 0.0 or r.min() < -(c.r_cost + c.r_collision)):
+            return "range"  # r_i is 0, -r_cost or -r_cost - (p/N) r_collision
+    return None
 
 
 def path_batch(world, msg: pr.Batch, done: np.ndarray, bm: np.ndarray) -> str | None:

@@ -10,17 +10,20 @@ Round k (Algorithm 1), as seen by agent i:
                              checkpoint, then publish Report(k)                          (to the coordinator)
 
 A neighbour whose W_j(t) does not come within ``runtime.step_timeout_s`` (checked on Tick) or that dies (Live)
-is mixed out of step t: its weight stays on the diagonal, on both ends (docs/robustness.md).
+is mixed out of step t: its weight stays on the diagonal, on both ends (docs/robustness.md). What timing decided
+(mixed out, a round left unfinished, the round a restarted process joined) is noted by ``agent.decisions`` and, in
+``dnpg sim --replay``, forced from the run's record instead.
 The same object runs inside ``dnpg sim`` (in-memory bus) and ``dnpg agent`` (Zenoh shell).
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from agent import checks, steps
+from agent.decisions import Notes
+from agent.state import Critic, Mix, RoundState, Row
 from dnpg.model.features import action_features, features
 from dnpg.model.networks import digest
 from dnpg.model.probe import fingerprint
@@ -30,49 +33,10 @@ from dnpg.wire.wframe import WFrames
 from dnpg.wire.machine import Checkpoint, CoreBase, Instruction, Notice, Publish, Tick
 from dnpg.wire.routes import agent_of, subscriptions
 
-Row = list[tuple[int, float]]  # (j, a_ij(t)) in sorted j order, i itself included
-
-
-@dataclass(frozen=True, slots=True)
-class Mix:
-    """Agent i's row of the mixing matrix A(t), as the critic kernel takes it."""
-    row: Row                 # (j, a_ij(t)) in sorted j order, i included
-    nbrs: tuple[int, ...]    # the j != i of the row, in its order
-    weights: np.ndarray      # the a_ij(t) of the row
-    own_pos: int             # where i sits in it
-
-
-@dataclass
-class Critic:
-    """The round's critic data, fixed once its batch and reward are in (eqs. 28a-28c, 29)."""
-    # per step t: (x_t (N, d) the features of z_t, x'_t those of z'_t, r_i(z_t) the agent's own reward, eta_{c,t},
-    # the bootstrap factor of z'_t in the TD target (gamma), max_j ||x_j(z_t)|| (bounds the TD step's size))
-    steps: list[tuple[np.ndarray, np.ndarray, float, float, float, float]]
-    started: float           # when step 0 began (the caller's clock)
-    acc: np.ndarray          # sum_t eta_{c,t} W_i(t): W_i,out's numerator (flat)
-    eta_sum: float = 0.0
-    td_abs: float = 0.0
-
-
-@dataclass
-class RoundState:
-    """What agent i knows of round k; a new one at every RoundStart."""
-    k: int
-    isolated: frozenset[int]
-    dead: frozenset[int]                  # agents out of this round (not live at its start, or died in it)
-    batch: pr.Batch | None = None
-    reward: pr.Reward | None = None
-    critic: Critic | None = None
-    t: int = -1                           # critic step in progress (-1: not started, T_c: done)
-    waiting_since: float = 0.0            # when step t began waiting for its W_j(t) (its deadline's start)
-    missing: dict[int, frozenset[int]] = field(default_factory=dict)  # step -> neighbours given up on
-    plain: list = field(default_factory=list)  # phase -> the Mix of a step with nobody dead or given up on
-
-
 class AgentCore(CoreBase):
     W_range_checked = True  # every W_j(t) goes through the range check, which also rejects non-finite values
 
-    def __init__(self, problem: Problem, agent_id: int, run: str):
+    def __init__(self, problem: Problem, agent_id: int, run: str, forced=None):
         super().__init__(run, "agent", agent_id)
         self.p, self.i = problem, agent_id
         sc = problem.scenario
@@ -95,6 +59,7 @@ class AgentCore(CoreBase):
         sched = problem.schedule
         self.period = sched.period
         self.neighbours = frozenset(agent_neighbours(problem, agent_id))
+        self.notes = Notes(agent_id, self.neighbours, forced)  # what timing decides (a replay: the run's record)
         self.phase_nbrs = [frozenset(g.neighbours(agent_id)) & self.neighbours for g in sched.graphs]
         self._mixes: dict[tuple, Mix] = {}  # mixing rows by (phase, isolated, missing pairs)
         self._W_keys = [self.keys.W(agent_id, phase) for phase in range(self.period)]
@@ -135,7 +100,7 @@ class AgentCore(CoreBase):
         """The state at the end of round ``done_round``: theta_i(k+1), W_i(T_c), counters. Nothing else survives
         a round (W_out's accumulators restart every round; the agent draws no random numbers)."""
         return {"round": self.done_round, "theta": self.theta.tobytes(), "W": self.W.tobytes(),
-                "stats": dict(self.stats)}
+                "stats": dict(self.stats), "decisions": self.notes.state()}
 
     def restore(self, state: dict) -> None:
         self.theta = np.frombuffer(state["theta"], "<f8").reshape(self.theta0.shape).copy()
@@ -144,6 +109,7 @@ class AgentCore(CoreBase):
         self.done_round = self.resumed_from = int(state["round"])
         self.r = RoundState(self.done_round, frozenset(), frozenset(), t=self.T_c)
         self.stats.update(state["stats"])
+        self.notes.restore(state.get("decisions", []))
 
     # ---- what fits: pure checks, one per message kind (a misfit is rejected, counted and logged) ----------
     def check_round(self, msg: pr.RoundStart) -> str | None:
@@ -159,40 +125,10 @@ class AgentCore(CoreBase):
         return None if self._agent_set(msg.live) else "range"
 
     def check_batch(self, msg: pr.Batch) -> str | None:
-        n, T_c, world, B = self.p.n, self.T_c, self.p.world, self.p.scenario.actor.batch
-        D, A = world.state_dim, world.a_max
-        want = {"s": ([T_c, D], "<f8"), "a": ([T_c, n], "<i8"), "s2": ([T_c, D], "<f8"), "a2": ([T_c, n], "<i8"),
-                "done": ([T_c], "<i8"), "bs": ([B, D], "<f8"), "ba": ([B, n], "<i8"), "bm": ([B, n, A], "<i8")}
-        if any(getattr(msg, f).shape != shp or getattr(msg, f).dtype != dt for f, (shp, dt) in want.items()):
-            return "shape"
-        if msg.round != self.round:
-            return "window"
-        if self.r.batch is not None:
-            return "duplicate"
-        done, bm = msg.done.numpy(), msg.bm.numpy()
-        if not (np.isin(done, (0, 1)).all() and np.isin(bm, (0, 1)).all() and bm.any(-1).all()):
-            return "range"  # flags are 0 or 1; every agent may take some action
-        if any(not np.isfinite(getattr(msg, f).numpy()).all() for f in ("s", "s2", "bs")):
-            return "nonfinite"  # a Tensor from the wire is checked already; this is the in-memory bus's check
-        return checks.path_batch(self.p.world, msg, done, bm) if self._path else checks.vector_batch(self.p.world, msg, bm)
+        return checks.batch(self.p, msg, self.round, self.r.batch is not None, self._path)
 
     def check_reward(self, msg: pr.Reward) -> str | None:
-        if msg.r.shape != [self.T_c] or msg.r.dtype != "<f8":
-            return "shape"
-        if msg.agent != self.i:
-            return "sender"
-        if msg.round != self.round:
-            return "window"
-        if self.r.reward is not None:
-            return "duplicate"
-        r = msg.r.numpy()
-        if not np.isfinite(r).all():
-            return "nonfinite"
-        if self._path:
-            c = self.p.scenario.env
-            if r.size and (r.max() > 0.0 or r.min() < -(c.r_cost + c.r_collision)):
-                return "range"  # r_i is 0, -r_cost or -r_cost - (p/N) r_collision
-        return None
+        return checks.reward(self.p, msg, self.i, self.round, self.r.reward is not None, self._path)
 
     def check_W(self, msg: pr.WMsg) -> str | None:
         v = self._W_verdict(msg, keep=False)
@@ -203,15 +139,23 @@ class AgentCore(CoreBase):
 
     # ---- round boundaries -------------------------------------------------------------------
     def on_round(self, msg: pr.RoundStart, now: float) -> list[Instruction]:
+        new = self._left()  # the round before, if this agent left it unfinished (its Live never came)
+        self.notes.round_start(msg.round, msg.reported)
         dead = frozenset(range(1, self.p.n + 1)) - frozenset(msg.live)
-        self.r = RoundState(msg.round, frozenset(msg.isolated), dead, waiting_since=now)
-        self.r.plain = [self._mix_of(phase, self.r.isolated, frozenset()) for phase in range(self.period)]
+        self.r = rs = RoundState(msg.round, frozenset(msg.isolated), dead, dead, self.T_c, waiting_since=now)
+        rs.plain = [self._mix_of(phase, rs.isolated, frozenset()) for phase in range(self.period)]
         self.inbox = {key: v for key, v in self.inbox.items() if key[0] >= msg.round}
         if self.i in dead:  # not live in this round (e.g. restarted during it): sit it out
             self._sit_out()
-            return []
-        return [self._publish(self.keys.theta(self.i), pr.Theta, round=msg.round,
-                              theta=pr.Tensor.of(self.theta), W=pr.Tensor.of(self.W.reshape(self._W_shape)))]
+        else:
+            new = self.notes.joined(msg.round, self.resumed_from) or new
+            if self.notes.forced is not None:  # a replay: the run's decisions for this round
+                rs.missing, rs.end = self.notes.force(msg.round, self.T_c)
+        out = self._decided() if new or self.notes.pending else []  # unconfirmed decisions go again
+        if self.i in dead:
+            return out
+        return out + [self._publish(self.keys.theta(self.i), pr.Theta, round=msg.round,
+                                    theta=pr.Tensor.of(self.theta), W=pr.Tensor.of(self.W.reshape(self._W_shape)))]
 
     def on_live(self, msg: pr.Live, now: float) -> list[Instruction]:
         """Agents died during this round: drop their edges from the current step on."""
@@ -222,12 +166,23 @@ class AgentCore(CoreBase):
             return []
         self.r.dead = self.r.dead | dead
         if self.i in dead:  # counted out (frozen past its lease): no actor step, no report this round
+            out = self._decided() if self._left() else []
             self._sit_out()
-            return []
+            return out
         return self._advance(now)
 
     def _sit_out(self) -> None:
         self.r.t, self.done_round = self.T_c, self.round
+
+    def _left(self) -> bool:
+        """The current round ends here unfinished (counted out, or a later round began): note where."""
+        rs = self.r
+        return rs.k >= 0 and rs.t < self.T_c and self.done_round < rs.k and self.notes.stop(rs.k, rs.t)
+
+    def _decided(self) -> list[Instruction]:
+        """The agent's unconfirmed decisions, to the coordinator (agent.decisions)."""
+        return [self._publish(self.keys.decision(self.i), pr.Decision, round=max(self.round, 0),
+                              entries=self.notes.state())]
 
     # ---- the round's samples: the critic starts once both are in ------------------------------
     def on_batch(self, msg: pr.Batch, now: float) -> list[Instruction]:
@@ -240,8 +195,8 @@ class AgentCore(CoreBase):
 
     def _start_critic(self, now: float) -> list[Instruction]:
         rs = self.r
-        if rs.batch is None or rs.reward is None or rs.t >= 0:
-            return []
+        if rs.batch is None or rs.reward is None or rs.t >= 0 or rs.end < 0:
+            return []  # (end < 0: a replay of a round the run left before its critic started)
         sc, b, world = self.p.scenario, rs.batch, self.p.world
         X = features(self.p.feature_name, world, b.s.numpy(), b.a.numpy())
         X2 = features(self.p.feature_name, world, b.s2.numpy(), b.a2.numpy())
@@ -326,7 +281,7 @@ class AgentCore(CoreBase):
         """Every critic step whose W_j(t) are all in, then (after step T_c - 1) the actor step."""
         rs, c, out = self.r, self.r.critic, []
         inbox, T_c, stats = self.inbox, self.T_c, self.stats
-        while 0 <= rs.t < T_c:
+        while 0 <= rs.t < rs.end:
             t = rs.t
             mix = self._mix(t)
             nbrs = mix.nbrs
@@ -354,20 +309,26 @@ class AgentCore(CoreBase):
             self.frame, self.W = frame, frame.data
             c.td_abs += abs(delta)
             rs.t, rs.waiting_since = t + 1, now
+            if rs.dead is not rs.dead0 or rs.missing:  # someone was mixed out: noted before the W it shaped
+                out += self._decided() if self.notes.step(rs.k, t, rs.dead, rs.dead0, rs.missing.get(t)) else []
             if t + 1 < T_c:
                 out += self._publish_W(self._mix(t + 1))
-        if rs.t == T_c and self.done_round < rs.k:
-            out += self._actor(now)
+        if rs.t == T_c:
+            if self.done_round < rs.k:
+                out += self._actor(now)
+        elif rs.t == rs.end and self._left():  # a replay: the run left the round here
+            self._sit_out()
+            out += self._decided()
         return out
 
     def _publish_W(self, mix: Mix) -> list[Instruction]:
         """W_i(t) on the key of step t's phase: it reaches the neighbours of step t only. Step 0 publishes the W_i a
         round starts from, in a frame of its own (the one it sits in may still be in a resend buffer)."""
-        if not mix.nbrs:
-            return []  # nobody mixes it at this step
+        rs = self.r
+        if not mix.nbrs and not (self.notes.forced is not None and rs.plain[(rs.k * self.T_c + rs.t) % self.period].nbrs):
+            return []  # nobody mixes it at this step (a replay publishes what a neighbour may have mixed in the run)
         self.stats["W_sent"] += 1
         self.seq += 1
-        rs = self.r
         if rs.t == 0:
             self._new_W(self.W)
         return [Publish(self._W_keys[(rs.k * self.T_c + rs.t) % self.period],
@@ -421,4 +382,5 @@ class AgentCore(CoreBase):
                 self._publish(self.keys.report(self.i), pr.Report, round=rs.k, td_error=c.td_abs / self.T_c,
                               critic_s=max(now - c.started, 0.0), missed=self.stats["missed"],
                               W_mixed=self.stats["W_mixed"], resumed_from=resumed, rejected=dict(self.rejected),
-                              theta_digest=digest(self.theta), W_digest=digest(self.W), numerics=fingerprint())]
+                              theta_digest=digest(self.theta), W_digest=digest(self.W), numerics=fingerprint(),
+                              decisions=self.notes.report(rs.k))]

@@ -14,9 +14,11 @@ came back (``agent_up``, rejoining at the next round boundary). Isolation is a p
 On Tick it re-requests a stalled round (``Resend``), so that nothing lost while a process or the router was
 down is waited for forever, and gives up (Finished, exit 4) when no row came for ``runtime.round_timeout_s``.
 
-Every event's instructions end the same way (``_conclude``): new metrics rows (Rows), at a round boundary or
-a fault event a Checkpoint and the Status, the messages, and once row K-1 and J(theta(K)) are in,
-Finished (what summary.json is made of) before the Stop it publishes.
+Every event's instructions end the same way (``_conclude``): what timing decided (Decided, ``coordinator.ledger``),
+new metrics rows (Rows), at a round boundary or a fault event a Checkpoint and the Status, the messages, and once
+row K-1 and J(theta(K)) are in, Finished (what summary.json is made of) before the Stop it publishes. In
+``dnpg sim --replay`` (``forced``: the run's dnpg.wire.decisions.Decisions) the live, isolated and reported sets of
+every round and K are the run's.
 """
 from __future__ import annotations
 
@@ -24,25 +26,29 @@ import math
 import statistics
 
 from coordinator.isolation import IsolationPlan
+from coordinator.ledger import Ledger
 from coordinator.liveness import Liveness
+from coordinator.rows import metrics_row
 from dnpg.model.probe import fingerprint
 from dnpg.model.problem import Problem
 from dnpg.wire import protocol as pr
-from dnpg.wire.machine import (Checkpoint, CoreBase, Finished, Instruction, Link, Notice, Publish, Rows, Status,
-                               Tick, Token)
+from dnpg.wire.machine import (Checkpoint, CoreBase, Decided, Finished, Instruction, Link, Notice, Publish, Rows,
+                               Status, Tick, Token)
 from dnpg.wire.routes import agent_of, subscriptions
 
 EXIT_PEER_LOST = 3   # not every process announced itself within runtime.start_timeout_s
 EXIT_STALLED = 4     # no round completed within runtime.round_timeout_s
 EXIT_NUMERICS = 5    # a process computes other bits than the coordinator (dnpg.model.probe)
+ROUND_SETS = ("round_live", "round_iso", "round_start", "round_reported")  # round -> agents (checkpointed)
 
 
 class CoordCore(CoreBase):
-    def __init__(self, problem: Problem, run: str):
+    def __init__(self, problem: Problem, run: str, forced=None):
         super().__init__(run, "coord")
         self.p = problem
         self.sc = sc = problem.scenario
-        self.K = sc.train.rounds
+        self.forced = forced
+        self.K = sc.train.rounds if forced is None else forced.rounds
         self.n = problem.n
         self.resend_s = sc.runtime.resend_s
         self.alive: set[int] = set(range(1, problem.n + 1))  # set from the tokens present when round 0 starts
@@ -50,8 +56,11 @@ class CoordCore(CoreBase):
         self.first_seen: float | None = None  # the first event (the start timeout runs from it)
         self.last_row_at = 0.0  # the last time a row was written (the stall timeout runs from it)
         self.plan = IsolationPlan(sc.topology.isolate, sc.faults)
+        self.ledger = Ledger(problem.n, IsolationPlan(sc.topology.isolate, sc.faults))
         self.round = -1
         self.round_live: dict[int, list[int]] = {}
+        self.round_start: dict[int, list[int]] = {}  # the live set each round started with
+        self.round_reported: dict[int, list[int]] = {}  # the agents whose Report(k-1) it took when round k started
         self.round_iso: dict[int, list[int]] = {}
         self.round_t: dict[int, list[float]] = {}  # round -> [started, completed]
         self.durations: list[float] = []
@@ -75,8 +84,9 @@ class CoordCore(CoreBase):
         self.marked: tuple | None = None  # (round, events) at the last checkpoint
         self.numerics = fingerprint()  # what every agent and the envserver must compute alike
         self.refused: str | None = None  # why the run was refused (status.json: ``dnpg run`` stops with it)
-        self.on_message.update({"report": self.on_report, "eval": self.on_eval, "control": self.on_control})
-        self.checks.update({"report": self.check_report, "eval": self.check_eval})
+        self.on_message.update({"report": self.on_report, "eval": self.on_eval, "control": self.on_control,
+                                "decision": self.on_decision})
+        self.checks.update({"report": self.check_report, "eval": self.check_eval, "decision": self.check_decision})
         self.on_event.update({Tick: self.on_tick, Token: self.on_token, Link: self.on_link})
 
     def subscriptions(self) -> list[str]:
@@ -85,6 +95,9 @@ class CoordCore(CoreBase):
     def handle(self, event, now: float) -> list[Instruction]:
         if self.first_seen is None:
             self.first_seen = now
+        if self.forced is not None and getattr(event, "kind", None) == "report" \
+                and agent_of(event.sender) not in self.forced.reported(event.round):
+            return []  # a replay: a report the run did not take (its agent was killed or counted out)
         return self._conclude(super().handle(event, now), now)
 
     # ---- rounds ------------------------------------------------------------------------------
@@ -100,26 +113,36 @@ class CoordCore(CoreBase):
     def _start_round(self, k: int, now: float) -> list[Instruction]:
         self.round = k
         self._progress(now)
-        live = sorted(self.alive)
+        live = sorted(self.alive) if self.forced is None else self.forced.live(k)
         if not live and k < self.K:  # nobody to train: wait for an agent to come back (agent_up)
             self.pending_start = k
             return []
         self.pending_start = None
-        iso = sorted(self.plan.at(k))
+        iso = sorted(self.plan.at(k)) if self.forced is None else self.forced.isolated(k, sorted(self.plan.at(k)))
         old, new = set(self.round_iso.get(k - 1, ())), set(iso)
         if new - old:
             self._event(k, now, "isolated", agents=sorted(new - old))
         if old - new:
             self._event(k, now, "healed", agents=sorted(old - new))
+        reported = sorted(self.reports.get(k - 1, {}))
+        if k - 1 in self.round_live:
+            self.ledger.round_end(k - 1, self.round_start.get(k - 1, self.round_live[k - 1]), self.round_live[k - 1],
+                                  reported)
+        self.ledger.round_start(k, live, iso)
         self.round_live[k], self.round_iso[k], self.round_t[k] = live, iso, [now, math.nan]
-        return [self._round_msg(k)]
+        self.round_start[k], self.round_reported[k] = live, reported
+        msg = self._round_msg(k)
+        if self.forced is not None:  # a replay: the deaths of the run's round
+            self.round_live[k] = self.forced.live_end(k)
+        return [msg]
 
     def _round_msg(self, k: int) -> Publish:
         return self._publish(self.keys.round, pr.RoundStart, round=k, live=self.round_live[k],
-                         isolated=self.round_iso[k], final=k >= self.K)
+                             isolated=self.round_iso[k], final=k >= self.K, reported=self.round_reported.get(k, []))
 
     def _complete(self, k: int) -> bool:
-        return k in self.round_live and set(self.round_live[k]) <= self.reports.get(k, {}).keys()
+        need = self.round_live.get(k) if self.forced is None or k not in self.round_live else self.forced.reported(k)
+        return need is not None and set(need) <= self.reports.get(k, {}).keys()
 
     def _maybe_next(self, now: float) -> list[Instruction]:
         """Round k+1 starts once every Report(k) and Eval(k) are in: an Eval lost with a killed envserver stalls the
@@ -138,6 +161,13 @@ class CoordCore(CoreBase):
         if msg.round != self.round:
             return "window"  # round k+1 starts only once every Report(k) is in
         return "duplicate" if i in self.reports.get(msg.round, {}) else None
+
+    def check_decision(self, msg: pr.Decision) -> str | None:
+        return None if 1 <= agent_of(msg.sender) <= self.n else "sender"
+
+    def on_decision(self, msg: pr.Decision, now: float) -> list[Instruction]:
+        self.ledger.agent(agent_of(msg.sender), msg.entries)
+        return []
 
     def check_eval(self, msg: pr.Eval) -> str | None:
         if not self.round - 1 <= msg.round <= self.round:
@@ -165,6 +195,7 @@ class CoordCore(CoreBase):
         if refused:
             return refused
         self.reports.setdefault(msg.round, {})[i] = msg
+        self.ledger.agent(i, msg.decisions)
         self.last_digests[i] = {"theta": msg.theta_digest, "W": msg.W_digest}
         self.agent_stats[i] = {"W_mixed": msg.W_mixed, "missed": msg.missed}
         if msg.resumed_from >= 0:
@@ -177,6 +208,7 @@ class CoordCore(CoreBase):
         if refused:
             return refused
         self.evals[msg.round] = msg
+        self.ledger.stale(msg.round, msg.stale)
         if msg.round == 0:
             self.J_initial, self.J_star = msg.J, msg.J_star
             self.J_half_width["initial"] = msg.J_half_width
@@ -188,7 +220,8 @@ class CoordCore(CoreBase):
     def _conclude(self, out: list[Instruction], now: float) -> list[Instruction]:
         """Rows, then (at a round boundary or a fault event) Checkpoint and Status, the messages, then Finished + Stop."""
         rows = self._rows(now)
-        head: list[Instruction] = []
+        decided = self.ledger.take()
+        head: list[Instruction] = [Decided(decided)] if decided else []  # first: before the checkpoint and messages
         if rows:
             head.append(Rows(rows))
             self.last_row_at = now
@@ -302,6 +335,7 @@ class CoordCore(CoreBase):
         if msg.action == "stop":  # finish early: the current round is the last one trained
             if not self.finished and self.round < self.K:
                 self.K = max(self.round + 1, 1)
+                self.ledger.rounds(self.round, self.K)
                 self._event(self.round, now, "stop requested", rounds=self.K)
             return [self._publish(self.keys.ack, pr.Ack, round=max(self.round, 0), request=msg.request, ok=True,
                               first=self.K)]
@@ -323,6 +357,7 @@ class CoordCore(CoreBase):
     # ---- rows, events, checkpoint ---------------------------------------------------------------
     def _event(self, k: int, now: float, event: str, **fields) -> None:
         self.events.append({"round": k, "event": event, **fields, "at_s": round(now - (self.t_start or 0.0), 3)})
+        self.ledger.event(self.events[-1])
 
     def _rows(self, now: float) -> list[dict]:
         """Every metrics row that is complete now: row k once Eval(k+1) and round k's reports are in."""
@@ -338,30 +373,19 @@ class CoordCore(CoreBase):
             stall = max(0.0, dur - statistics.median(recent)) if recent else 0.0
             self.durations.append(dur)
             self.max_stall = max(self.max_stall, stall)
-            td = [r.td_error for r in reps.values()]
-            rows.append({
-                "round": k, "wall_s": now - (now if self.t_start is None else self.t_start), "J": ev.J,
-                "J_half_width": ev.J_half_width, "grad_norm": ev.grad_norm, "consensus_error": ev.consensus_error,
-                "td_error": sum(td) / len(td) if td else math.nan,
-                "critic_s": max((r.critic_s for r in reps.values()), default=0.0),
-                "rejected": _sum_counts(r.rejected for r in reps.values()),
-                "rejected_by_agent": {str(i): r.rejected for i, r in sorted(reps.items()) if r.rejected},
-                "forward_prob": ev.forward_prob, "live": list(self.round_live.get(k, [])),
-                "isolated": list(self.round_iso.get(k, [])), "round_s": dur, "stall_s": stall,
-                "resumed": {str(i): r.resumed_from for i, r in sorted(reps.items()) if r.resumed_from >= 0},
-            })
+            rows.append(metrics_row(k, now - (now if self.t_start is None else self.t_start), ev, reps,
+                                    self.round_live.get(k, []), self.round_iso.get(k, []), dur, stall))
             self.written = k
             self.reports.pop(k, None)
             self.evals.pop(k, None)  # Eval(0)'s J is kept as J_initial
-            for d in (self.round_live, self.round_iso, self.round_t):
+            for d in [self.round_t, *(getattr(self, name) for name in ROUND_SETS)]:
                 for old in [r for r in d if r < k - 1]:
                     del d[old]
 
     def checkpoint(self, now: float) -> dict:
         return {"round": self.round, "written": self.written, "elapsed": now - (self.t_start or now),
                 "J_initial": self.J_initial, "J_star": self.J_star, "last_J": self.last_J,
-                "round_live": {str(k): v for k, v in self.round_live.items()},
-                "round_iso": {str(k): v for k, v in self.round_iso.items()},
+                **{name: {str(k): v for k, v in getattr(self, name).items()} for name in ROUND_SETS},
                 "round_t": {str(k): [t - (self.t_start or 0.0) for t in v] for k, v in self.round_t.items()},
                 "durations": self.durations[-20:], "max_stall": self.max_stall, "plan": self.plan.state(), "events": self.events,
                 "digests": {str(i): d for i, d in self.last_digests.items()},
@@ -374,8 +398,9 @@ class CoordCore(CoreBase):
         self.t_start = now - state["elapsed"]
         self.round, self.written = state["round"], written
         self.J_initial, self.J_star, self.last_J = state["J_initial"], state.get("J_star"), state["last_J"]
-        self.round_live = {int(k): v for k, v in state["round_live"].items()}
-        self.round_iso = {int(k): v for k, v in state["round_iso"].items()}
+        for name in ROUND_SETS:
+            setattr(self, name, {int(k): v for k, v in state.get(name, {}).items()})
+        self.liveness.restarted(now)  # an agent whose token does not come back is dead (coordinator.liveness)
         self.round_t = {int(k): [t + self.t_start for t in v] for k, v in state["round_t"].items()}
         self.durations, self.events = list(state["durations"]), list(state["events"])
         self.max_stall = state["max_stall"]
@@ -393,11 +418,3 @@ class CoordCore(CoreBase):
         self.t_progress = -math.inf  # re-request the round at once (tick)
         self.last_row_at = now
         self._event(max(self.round, 0), now, "coordinator restarted")
-
-
-def _sum_counts(counts) -> dict[str, int]:
-    total: dict[str, int] = {}
-    for c in counts:
-        for k, v in c.items():
-            total[k] = total.get(k, 0) + v
-    return total

@@ -2,7 +2,8 @@
 
 The node feeds it the liveliness tokens of every process and the state of its router link; the core decides
 who is alive (``coordinator.liveness``). What this shell does is the coordinator's files: metrics rows
-(RUN_DIR/metrics.jsonl, appended and flushed), the checkpoint at every round boundary
+(RUN_DIR/metrics.jsonl, appended and flushed), what timing decided (RUN_DIR/decisions.jsonl, appended and flushed
+before the checkpoint and the messages that follow from it: dnpg.wire.decisions), the checkpoint at every round boundary
 (RUN_DIR/checkpoints/coordinator.ckpt; a restarted coordinator resumes from it, and metrics.jsonl is the truth
 for which rows were written), RUN_DIR/status.json (what ``dnpg status`` shows) and, when the core says
 Finished, summary.json -- before the Stop that follows it goes out.
@@ -22,7 +23,7 @@ from dnpg.store.checkpoint import Checkpoints
 from dnpg.store.rundir import RunDir, atomic_write
 from dnpg.store.summary import build_summary
 from dnpg.wire import protocol as pr
-from dnpg.wire.machine import Checkpoint, Finished, Rows, Status
+from dnpg.wire.machine import Checkpoint, Decided, Finished, Rows, Status
 
 log = logging.getLogger("dnpg")
 
@@ -46,6 +47,7 @@ def coordinator_main(run_dir: Path, connect: list[str], run: str | None = None, 
     setup_logging("coordinator", 0)
     rd, core = RunDir(run_dir), CoordCore(problem, run)
     ckpt = Checkpoints(run_dir, run, "coordinator")
+    (rd.path / "decisions.jsonl").touch()  # appended to (a restarted coordinator goes on with it)
 
     def status(ins: Status) -> None:
         atomic_write(rd.path / "status.json", json.dumps({**ins.status, "updated": time.time()}, indent=1) + "\n",
@@ -61,6 +63,7 @@ def coordinator_main(run_dir: Path, connect: list[str], run: str | None = None, 
     node = Node(core, connect, run, max_bytes=pr.message_cap(problem), lease_ms=lease_ms(problem), extra_json5=auth,
                 watch_tokens=True, tick_s=0.05,
                 on={Rows: lambda ins: rd.append_rows(ins.rows), Checkpoint: lambda ins: ckpt.write(ins.state),
+                    Decided: lambda ins: rd.append_lines("decisions.jsonl", ins.entries),
                     Status: status, Finished: finished})
     try:
         state = ckpt.load()

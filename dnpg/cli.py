@@ -35,13 +35,27 @@ def _done(out: Path, summary: dict) -> None:
 
 
 @app.command()
-def sim(scenario: Path, out: Path = typer.Option(..., "--out", help="run directory to write"),
+def sim(scenario: Optional[Path] = typer.Argument(None, help="scenario TOML (with --replay: optional, must be the run's)"),
+        out: Optional[Path] = typer.Option(None, "--out", help="run directory to write (--replay: default RUN_DIR/replay)"),
         set_: Optional[List[str]] = SetOpt, quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
         # message log (dnpg.msglog.recorder): RUN_DIR/messages.mcap from the in-memory bus
         record: str = typer.Option("off", "--record", help="message log RUN_DIR/messages.mcap: sample | all | off"),
-        record_every: int = typer.Option(10, "--record-every", help="with --record sample: full vectors every R-th round")):
+        record_every: int = typer.Option(10, "--record-every", help="with --record sample: full vectors every R-th round"),
+        replay: Optional[Path] = typer.Option(None, "--replay", help="a finished run's directory: run its scenario "
+                                              "with the decisions timing made in it and compare the bits (exit 1: "
+                                              "they differ; the first difference is printed)"),
+        as_json: bool = typer.Option(False, "--json", help="with --replay: print the comparison as JSON")):
     """Run Algorithm 1 in one process: the agents', envserver's and coordinator's cores on an in-memory bus."""
     from dnpg.msglog.recorder import check_record_options
+    if replay is not None:
+        from dnpg.run.replay import replay_run, verdict
+        if record != "off":
+            raise UserError("--record: a replay writes no message log (it compares with the run's)")
+        report = replay_run(replay, out, scenario, set_, progress=not quiet and not as_json)
+        typer.echo(json.dumps(report, indent=1) if as_json else "\n".join(verdict(report)))
+        raise typer.Exit(0 if report["equal"] else 1)
+    if scenario is None or out is None:
+        raise UserError("dnpg sim needs a SCENARIO and --out DIR (or --replay RUN_DIR)")
     from dnpg.run.serial import run_serial
     check_record_options(record, record_every)
     problem = _problem(scenario, set_)

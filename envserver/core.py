@@ -7,6 +7,8 @@
                                  then Checkpoint (the shell adds what it published, for a Resend).
 The samples go out first and the evaluation of round k is deferred (``Defer(Evaluate(k))``): the agents' critic
 steps need the batch, not J, so J is computed while they run. The samples do not depend on the evaluation.
+Which theta_i a round used when an agent's theta_i(k) was not in (dead, or its Live came first) is timing's
+decision: Eval(k).stale records it; ``dnpg sim --replay`` (``forced``) uses the run's.
 """
 from __future__ import annotations
 
@@ -37,6 +39,7 @@ class Evaluate:
     thetas: np.ndarray  # (N, m, d)
     Ws: np.ndarray  # (N_live, N, m, d)
     final: bool = False  # round k is the last (always evaluated, with its gradient)
+    stale: dict | None = None  # agent (str) -> the round of the theta_i used instead of theta_i(k)
 
 
 def eval_rule(train, exact: bool, mc_episodes: int, k: int, final: bool) -> tuple[int, int]:
@@ -50,8 +53,11 @@ def eval_rule(train, exact: bool, mc_episodes: int, k: int, final: bool) -> tupl
 
 
 class EnvCore(CoreBase):
-    def __init__(self, problem: Problem, run: str, mc_episodes: int | None = None, env=None):
+    def __init__(self, problem: Problem, run: str, mc_episodes: int | None = None, env=None, forced=None):
         super().__init__(run, "env")
+        self.forced = forced  # a replay: the run's dnpg.wire.decisions.Decisions
+        self.history: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}  # (i, k) -> a stale theta it needs
+        self.keep = forced.thetas_needed() if forced is not None else set()
         self.p = problem
         self.env = env if env is not None else make_env(problem)  # the live env (dnpg.model.env's protocol)
         self.failed: str | None = None  # the env misbehaved: the run stops with this line
@@ -88,7 +94,7 @@ class EnvCore(CoreBase):
                 "last_round": {str(i): k for i, k in self.last_round.items()},
                 "evaluated": sorted(k for k in self.evaluated if k >= keep),
                 "sampled": sorted(k for k in self.sampled if k >= keep),
-                "evaluating": [(e.k, raw(e.thetas), raw(e.Ws), e.final) for e in self.evaluating.values()]}
+                "evaluating": [(e.k, raw(e.thetas), raw(e.Ws), e.final, e.stale or {}) for e in self.evaluating.values()]}
 
     def restore(self, state: dict) -> None:
         init = self.p.init
@@ -96,7 +102,7 @@ class EnvCore(CoreBase):
         self.last = {int(i): (as_t(th, init.W0_np.shape[1:]), as_t(W, init.W0_np.shape)) for i, (th, W) in state["last"].items()}
         self.last_round = {int(i): k for i, k in state["last_round"].items()}
         self.evaluated, self.sampled = set(state["evaluated"]), set(state["sampled"])
-        self.evaluating = {k: Evaluate(k, as_t(*th), as_t(*W), final) for k, th, W, final in state.get("evaluating", [])}
+        self.evaluating = {e[0]: Evaluate(e[0], as_t(*e[1]), as_t(*e[2]), *e[3:]) for e in state.get("evaluating", [])}
 
     def resume(self) -> list[Instruction]:
         """What a restored envserver still owes: the deferred evaluations of its checkpoint."""
@@ -141,6 +147,8 @@ class EnvCore(CoreBase):
         i = agent_of(msg.sender)
         if msg.round >= self.last_round.get(i, -1):  # a dead agent's robot keeps this policy
             self.last[i], self.last_round[i] = (msg.theta.numpy(), msg.W.numpy()), msg.round
+        if (i, msg.round) in self.keep:
+            self.history[(i, msg.round)] = (msg.theta.numpy(), msg.W.numpy())
         self.thetas.setdefault(msg.round, {})[i] = msg
         return self._progress()
 
@@ -181,11 +189,18 @@ class EnvCore(CoreBase):
         n = self.p.n
         for k in sorted(set(self.thetas) | set(self.live)):
             got = self.thetas.get(k, {})
-            if k not in self.starts or self._done(k) or not self.live[k] <= got.keys():
-                continue
-            # agents out of round k (dead): their robots keep executing their last published policy
-            init = self.p.init
-            old = {i: self.last.get(i, (self._theta0[i - 1], self._W0)) for i in range(1, n + 1) if i not in got}
+            if self.forced is not None:  # a replay: the thetas the run's round used
+                stale = self.forced.stale(k)
+                got = {i: m for i, m in got.items() if i not in stale}
+                if k not in self.starts or self._done(k) or len(got) + len(stale) < n:
+                    continue
+                old = {i: self.history.get((i, r), (self._theta0[i - 1], self._W0)) for i, r in stale.items()}
+            else:
+                if k not in self.starts or self._done(k) or not self.live[k] <= got.keys():
+                    continue
+                # agents out of round k (dead): their robots keep executing their last published policy
+                old = {i: self.last.get(i, (self._theta0[i - 1], self._W0)) for i in range(1, n + 1) if i not in got}
+                stale = {i: self.last_round.get(i, -1) for i in old}
             thetas = np.stack([got[i].theta.numpy() if i in got else old[i][0] for i in range(1, n + 1)])
             Ws = np.stack([got[i].W.numpy() if i in got else old[i][1] for i in range(1, n + 1)])
             if not self.starts[k].final and k not in self.sampled:
@@ -193,7 +208,8 @@ class EnvCore(CoreBase):
                 self.sampled.add(k)
             if k not in self.evaluated and k not in self.evaluating:  # over the agents of round k (not the dead)
                 live_Ws = np.stack([got[i].W.numpy() for i in sorted(got)]) if old and got else Ws
-                self.evaluating[k] = Evaluate(k, thetas, live_Ws, self.starts[k].final)
+                self.evaluating[k] = Evaluate(k, thetas, live_Ws, self.starts[k].final,
+                                              {str(i): r for i, r in sorted(stale.items())})
                 later.append(Defer(self.evaluating[k]))
             self.thetas.pop(k, None)
         return out + ([Checkpoint(self.checkpoint())] if out else []) + later
@@ -202,19 +218,20 @@ class EnvCore(CoreBase):
         if ev.k in self.evaluated or self.failed:
             return []
         try:
-            done = self.evaluate(ev.k, ev.thetas, ev.Ws, ev.final)
+            done = self.evaluate(ev.k, ev.thetas, ev.Ws, ev.final, ev.stale or {})
         except EnvError as e:
             return self._fail(f"round {ev.k}, evaluating J: {e}")
         self.evaluating.pop(ev.k, None)
         self.evaluated.add(ev.k)
         return [done, Checkpoint(self.checkpoint())]
 
-    def evaluate(self, k: int, thetas: np.ndarray, Ws: np.ndarray, final: bool) -> Publish:
+    def evaluate(self, k: int, thetas: np.ndarray, Ws: np.ndarray, final: bool, stale: dict | None = None) -> Publish:
         cons = consensus_error(np.ascontiguousarray(Ws.reshape(len(Ws), -1)))
         sc = self.p.scenario
         every, episodes = eval_rule(sc.train, self.evaluator is not None, self.mc_episodes, k, final)
         if k % every and not final:  # not an evaluation round: no J
-            return self._publish(self.keys.eval, pr.Eval, round=k, J=None, consensus_error=cons, numerics=fingerprint())
+            return self._publish(self.keys.eval, pr.Eval, round=k, J=None, consensus_error=cons, numerics=fingerprint(),
+                                 stale=stale or {})
         if self.evaluator is not None:
             if k % sc.train.grad_every == 0 or final:
                 J, grad, pi = self.evaluator.J_and_grad(thetas)
@@ -223,12 +240,12 @@ class EnvCore(CoreBase):
                 (J, pi), grad_norm = self.evaluator.J_and_policies(thetas), None
             fwd = (1.0 - pi[:, self.p.world.start_index, 0]).tolist()
             J_star = float(self.evaluator.solver.optimal_values_np()[self.p.world.start_index]) if k == 0 else None
-            return self._publish(self.keys.eval, pr.Eval, round=k, J=J, grad_norm=grad_norm,
-                                 consensus_error=cons, forward_prob=fwd, J_star=J_star, numerics=fingerprint())
+            return self._publish(self.keys.eval, pr.Eval, round=k, J=J, grad_norm=grad_norm, consensus_error=cons,
+                                 forward_prob=fwd, J_star=J_star, numerics=fingerprint(), stale=stale or {})
         pol = PolicySampler(self.p.world, self.p.feature_name, self.p.init, thetas)
         mc = monte_carlo_J(self.env, pol, stream(sc.train.seed, "env", "mc", k), episodes=episodes)
         return self._publish(self.keys.eval, pr.Eval, round=k, J=mc.J, J_half_width=mc.half_width,
-                             consensus_error=cons, numerics=fingerprint())
+                             consensus_error=cons, numerics=fingerprint(), stale=stale or {})
 
     def sample_round(self, k: int, thetas: np.ndarray) -> list[Publish]:
         sc, world = self.p.scenario, self.p.world

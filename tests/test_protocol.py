@@ -230,7 +230,8 @@ def test_give_up_mixes_without_missing_neighbour(problem):
     assert core.handle(Tick(), 1.0 + timeout) == []  # not yet: the deadline is step 0's start + timeout
     out = core.handle(Tick(), 1.0 + timeout + 0.01)
     assert type(out[0]) is Notice and "no W from [2]" in out[0].text
-    assert core.t == 1 and core.stats["missed"] == 1 and out[1].msg.step == 1
+    assert core.t == 1 and core.stats["missed"] == 1 and out[2].msg.step == 1
+    assert out[1].msg.kind == "decision" and out[1].msg.entries == [{"what": "out", "round": 0, "step": 0, "agents": [2]}]
 
 
 def test_serial_wire_codec_gives_same_bits(tmp_path):

@@ -283,6 +283,8 @@ def test_every_message_kind_is_logged_with_its_schema(tmp_path):
             (keys.request, pr.Control(run="kinds", sender="cli", round=0, action="isolate", agents=[2],
                                                   request="r1")),
             (keys.ack, pr.Ack(run="kinds", sender="coord", round=0, request="r1", ok=True)),
+            (keys.decision(2), pr.Decision(run="kinds", sender="agent/2", round=3, entries=[
+                {"what": "out", "round": 3, "step": 1, "agents": [1]}, {"what": "stop", "round": 3, "step": 4}])),
             (keys.wlog(2), pr.WLog(run="kinds", sender="agent/2", round=0, seq=1, shape=[1, 2, 3], rounds=[0, 0],
                                    steps=[0, 1], phases=[0, 1], seqs=[1, 2], wire_bytes=[100, 100], pub_ns=[5, 6],
                                    norms=[1.5, 2.5], digests=["0" * 32, "f" * 32]))]

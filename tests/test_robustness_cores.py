@@ -218,7 +218,8 @@ def test_agent_restored_from_checkpoint_continues_from_it(problem):
     b.restore(a.checkpoint())
     assert np.array_equal(b.theta, a.theta) and np.array_equal(b.W, a.W) and b.round == 7
     assert kinds(b.handle(pr.RoundStart(run=RUN, sender="coord", round=5, live=[1, 2, 3, 4, 5, 6]), 0.0)) == []  # old
-    (theta,) = b.handle(pr.RoundStart(run=RUN, sender="coord", round=9, live=[1, 2, 3, 4, 5, 6]), 0.0)
+    decision, theta = b.handle(pr.RoundStart(run=RUN, sender="coord", round=9, live=[1, 2, 3, 4, 5, 6]), 0.0)
+    assert decision.msg.entries == [{"what": "resume", "round": 9, "ckpt": 7}]  # recorded: where it rejoined from
     assert np.array_equal(theta.msg.theta.numpy(), a.theta) and b.resumed_from == 7
     assert theta.msg.W.numpy().tobytes() == a.W.tobytes()
 

@@ -233,7 +233,7 @@ def test_acl_matches_what_the_cores_subscribe(problem):
         assert k.resend in perms[f"agent-{i}"]["subscribe"] and k.reward(i) in perms[f"agent-{i}"]["subscribe"]
     assert set(perms["envserver"]["subscribe"]) == set(EnvCore(problem, RUN).subscriptions())
     assert set(perms["coordinator"]["subscribe"]) == set(CoordCore(problem, RUN).subscriptions()) \
-        == {k.report("*"), k.eval, k.request}
+        == {k.report("*"), k.decision("*"), k.eval, k.request}
     assert perms["coordinator"]["watch"] == [f"{k.alive_prefix}**"]
     assert perms["cli"] == {"publish": [k.request], "subscribe": [k.ack], "token": [], "watch": []}
     assert perms["recorder"]["publish"] == []

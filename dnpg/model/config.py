@@ -259,27 +259,34 @@ class RuntimeConfig(_Section):
                                   description="dnpg run fails when the router, coordinator or envserver stays dead this long")
 
 
+PROCESS_FAULTS = ("kill", "restart", "freeze", "thaw")
+
+
 class Fault(_Section):
     """One entry of ``[[faults]]``: at the start of round ``round``, do ``action`` to ``agents``.
 
-    kill / restart act on OS processes (``dnpg run`` does them; ``target`` may name the router,
-    coordinator or envserver instead of agents); isolate / heal change the graph at that round
-    boundary (the coordinator applies them). The paper's whole-run isolation is isolate at round 0.
+    kill / restart / freeze / thaw act on OS processes (``dnpg run`` does them: SIGKILL, start again, SIGSTOP,
+    SIGCONT; ``target`` may name the router, coordinator or envserver instead of agents); isolate / heal change the
+    graph at that round boundary (the coordinator applies them). The paper's whole-run isolation is isolate at round 0.
     """
 
     round: int = Field(ge=0, description="round at whose start the fault happens")
-    action: Literal["kill", "restart", "isolate", "heal"]
+    action: Literal["kill", "restart", "freeze", "thaw", "isolate", "heal"]
     agents: list[int] = Field(default_factory=list, description="agent ids (1..N)")
     target: Literal["agents", "router", "coordinator", "envserver"] = Field(
         "agents", description="kill / restart: which process (default: the listed agents)")
     until: int | None = Field(None, ge=1, description="isolate: heal again at the start of this round")
+    after_s: float = Field(0.0, ge=0, le=600, description="kill / restart / freeze / thaw: this long after the run "
+                           "reached the round (e.g. a router restart: its rounds stand still while it is down)")
 
     @model_validator(mode="after")
     def _check(self) -> "Fault":
         if self.target == "agents" and not self.agents:
             raise ValueError(f"{self.action} at round {self.round}: no agents listed")
-        if self.target != "agents" and self.action not in ("kill", "restart"):
-            raise ValueError(f"{self.action}: only kill / restart take target = {self.target!r}")
+        if self.target != "agents" and self.action not in PROCESS_FAULTS:
+            raise ValueError(f"{self.action}: only kill / restart / freeze / thaw take target = {self.target!r}")
+        if self.after_s and self.action not in PROCESS_FAULTS:
+            raise ValueError(f"after_s: only for kill / restart / freeze / thaw, not {self.action}")
         if self.until is not None and (self.action != "isolate" or self.until <= self.round):
             raise ValueError(f"until = {self.until}: only for isolate, and after round {self.round}")
         return self

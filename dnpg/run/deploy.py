@@ -53,7 +53,7 @@ def prepare(scenario: Path, out: Path, router: str, overrides: list[str], run: s
     problem = Problem(resolve(load_scenario(scenario, overrides)))  # a PettingZoo env's spec: into config.toml
     _ = problem.d, problem.schedule
     rd = RunDir(out).create(problem.scenario)
-    for stale in ("summary.json", "status.json", "metrics.jsonl"):
+    for stale in ("summary.json", "status.json", "metrics.jsonl", "decisions.jsonl"):
         (rd.path / stale).unlink(missing_ok=True)
     info = {"run": run or f"run-{uuid.uuid4().hex[:8]}", "router": router, "scenario": str(scenario)}
     rd.write_json("run.json", info)

@@ -51,7 +51,7 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
     sc = problem.scenario
     run = f"run-{uuid.uuid4().hex[:8]}"
     rd = RunDir(out).create(sc)
-    for stale in ("summary.json", "status.json", "messages.mcap", "process_events.jsonl"):
+    for stale in ("summary.json", "status.json", "messages.mcap", "process_events.jsonl", "decisions.jsonl"):
         (rd.path / stale).unlink(missing_ok=True)
     shutil.rmtree(rd.path / "checkpoints", ignore_errors=True)  # a new run never resumes an old one's state
     shutil.rmtree(rd.path / "control", ignore_errors=True)
@@ -64,7 +64,7 @@ def launch(scenario: Path, out: Path, overrides: list[str], progress: bool = Tru
         endpoint = connect = f"{'tls' if tls else 'tcp'}/127.0.0.1:{port}"
     rd.write_json("run.json", {"run": run, "router": endpoint, "connect": connect, "scenario": str(scenario),
                                "launcher_pid": os.getpid()})
-    faults = [f.model_dump() for f in sc.faults if f.action in ("kill", "restart")]
+    faults = [f.model_dump() for f in sc.faults if f.action in ("kill", "restart", "freeze", "thaw")]
     if chaos is not None:
         faults += chaos_faults(chaos, problem.n, sc.train.rounds, chaos_kills)
     sup = Supervisor(rd, problem.n, faults, sc.runtime.dead_timeout_s)

@@ -8,7 +8,7 @@ Every child is an OS process (subprocess, own session). The supervisor
   ``runtime.dead_timeout_s``;
 * executes restart requests that ``dnpg restart`` drops in RUN_DIR/control/ (the restarted process
   resumes from its checkpoint) and keeps processes.json current (every PID it ever started);
-* executes the kill / restart entries of ``[[faults]]`` and of ``--chaos SEED`` at their rounds.
+* executes the kill / restart / freeze / thaw entries of ``[[faults]]`` and of ``--chaos SEED`` at their rounds.
 """
 from __future__ import annotations
 
@@ -127,7 +127,8 @@ class Supervisor:
     def __init__(self, rd: RunDir, n: int, faults: list[dict], dead_timeout_s: float, log=None):
         self.rd, self.n = rd, n
         self.children: list[Child] = []  # every child ever started (processes.json lists them all)
-        self.faults = sorted(faults, key=lambda f: f["round"])
+        self.faults = sorted(faults, key=lambda f: f["round"])  # stable: same-round entries keep their order
+        self.due: dict[int, float] = {}  # id(fault) -> when the run reached its round
         self.dead_timeout_s = dead_timeout_s
         self.events: list[dict] = []
         self.k = -1  # the run's current round as of the last poll
@@ -203,9 +204,13 @@ class Supervisor:
             req.unlink(missing_ok=True)
 
     def _scheduled(self) -> None:
-        k = self.k
+        k, now = self.k, time.monotonic()
         while self.faults and self.faults[0]["round"] <= k:
-            f = self.faults.pop(0)
+            f = self.faults[0]
+            due = self.due.setdefault(id(f), now) + f.get("after_s", 0.0)
+            if now < due:  # the run reached its round; it waits (a router restart: the rounds stand still meanwhile)
+                return
+            self.faults.pop(0)
             names = [f"agent-{i}" for i in f["agents"]] if f.get("target", "agents") == "agents" else [f["target"]]
             for who in names:
                 try:
@@ -213,6 +218,8 @@ class Supervisor:
                         self.kill(who)
                     elif f["action"] == "restart":
                         self.restart(who)
+                    elif f["action"] in ("freeze", "thaw"):
+                        self.signal(who, f["action"])
                 except UserError as e:
                     self.say(f"dnpg run: scheduled {f['action']} of {who} at round {f['round']}: {e}")
 
@@ -222,9 +229,22 @@ class Supervisor:
         if c is None or c.proc.poll() is not None:
             raise UserError(f"{who} is not running")
         c.proc.kill()
+        try:
+            c.proc.wait(5)  # SIGKILL: gone at once (a restart right after it finds it dead)
+        except subprocess.TimeoutExpired:
+            pass
         self._event("kill", who, pid=c.proc.pid)
         self.say(f"dnpg run: killed {c.name} (pid {c.proc.pid}, SIGKILL) in round {self.k}")
         return c.proc.pid
+
+    def signal(self, who: str, action: str) -> None:
+        """freeze (SIGSTOP) or thaw (SIGCONT) a running process."""
+        c = self.current(who)
+        if c is None or c.proc.poll() is not None:
+            raise UserError(f"{who} is not running")
+        os.kill(c.proc.pid, signal.SIGSTOP if action == "freeze" else signal.SIGCONT)
+        self._event(action, who, pid=c.proc.pid)
+        self.say(f"dnpg run: {'froze' if action == 'freeze' else 'thawed'} {c.name} (pid {c.proc.pid}) in round {self.k}")
 
     def restart(self, who: str) -> dict:
         c = self.current(who)

@@ -47,6 +47,12 @@ class RunDir:
                 f.write(json.dumps(_clean(r)) + "\n")
             f.flush()
 
+    def append_lines(self, name: str, items: list[dict]) -> None:
+        """Append JSON lines to ``name`` and flush (decisions.jsonl)."""
+        with open(self.path / name, "a") as f:
+            f.write("".join(json.dumps(_clean(x)) + "\n" for x in items))
+            f.flush()
+
     def write_json(self, name: str, data) -> None:
         atomic_write(self.path / name, json.dumps(_clean(data), indent=2) + "\n")
 

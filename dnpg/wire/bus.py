@@ -37,6 +37,8 @@ class Bus:
         self.subs: list[tuple[str, Callable[[str, bytes], None]]] = []
         self.queue: deque[tuple[str, bytes]] = deque()
         self.taps: list[Callable[[str, bytes], None]] = []  # see everything (recorder, counters)
+        self.held: set[str] = set()  # keys delivered only when nothing else is left (a replay's round clock)
+        self.later: deque[tuple[str, bytes]] = deque()
         self.count = 0
         self._routes: dict[str, list[Callable[[str, bytes], None]]] = {}
 
@@ -51,12 +53,12 @@ class Bus:
         return route
 
     def publish(self, key: str, payload: bytes) -> None:
-        self.queue.append((key, payload))
+        (self.later if key in self.held else self.queue).append((key, payload))
 
     def run(self, until: Callable[[], bool] = lambda: False) -> None:
-        """Deliver until the queue is empty or ``until()`` holds."""
-        while self.queue and not until():
-            key, payload = self.queue.popleft()
+        """Deliver until the queue is empty or ``until()`` holds (held keys: once the rest is delivered)."""
+        while (self.queue or self.later) and not until():
+            key, payload = (self.queue or self.later).popleft()
             self.count += 1
             for tap in self.taps:
                 tap(key, payload)

@@ -12,6 +12,7 @@ on a monotonic clock) and returns the instructions the shell carries out, in ord
 ``Notice(text)``                       something worth a line in the process's log (a deadline passed, ...)
 ``Defer(event)``                       hand the core ``event`` as soon as the instructions before it are carried out
                                        (work that must not hold back what was just published)
+``Decided(entries)``                   append these decisions to decisions.jsonl (the coordinator: dnpg.wire.decisions)
 ``Finished(reason, code, result)``     done: carry out the instructions after it, then stop with exit ``code``
 =====================================  ==========================================================================
 
@@ -72,13 +73,18 @@ class Defer:
 
 
 @dataclass(frozen=True, slots=True)
+class Decided:
+    entries: list[dict]
+
+
+@dataclass(frozen=True, slots=True)
 class Finished:
     reason: str                 # "done", "stop", "stalled", "not announced", ...
     code: int = 0               # the process's exit code
     result: dict = field(default_factory=dict)  # the coordinator: what summary.json is made of
 
 
-Instruction = Union[Publish, Checkpoint, Rejected, Rows, Status, Notice, Defer, Finished]
+Instruction = Union[Publish, Checkpoint, Rejected, Rows, Status, Notice, Defer, Decided, Finished]
 
 
 # ---- events besides the protocol messages --------------------------------------------------------

@@ -19,6 +19,7 @@ import msgpack
 import numpy as np
 from xxhash import xxh3_128_hexdigest
 from pydantic import BaseModel, ConfigDict, Field, StrictBytes, TypeAdapter, ValidationError, model_validator
+from typing_extensions import NotRequired, TypedDict
 
 VERSION = 1
 PREFIX = f"dnpg/v{VERSION}"
@@ -77,11 +78,13 @@ class Header(BaseModel):
 
 
 class RoundStart(Header):
-    """coordinator -> all: round k starts (final: no batch, only evaluate theta(K))."""
+    """coordinator -> all: round k starts (final: no batch, only evaluate theta(K)); ``reported``: the agents whose
+    Report(k-1) it took (their decisions up to round k-1 are recorded: dnpg.wire.decisions)."""
     kind: Literal["round"] = "round"
     live: list[int] = Field(max_length=4096)
     isolated: list[int] = Field([], max_length=4096)
     final: bool = False
+    reported: list[int] = Field([], max_length=4096)
 
 
 class Stop(Header):
@@ -186,6 +189,28 @@ class WMsg:
     frame: bytes | None = field(default=None, compare=False, repr=False)
 
 
+class Entry(TypedDict):
+    """One decision timing made for an agent (dnpg.wire.decisions): ``out`` (round, step: the neighbours ``agents``
+    mixed out from this critic step on, beyond the round's dead and isolated), ``stop`` (round, step: it left the
+    round there, no actor step; -1: before its critic started), ``resume`` (round: the first it took part in after its
+    process started, from the checkpoint of round ``ckpt``; -1: none)."""
+    __pydantic_config__ = ConfigDict(extra="forbid", strict=True)  # type: ignore[misc]
+    what: Literal["out", "stop", "resume"]
+    round: Annotated[int, Field(ge=0)]
+    step: NotRequired[Annotated[int, Field(ge=-1)]]
+    agents: NotRequired[Annotated[list[Annotated[int, Field(ge=1)]], Field(max_length=4096)]]
+    ckpt: NotRequired[Annotated[int, Field(ge=-1)]]
+
+
+DECISIONS_MAX = 4096  # entries per Decision or Report (an agent's unconfirmed ones: a few per fault)
+
+
+class Decision(Header):
+    """agent i -> coordinator: its decisions not yet confirmed (RoundStart.reported), sent when one is made."""
+    kind: Literal["decision"] = "decision"
+    entries: list[Entry] = Field(max_length=DECISIONS_MAX)
+
+
 class Report(Header):
     """agent i -> coordinator: round k done."""
     kind: Literal["report"] = "report"
@@ -199,6 +224,7 @@ class Report(Header):
     theta_digest: str = Field(pattern=DIGEST)
     W_digest: str = Field(pattern=DIGEST)
     numerics: str = Field("", pattern=NUMERICS)  # the sender's numerics fingerprint (dnpg.model.probe)
+    decisions: list[Entry] = Field([], max_length=DECISIONS_MAX)  # its decisions not yet confirmed, this round's too
 
 
 class Eval(Header):
@@ -211,6 +237,8 @@ class Eval(Header):
     forward_prob: list[float] = Field([], max_length=4096)  # per agent, 1 - pi_i(stay | s_0)
     J_star: float | None = None  # Eval(0) of an enumerable world: the optimum (the coordinator's summary needs it)
     numerics: str = Field("", pattern=NUMERICS)  # the envserver's numerics fingerprint (dnpg.model.probe)
+    # agent -> the round of the theta_i it used for round k when not theta_i(k) (a dead agent's last; -1: theta_i(0))
+    stale: dict[Annotated[str, Field(max_length=8)], Annotated[int, Field(ge=-1)]] = Field({}, max_length=4096)
 
 
 WLOG_MAX = 4096  # entries per WLog message (an agent sends one per round: T_c entries, or more often)
@@ -250,7 +278,8 @@ class WLog(Header):
         return self
 
 
-Message = Annotated[Union[RoundStart, Stop, Live, Resend, Control, Ack, Theta, Batch, Reward, WSchema, Report, Eval, WLog],
+Message = Annotated[Union[RoundStart, Stop, Live, Resend, Control, Ack, Theta, Batch, Reward, WSchema, Report, Eval, WLog,
+                          Decision],
                     Field(discriminator="kind")]
 _ADAPTER: TypeAdapter = TypeAdapter(Message)
 KINDS: dict[str, type[Header]] = {c.model_fields["kind"].default: c for c in get_args(get_args(Message)[0])}  # kind -> model

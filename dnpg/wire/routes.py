@@ -46,6 +46,8 @@ ROUTES: tuple[Route, ...] = (
     Route("agent/{i}/theta", "theta", "agent", (("env", ALL),)),
     Route("agent/{i}/W/{p}", "W", "agent", (("agent", NEIGHBOURS),)),
     Route("agent/{i}/report", "report", "agent", (("coord", ALL),)),
+    # the decisions timing made for the agent (mixed out, left a round, resumed), for the run's record
+    Route("agent/{i}/decision", "decision", "agent", (("coord", ALL),)),
     # what an agent published as W_i(t), logged by itself for the message log (--record sample; no other reader)
     Route("agent/{i}/wlog", "wlog", "agent", ()),
     # live control: dnpg isolate / heal / stop and the coordinator's answer
@@ -93,6 +95,9 @@ class Keys:
 
     def report(self, i: int | str) -> str:
         return f"{self.root}/agent/{i}/report"
+
+    def decision(self, i: int | str) -> str:
+        return f"{self.root}/agent/{i}/decision"
 
     def wlog(self, i: int | str) -> str:
         return f"{self.root}/agent/{i}/wlog"
