@@ -140,12 +140,14 @@ class AgentCore(CoreBase):
     # ---- round boundaries -------------------------------------------------------------------
     def on_round(self, msg: pr.RoundStart, now: float) -> list[Instruction]:
         new = self._left()  # the round before, if this agent left it unfinished (its Live never came)
-        self.notes.round_start(msg.round, msg.reported)
+        new = self.notes.round_start(msg.round, msg.reported) or new  # (and RoundStarts that never came)
         dead = frozenset(range(1, self.p.n + 1)) - frozenset(msg.live)
         self.r = rs = RoundState(msg.round, frozenset(msg.isolated), dead, dead, self.T_c, waiting_since=now)
         rs.plain = [self._mix_of(phase, rs.isolated, frozenset()) for phase in range(self.period)]
         self.inbox = {key: v for key, v in self.inbox.items() if key[0] >= msg.round}
         if self.i in dead:  # not live in this round (e.g. restarted during it): sit it out
+            if msg.again and not self.notes.fresh:  # a re-request: the round started with it live, it never got that
+                new = self.notes.stop(msg.round, -1) or new
             self._sit_out()
         else:
             new = self.notes.joined(msg.round, self.resumed_from) or new

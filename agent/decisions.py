@@ -25,17 +25,21 @@ class Notes:
         self.pending: list[dict] = []   # entries the coordinator has not confirmed yet
         self.reported = -2              # the round of the last Report sent (its entries went with it)
         self.fresh = True               # this process has not taken part in a round yet
+        self.seen: int | None = None    # the last round whose RoundStart this process got
         self.last_out = NONE            # the mixed-out set of the round's last computed step
 
     def _new(self, entry: dict) -> bool:
         self.pending.append(entry)
         return True
 
-    def round_start(self, k: int, reported: list[int]) -> None:
-        """RoundStart(k): entries up to round k-1 are confirmed once it names this agent after its Report(k-1)."""
+    def round_start(self, k: int, reported: list[int]) -> bool:
+        """RoundStart(k): entries up to round k-1 are confirmed once it names this agent after its Report(k-1); the
+        RoundStarts this process never got (cut off, frozen past its lease: the rounds went on without it)."""
         if self.reported == k - 1 and self.i in reported:
             self.pending = [e for e in self.pending if e["round"] >= k]
         self.last_out = NONE
+        prev, self.seen = self.seen, k
+        return prev is not None and k > prev + 1 and self._new({"what": "skip", "round": prev + 1, "until": k})
 
     def joined(self, k: int, ckpt: int) -> bool:
         """The first round this process takes part in: a resume entry, unless it is round 0 of a fresh start."""

@@ -136,9 +136,9 @@ class CoordCore(CoreBase):
             self.round_live[k] = self.forced.live_end(k)
         return [msg]
 
-    def _round_msg(self, k: int) -> Publish:
-        return self._publish(self.keys.round, pr.RoundStart, round=k, live=self.round_live[k],
-                             isolated=self.round_iso[k], final=k >= self.K, reported=self.round_reported.get(k, []))
+    def _round_msg(self, k: int, again: bool = False) -> Publish:
+        return self._publish(self.keys.round, pr.RoundStart, round=k, live=self.round_live[k], isolated=self.round_iso[k],
+                             final=k >= self.K, reported=self.round_reported.get(k, []), again=again)
 
     def _complete(self, k: int) -> bool:
         need = self.round_live.get(k) if self.forced is None or k not in self.round_live else self.forced.reported(k)
@@ -326,7 +326,7 @@ class CoordCore(CoreBase):
         self.resends_in_round += 1
         k = self.round
         self._event(k, now, "resend")
-        return [self._round_msg(k), self._publish(self.keys.live, pr.Live, round=k, live=self.round_live[k]),
+        return [self._round_msg(k, again=True), self._publish(self.keys.live, pr.Live, round=k, live=self.round_live[k]),
                 self._publish(self.keys.resend, pr.Resend, round=k)]
 
     # ---- live control (dnpg isolate / heal / stop) ------------------------------------------------

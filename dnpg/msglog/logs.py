@@ -114,7 +114,8 @@ def _scalar(v) -> str:
 def _flow(lst, limit: int | None) -> str:
     items = list(lst) if limit is None else list(lst[:limit])
     parts = [_flow(x, limit) if isinstance(x, (list, tuple, np.ndarray)) else
-             (_scalar(float(x)) if isinstance(x, np.floating) else _scalar(x)) for x in items]
+             "{" + ", ".join(f"{k}: {_flow(v, limit) if isinstance(v, list) else _scalar(v)}" for k, v in x.items()) + "}"
+             if isinstance(x, dict) else (_scalar(float(x)) if isinstance(x, np.floating) else _scalar(x)) for x in items]
     if limit is not None and len(lst) > limit:
         parts.append("'...'")
     return "[" + ", ".join(parts) + "]"

@@ -8,6 +8,8 @@ line, written only where the run deviated from its schedule:
   and isolated agents: they died during the round (``Live``) or their W_j(t) missed the step deadline;
 * ``{"who": "agent/i", "what": "stop", "round": k, "step": s}``: agent i left round k at step s with W_i(s), no actor
   step (counted out mid-round: frozen past its lease, cut off; -1: before its critic started);
+* ``{"who": "agent/i", "what": "skip", "round": k, "until": m}``: the RoundStarts of rounds k..m-1 never reached agent
+  i (cut off, frozen past its lease): it took no part in them, as if it had stopped at step -1;
 * ``{"who": "agent/i", "what": "resume", "round": k, "ckpt": c}``: agent i's process started (restarted) and first took
   part in round k, resumed from its checkpoint of round c (-1: none);
 * ``{"who": "coord", "what": "round", "round": k, "live": [...], "isolated": [...]}``: round k started with this live
@@ -28,7 +30,7 @@ from __future__ import annotations
 
 import json
 
-FORCING = {"out", "stop", "resume", "round", "end", "rounds", "stale"}
+FORCING = {"out", "stop", "skip", "resume", "round", "end", "rounds", "stale"}
 
 
 def entry_key(e: dict) -> tuple:
@@ -55,6 +57,7 @@ class Decisions:
         self._out: dict[tuple[int, int], list[tuple[int, frozenset]]] = {}
         self._stop: dict[tuple[int, int], int] = {}
         self._resume: dict[tuple[int, int], int] = {}
+        self._skip: dict[int, list[tuple[int, int]]] = {}
         for e in self.entries:
             who, what, k = e["who"], e["what"], int(e["round"])
             if what == "round":
@@ -71,6 +74,8 @@ class Decisions:
                     self._out.setdefault((i, k), []).append((int(e["step"]), frozenset(e.get("agents", []))))
                 elif what == "stop":
                     self._stop[(i, k)] = int(e["step"])
+                elif what == "skip":
+                    self._skip.setdefault(i, []).append((k, int(e["until"])))
                 else:
                     self._resume[(i, k)] = int(e.get("ckpt", -1))
 
@@ -124,7 +129,11 @@ class Decisions:
         return out
 
     def stop(self, i: int, k: int) -> int | None:
-        return self._stop.get((i, k))
+        """Where agent i left round k (-1: before its critic started, or its RoundStart never came), or None."""
+        s = self._stop.get((i, k))
+        if s is None and any(a <= k < b for a, b in self._skip.get(i, ())):
+            return -1
+        return s
 
     def resume(self, i: int, k: int) -> int | None:
         return self._resume.get((i, k))

@@ -85,6 +85,7 @@ class RoundStart(Header):
     isolated: list[int] = Field([], max_length=4096)
     final: bool = False
     reported: list[int] = Field([], max_length=4096)
+    again: bool = False  # re-requested (Resend, a restarted coordinator): ``live`` is the round's live set by now
 
 
 class Stop(Header):
@@ -192,14 +193,16 @@ class WMsg:
 class Entry(TypedDict):
     """One decision timing made for an agent (dnpg.wire.decisions): ``out`` (round, step: the neighbours ``agents``
     mixed out from this critic step on, beyond the round's dead and isolated), ``stop`` (round, step: it left the
-    round there, no actor step; -1: before its critic started), ``resume`` (round: the first it took part in after its
-    process started, from the checkpoint of round ``ckpt``; -1: none)."""
+    round there, no actor step; -1: before its critic started), ``skip`` (rounds round..until-1: their RoundStart never
+    reached it), ``resume`` (round: the first it took part in after its process started, from the checkpoint of round
+    ``ckpt``; -1: none)."""
     __pydantic_config__ = ConfigDict(extra="forbid", strict=True)  # type: ignore[misc]
-    what: Literal["out", "stop", "resume"]
+    what: Literal["out", "stop", "skip", "resume"]
     round: Annotated[int, Field(ge=0)]
     step: NotRequired[Annotated[int, Field(ge=-1)]]
     agents: NotRequired[Annotated[list[Annotated[int, Field(ge=1)]], Field(max_length=4096)]]
     ckpt: NotRequired[Annotated[int, Field(ge=-1)]]
+    until: NotRequired[Annotated[int, Field(ge=0)]]
 
 
 DECISIONS_MAX = 4096  # entries per Decision or Report (an agent's unconfirmed ones: a few per fault)
