@@ -33,7 +33,7 @@ def agent_main(run_dir: Path, agent_id: int, connect: list[str], run: str | None
     # a Resend republishes the last period + 1 W_i(t): the one a stuck neighbour waits for is among them
     w_keep = min(problem.schedule.period, problem.scenario.critic.T_c) + 1
     node = Node(core, connect, run, max_bytes=pr.message_cap(problem), lease_ms=lease_ms(problem),
-                extra_json5=auth, on={Checkpoint: lambda ins: ckpt.write(ins.state)}, replay=True, w_keep=w_keep,
+                extra_json5=auth, on={Checkpoint: lambda ins: ckpt.write(ins.state)}, resend=True, w_keep=w_keep,
                 w_log=list(problem.init.W0_np.shape))
     try:
         done = node.serve()

@@ -22,15 +22,15 @@ def envserver_main(run_dir: Path, connect: list[str], run: str | None = None, se
     setup_logging("envserver", 0)
     core = EnvCore(problem, run)
     ckpt = Checkpoints(run_dir, run, "envserver")
-    # the checkpoint holds what it publishes, written before it is put (write-ahead): a restarted envserver resends
-    # what a Resend asks for even when it died between its checkpoint and its put
+    # the checkpoint holds what it publishes (its resend buffer), written before it is put (write-ahead): a restarted
+    # envserver resends what a Resend asks for even when it died between its checkpoint and its put
     node = Node(core, connect, run, max_bytes=pr.message_cap(problem), lease_ms=lease_ms(problem), extra_json5=auth,
-                on={Checkpoint: lambda ins: ckpt.write({"core": ins.state, "replay": node.replay})}, replay=True,
+                on={Checkpoint: lambda ins: ckpt.write({"core": ins.state, "sent": node.sent})}, resend=True,
                 write_ahead=True)
     state = ckpt.load()
     if state is not None:
         core.restore(state["core"])
-        node.replay = [(k, key, bytes(p)) for k, key, p in state["replay"]]
+        node.sent = [(k, key, bytes(p)) for k, key, p in state.get("sent", [])]
         log.info("resumed from checkpoint (rounds evaluated up to %d)", max(core.evaluated, default=-1))
     try:
         done = node.serve(first=core.resume())  # a deferred evaluation the checkpoint still owes

@@ -201,7 +201,7 @@ def test_impatient_resends_are_harmless_and_recorded(tmp_path):
     assert any(e.get("event") == "resend" for e in s.get("faults", [])), s.get("faults")
     resent = [int(line.split("published ")[1].split()[0]) for p in (run_dir / "logs").glob("agent-*.log")
               for line in p.read_text().splitlines() if "resend for round" in line]
-    # at most Theta and Report of rounds k-1 and k plus the last period+1 = 3 W_i(t) (the node's replay window),
+    # at most Theta and Report of rounds k-1 and k plus the last period+1 = 3 W_i(t) (the node's resend buffer),
     # never the round's T_c = 60; how many of them exist when a Resend arrives depends on the timing
     assert resent and max(resent) <= 2 * 2 + 3, resent
     out = dnpg("logs", "info", str(run_dir)).stdout

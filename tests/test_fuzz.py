@@ -1,7 +1,7 @@
 """Fuzz: hostile payloads never crash a core, never stall a run and never change its result.
 
 In-process (fast): a serial run over the wire codec, where every legitimate message is preceded by
-mutants of itself (tests/mutate.py) and followed by an exact replay, each fed through decode + check +
+mutants of itself (tests/mutate.py) and followed by an exact copy, each fed through decode + check +
 the receiving cores, >= 10,000 per message type. Every mutant must be rejected with a reason (or be
 a valid message from its legitimate sender, which no receiver can tell apart without signatures:
 those are counted and not delivered), no exception may escape, and the final digests must equal a
@@ -96,13 +96,13 @@ def fuzzed_serial(problem: Problem, per_type: int | None, seed: int = 0):
             assert sum(c.rejected.values()) == before + 1, (kind, msg)
         outcomes[kind][receivers[0].fits(msg)] += 1
 
-    def flood(key: str, payload: bytes, replay: bool) -> None:
+    def flood(key: str, payload: bytes, again: bool) -> None:
         receivers = [c for e, c in subs if key_matches(e, key)]
         kind = pr.decode(payload).kind
         n = math.ceil(budget["per_type"] / budget["counts"][kind])
-        if replay:
+        if again:
             if kind != "stop":
-                hostile(key, payload, kind, receivers)  # an exact replay: a duplicate or out of its window
+                hostile(key, payload, kind, receivers)  # an exact copy: a duplicate or out of its window
             return
         for m in mutate.mutants(payload, rng, n, cap):
             hostile(key, m, kind, receivers)
@@ -113,10 +113,10 @@ def fuzzed_serial(problem: Problem, per_type: int | None, seed: int = 0):
     while queue:  # to the end: the final Stop too
         key, payload = queue.pop(0)
         if per_type is not None:
-            flood(key, payload, replay=False)
+            flood(key, payload, again=False)
         deliver(key, payload)
         if per_type is not None:
-            flood(key, payload, replay=True)
+            flood(key, payload, again=True)
     assert coord.finished, "the run stalled"
     return coord, outcomes, legit
 

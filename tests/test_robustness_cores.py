@@ -269,8 +269,8 @@ def test_node_resend_republishes_the_rounds_messages_and_only_the_last_W(problem
         def put(self, key, payload):
             self.puts.append((key, pr.decode(payload)))
 
-    node = Node.__new__(Node)  # no session: only the replay logic is under test
-    node.shell, node.replay, node.replay_W, node.resent, node.write_ahead = FakeShell(), [], deque(maxlen=3), 0, False
+    node = Node.__new__(Node)  # no session: only the resend buffer is under test
+    node.shell, node.sent, node.sent_W, node.resent, node.write_ahead = FakeShell(), [], deque(maxlen=3), 0, False
     node.wlog = None
     keys = routes.Keys(RUN)
     W = problem.init.W0.numpy().tobytes()
@@ -305,7 +305,7 @@ def test_coordinator_starts_no_round_before_the_last_ones_evaluation(problem):
 
 
 def test_node_write_ahead_checkpoints_what_it_publishes_before_putting_it(problem):
-    """The envserver's node (write_ahead): the Publishes before a Checkpoint are in the replay it checkpoints, and
+    """The envserver's node (write_ahead): the Publishes before a Checkpoint are in the resend buffer it checkpoints, and
     are put only after the checkpoint is written; a node without it puts at once."""
     from collections import deque
 
@@ -320,9 +320,9 @@ def test_node_write_ahead_checkpoints_what_it_publishes_before_putting_it(proble
     for write_ahead in (True, False):
         events.clear()
         node = Node.__new__(Node)
-        node.shell, node.replay, node.replay_W, node.resent = FakeShell(), [], deque(maxlen=3), 0
+        node.shell, node.sent, node.sent_W, node.resent = FakeShell(), [], deque(maxlen=3), 0
         node.write_ahead, node.core, node.wlog = write_ahead, None, None
-        node.on = {Checkpoint: lambda ins: events.append(("checkpoint", [k for k, _, _ in node.replay]))}
+        node.on = {Checkpoint: lambda ins: events.append(("checkpoint", [k for k, _, _ in node.sent]))}
         node._run([Publish(routes.Keys(RUN).eval, evaluation(3)), Checkpoint({}), Publish(routes.Keys(RUN).eval,
                                                                                      evaluation(4))])
         if write_ahead:

@@ -181,8 +181,8 @@ def test_raw_ring_small():
 
 
 def test_floor_ring_does_the_agents_work(tmp_path):
-    """The floor ring's workers really decode, check and step: their final W_i equal a replay of the same
-    critic steps in one process, bit for bit, and no honest message is rejected."""
+    """The floor ring's workers really decode, check and step: their final W_i equal the same
+    critic steps recomputed in one process, bit for bit, and no honest message is rejected."""
     from _ring_floor import FloorRing
     from _ring_worker import Ring
     from consensus import scenario_for
@@ -192,7 +192,7 @@ def test_floor_ring_does_the_agents_work(tmp_path):
     steps = 25
     res = run_raw_ring(n=3, steps=steps, payload=size, timeout=60, floor_scenario=scen)
     assert res["rejected"] == 0 and res["steps_per_s"] > 0
-    rings = [FloorRing(str(scen), i, 3, "replay", Ring((i - 1) % 3, (i + 1) % 3)) for i in range(3)]
+    rings = [FloorRing(str(scen), i, 3, "again", Ring((i - 1) % 3, (i + 1) % 3)) for i in range(3)]
     W0 = rings[0].digest()
     for t in range(steps):
         Ws = [r.W.copy() for r in rings]

@@ -62,7 +62,7 @@ def check_connect(connect: list[str], auth: dict, role: str | None = None, ident
 class Node:
     def __init__(self, core: Core, connect: list[str], run: str, *, max_bytes: int = pr.MAX_MESSAGE_BYTES,
                  lease_ms: int | None = None, extra_json5: dict | None = None,
-                 on: dict[type, Callable] | None = None, replay: bool = False, w_keep: int = 2, write_ahead: bool = False,
+                 on: dict[type, Callable] | None = None, resend: bool = False, w_keep: int = 2, write_ahead: bool = False,
                  watch_tokens: bool = False, tick_s: float = 0.1,
                  w_log: list[int] | None = None):
         # Zenoh delivers on its own threads, which need the GIL to hand a sample over: a short switch
@@ -76,8 +76,9 @@ class Node:
         self.pending: list = []  # samples (key, payload) and events that came before serve()
         self.finished: Finished | None = None
         self.done = threading.Event()
-        self.replay: list[tuple[int, str, bytes]] | None = [] if replay else None  # (round, key, payload), no W
-        self.replay_W: deque[tuple[int, str, bytes]] = deque(maxlen=max(1, w_keep))  # the last W_i(t) messages
+        # the resend buffer (what a Resend puts again): (round, key, payload) of rounds >= k - 1, no W; the last W_i(t)
+        self.sent: list[tuple[int, str, bytes]] | None = [] if resend else None
+        self.sent_W: deque[tuple[int, str, bytes]] = deque(maxlen=max(1, w_keep))
         self.write_ahead = write_ahead
         self.resent = 0
         self.link_up: bool | None = None
@@ -116,7 +117,7 @@ class Node:
             self._run(self.core.handle(Malformed(key, e.reason, str(e)), self.now()))
             return
         if msg.kind == "resend":  # answered here, never by a core
-            if self.replay is not None:
+            if self.sent is not None:
                 self._resend(msg)
             return
         self._run(self.core.handle(msg, self.now()))
@@ -129,7 +130,7 @@ class Node:
                 self.pending.append(ev)
 
     def _run(self, instructions: list[Instruction]) -> None:
-        # write-ahead (a role whose checkpoint keeps its replay): what comes before a Checkpoint is remembered, the
+        # write-ahead (a role whose checkpoint keeps its resend buffer): what comes before a Checkpoint is remembered, the
         # checkpoint written, and only then put: a process killed in between resumes with it and resends it
         last_ckpt = max((n for n, i in enumerate(instructions) if type(i) is Checkpoint), default=-1) \
             if self.write_ahead else -1
@@ -139,7 +140,7 @@ class Node:
             if type(ins) is Publish:
                 payload = pr.encode(ins.msg)
                 is_W = type(ins.msg) is pr.WMsg
-                if self.replay is not None:
+                if self.sent is not None:
                     self._remember(ins.msg.round, ins.key, payload, is_W)
                 if idx < last_ckpt:
                     held.append((ins.key, payload))
@@ -178,14 +179,14 @@ class Node:
     # ---- resend ----------------------------------------------------------------------------
     def _remember(self, k: int, key: str, payload: bytes, is_W: bool) -> None:
         if is_W:
-            self.replay_W.append((k, key, payload))
+            self.sent_W.append((k, key, payload))
             return
-        if self.replay and k > self.replay[-1][0]:
-            self.replay = [e for e in self.replay if e[0] >= k - 1]
-        self.replay.append((k, key, payload))
+        if self.sent and k > self.sent[-1][0]:
+            self.sent = [e for e in self.sent if e[0] >= k - 1]
+        self.sent.append((k, key, payload))
 
     def _resend(self, msg: pr.Resend) -> None:
-        entries = [e for e in [*(self.replay or []), *self.replay_W] if e[0] >= msg.round - 1]
+        entries = [e for e in [*(self.sent or []), *self.sent_W] if e[0] >= msg.round - 1]
         for _, key, payload in entries:
             self.shell.put(key, payload)
         self.resent += len(entries)
