@@ -27,7 +27,7 @@ ROW_FIELDS = ("round", "wall_s", "J", "J_half_width", "grad_norm", "consensus_er
               "live", "isolated", "round_s", "stall_s", "resumed", "rejected")
 STATUS_FIELDS = ("round", "rows", "rounds", "finished", "last_J", "J_star", "alive", "live", "isolated", "resends",
                  "max_stall_s")
-SERVICES = ("router", "coordinator", "envserver")
+SERVICES = ("router", "coordinator", "envserver", "recorder")  # the service list (kill / restart: the first three)
 _SIGNALS = {int(s): s.name for s in signal.Signals}
 STALL_S = 0.5  # a row whose stall_s (beyond the median of the previous 20 rounds) reaches this is a stall event
 

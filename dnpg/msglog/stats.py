@@ -1,5 +1,5 @@
 """``dnpg logs stats``: per key and per sender counts, bytes, publish-to-log latency, rejected messages and the
-W steps missing against the run's topology schedule and isolation (see dnpg.logs)."""
+W steps missing against the run's topology schedule, isolation and live sets (see dnpg.logs)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -16,8 +16,11 @@ def _pct(lat: list[float]) -> tuple[str, str, str]:
     return tuple(f"{x:.3f}" for x in p)  # type: ignore[return-value]
 
 
-def expected_W_steps(run_dir: Path, rounds: dict[int, tuple[frozenset, bool]]):
-    """{agent: set of (round, step)} each agent must publish W at (None: no usable config.toml)."""
+def expected_W_steps(run_dir: Path, rounds: dict[int, tuple[frozenset, bool, frozenset | None]]):
+    """{agent: set of (round, step)} each agent must publish W at (None: no usable config.toml): every step of a
+    round it was live in to its end at which a neighbour of the step was too (``rounds``: round -> (isolated, final,
+    live to the round's end; None: every agent)). A step whose only neighbour was dead, or of an agent that died in
+    the round, is not expected."""
     cfg = run_dir / "config.toml"
     if not cfg.is_file():
         return None
@@ -30,17 +33,18 @@ def expected_W_steps(run_dir: Path, rounds: dict[int, tuple[frozenset, bool]]):
         return None
     out: dict[int, set] = {i: set() for i in range(1, problem.n + 1)}
     graphs: dict = {}
-    for k, (iso, final) in rounds.items():
+    for k, (iso, final, live) in rounds.items():
         if final:
             continue
+        live = frozenset(out) if live is None else live
         for t in range(T_c):
             tau = k * T_c + t
             ck = (tau % sched.period, iso)
             g = graphs.get(ck)
             if g is None:
                 g = graphs[ck] = sched.graph_at(tau, iso)
-            for i in out:
-                if i not in iso and g.degree(i) > 0:
+            for i in live:
+                if i not in iso and i in out and any(j in live for j in g.neighbours(i)):
                     out[i].add((k, t))
     return out
 
@@ -50,7 +54,8 @@ def stats_text(lg: Log) -> str:
     per_key = defaultdict(lambda: {"count": 0, "bytes": 0, "lat": [], "rejected": 0})
     per_sender = defaultdict(lambda: {"count": 0, "bytes": 0, "lat": [], "rejected": 0})
     reasons: Counter = Counter()
-    rounds: dict[int, tuple[frozenset, bool]] = {}
+    rounds: dict[int, tuple[frozenset, bool, frozenset | None]] = {}
+    died: dict[int, frozenset] = {}  # round -> the live set of its last Live message
     seen_W: dict[int, set] = defaultdict(set)
     from dnpg.wire import routes
     keys = routes.Keys(lg.run)
@@ -74,13 +79,19 @@ def stats_text(lg: Log) -> str:
                 agg["lat"].append(lat_ms)
         if r.kind == "rejected":
             reasons[r.doc.get("reason", "?")] += 1
-        elif r.kind == "round":
-            rounds[r.doc["round"]] = (frozenset(r.doc.get("isolated", [])), bool(r.doc.get("final")))
+        elif r.kind == "round" and r.doc["round"] not in rounds:  # the first: a resent one has the smaller live set
+            rounds[r.doc["round"]] = (frozenset(r.doc.get("isolated", [])), bool(r.doc.get("final")),
+                                      frozenset(r.doc["live"]) if "live" in r.doc else None)
+        elif r.kind == "live":
+            died[r.doc["round"]] = died.get(r.doc["round"], frozenset(r.doc.get("live", []))) & frozenset(r.doc.get("live", []))
         elif r.kind == "W":
             seen_W[int(parts[1])].add((r.doc["round"], r.doc["step"]))
+    for k, live in died.items():
+        if k in rounds and rounds[k][2] is not None:
+            rounds[k] = (rounds[k][0], rounds[k][1], rounds[k][2] & live)
     expected = expected_W_steps(lg.run_dir, rounds)
     missing: dict[int, list] = {}
-    how = "expected from the topology schedule in config.toml"
+    how = "expected from the topology schedule in config.toml and the live sets (a step whose only neighbour was dead: none)"
     if expected is None:
         how = "gaps in each round's step sequence (no config.toml)"
         for i, seen in seen_W.items():
