@@ -12,77 +12,19 @@ file. Skipped where network namespaces are not permitted (not root, no ``ip``, E
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import subprocess
 import sys
-import uuid
 from pathlib import Path
 
 import pytest
 
 from tests.e2e import ROOT, alive, dnpg, metrics_rows, wait_for
+from tests.netns import DNPG_BIN, Namespaces, netns_unavailable as _netns_unavailable, ip as _ip
 
 pytestmark = pytest.mark.e2e
 
-DNPG_BIN = [sys.executable, "-m", "dnpg.cli"]
 PORT = 7447  # a fresh namespace has every port free
 N = 6
-
-
-def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30, check=check)
-
-
-def _netns_unavailable() -> str | None:
-    if shutil.which("ip") is None:
-        return "no `ip` command (iproute2)"
-    if os.geteuid() != 0:
-        return "network namespaces need root"
-    probe = f"dnpgp{uuid.uuid4().hex[:8]}"
-    p = _ip("netns", "add", probe, check=False)
-    if p.returncode != 0:
-        return f"`ip netns add` not permitted here: {p.stderr.strip()}"
-    _ip("netns", "del", probe, check=False)
-    return None
-
-
-class Namespaces:
-    """The router namespace and N agent namespaces, each agent linked to the router by a veth pair."""
-
-    def __init__(self, n: int):
-        self.tag = f"dn{uuid.uuid4().hex[:6]}"
-        self.router = f"{self.tag}r"
-        self.agents = {i: f"{self.tag}a{i}" for i in range(1, n + 1)}
-        self.made: list[str] = []
-
-    def router_addr(self, i: int) -> str:
-        return f"10.231.{i}.1"
-
-    def agent_link(self, i: int) -> str:
-        return f"{self.tag}y{i}"
-
-    def create(self) -> None:
-        for ns in [self.router, *self.agents.values()]:
-            _ip("netns", "add", ns)
-            self.made.append(ns)
-            _ip("-n", ns, "link", "set", "lo", "up")
-        for i, ns in self.agents.items():
-            x, y = f"{self.tag}x{i}", self.agent_link(i)
-            _ip("link", "add", x, "netns", self.router, "type", "veth", "peer", "name", y, "netns", ns)
-            _ip("-n", self.router, "addr", "add", f"{self.router_addr(i)}/30", "dev", x)
-            _ip("-n", ns, "addr", "add", f"10.231.{i}.2/30", "dev", y)
-            _ip("-n", self.router, "link", "set", x, "up")
-            _ip("-n", ns, "link", "set", y, "up")
-
-    def delete(self) -> None:
-        for ns in reversed(self.made):  # deleting a namespace deletes its veth ends
-            _ip("netns", "del", ns, check=False)
-
-    def run_in(self, ns: str, args: list[str], log: Path) -> subprocess.Popen:
-        with open(log, "wb") as f:
-            return subprocess.Popen(["ip", "netns", "exec", ns, *DNPG_BIN, *args], cwd=ROOT, stdout=f,
-                                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
 
 
 @pytest.fixture

@@ -1,0 +1,51 @@
+"""The nemesis's eavesdropper (bench/chaos.py): a Zenoh client with agent I's own credentials that subscribes to every
+agent's private reward key, and to all of them at once, for the whole run; on SIGTERM it writes how many samples
+arrived on which key. Agent I's own key is the control (it must arrive); any other is a leak.
+
+    python bench/_eavesdrop.py ENDPOINT SECRET RUN N I OUT.json
+"""
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+from collections import Counter
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from dnpg.net.security import client_auth  # noqa: E402
+from dnpg.net.transport import client_config, open_session  # noqa: E402
+
+
+def main() -> None:
+    endpoint, secret, run, n, me, out = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5]), sys.argv[6]
+    seen: Counter = Counter()
+    odd: list[dict] = []  # samples on keys that are no agent's reward key: what they are
+    lock, done = threading.Lock(), threading.Event()
+    session = open_session(client_config([endpoint], open_timeout_ms=30_000, **client_auth(secret)))
+    root = f"dnpg/v1/{run}/env/reward"
+
+    def count(sample) -> None:
+        key = str(sample.key_expr)
+        with lock:
+            seen[key] += 1
+            if not key.startswith(root + "/") and len(odd) < 20:
+                odd.append({"key": key, "kind": str(sample.kind), "bytes": len(sample.payload.to_bytes())})
+
+    subs = [session.declare_subscriber(f"{root}/{j}", count) for j in range(1, n + 1)]
+    subs.append(session.declare_subscriber(f"{root}/**", count))
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    Path(out + ".ready").write_text("ready\n")
+    done.wait()
+    with lock:
+        got = {k.removeprefix(root + "/"): v for k, v in seen.items()}
+    Path(out).write_text(json.dumps({"agent": me, "samples": got, "odd": odd}) + "\n")
+    for s in subs:
+        s.undeclare()
+    session.close()
+
+
+if __name__ == "__main__":
+    main()
