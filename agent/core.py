@@ -282,8 +282,9 @@ class AgentCore(CoreBase):
     def _advance(self, now: float) -> list[Instruction]:
         """Every critic step whose W_j(t) are all in, then (after step T_c - 1) the actor step."""
         rs, c, out = self.r, self.r.critic, []
-        inbox, T_c, stats = self.inbox, self.T_c, self.stats
-        while 0 <= rs.t < rs.end:
+        inbox, T_c, stats, end = self.inbox, self.T_c, self.stats, self.r.end
+        noted = rs.dead is not rs.dead0 or bool(rs.missing)  # someone is mixed out (a death, a deadline): note it
+        while 0 <= rs.t < end:
             t = rs.t
             mix = self._mix(t)
             nbrs = mix.nbrs
@@ -311,14 +312,14 @@ class AgentCore(CoreBase):
             self.frame, self.W = frame, frame.data
             c.td_abs += abs(delta)
             rs.t, rs.waiting_since = t + 1, now
-            if rs.dead is not rs.dead0 or rs.missing:  # someone was mixed out: noted before the W it shaped
-                out += self._decided() if self.notes.step(rs.k, t, rs.dead, rs.dead0, rs.missing.get(t)) else []
+            if noted and self.notes.step(rs.k, t, rs.dead, rs.dead0, rs.missing.get(t)):  # before the W it shaped
+                out += self._decided()
             if t + 1 < T_c:
                 out += self._publish_W(self._mix(t + 1))
         if rs.t == T_c:
             if self.done_round < rs.k:
                 out += self._actor(now)
-        elif rs.t == rs.end and self._left():  # a replay: the run left the round here
+        elif rs.t == end and self._left():  # a replay: the run left the round here
             self._sit_out()
             out += self._decided()
         return out

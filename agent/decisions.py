@@ -15,6 +15,7 @@ neighbours per step and where it stopped are set when the round starts (``force`
 from __future__ import annotations
 
 from dnpg.wire.decisions import Decisions
+from dnpg.wire.protocol import DECISIONS_MAX
 
 NONE: frozenset[int] = frozenset()
 
@@ -30,6 +31,8 @@ class Notes:
 
     def _new(self, entry: dict) -> bool:
         self.pending.append(entry)
+        if len(self.pending) > DECISIONS_MAX:  # what a message can carry: the oldest went out before
+            del self.pending[0]
         return True
 
     def round_start(self, k: int, reported: list[int]) -> bool:

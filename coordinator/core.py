@@ -28,7 +28,8 @@ import statistics
 from coordinator.isolation import IsolationPlan
 from coordinator.ledger import Ledger
 from coordinator.liveness import Liveness
-from coordinator.rows import metrics_row
+from coordinator import records
+from coordinator.records import ROUND_SETS, metrics_row
 from dnpg.model.probe import fingerprint
 from dnpg.model.problem import Problem
 from dnpg.wire import protocol as pr
@@ -39,7 +40,6 @@ from dnpg.wire.routes import agent_of, subscriptions
 EXIT_PEER_LOST = 3   # not every process announced itself within runtime.start_timeout_s
 EXIT_STALLED = 4     # no round completed within runtime.round_timeout_s
 EXIT_NUMERICS = 5    # a process computes other bits than the coordinator (dnpg.model.probe)
-ROUND_SETS = ("round_live", "round_iso", "round_start", "round_reported")  # round -> agents (checkpointed)
 
 
 class CoordCore(CoreBase):
@@ -383,38 +383,8 @@ class CoordCore(CoreBase):
                     del d[old]
 
     def checkpoint(self, now: float) -> dict:
-        return {"round": self.round, "written": self.written, "elapsed": now - (self.t_start or now),
-                "J_initial": self.J_initial, "J_star": self.J_star, "last_J": self.last_J,
-                **{name: {str(k): v for k, v in getattr(self, name).items()} for name in ROUND_SETS},
-                "round_t": {str(k): [t - (self.t_start or 0.0) for t in v] for k, v in self.round_t.items()},
-                "durations": self.durations[-20:], "max_stall": self.max_stall, "plan": self.plan.state(), "events": self.events,
-                "digests": {str(i): d for i, d in self.last_digests.items()},
-                "agent_stats": {str(i): d for i, d in self.agent_stats.items()},
-                "reports": [pr.encode(r) for rs in self.reports.values() for r in rs.values()],
-                "evals": [pr.encode(e) for e in self.evals.values()]}
+        return records.checkpoint(self, now)
 
     def restore(self, state: dict, now: float, written: int) -> None:
         """Resume a restarted coordinator; ``written`` is the last row in metrics.jsonl (the truth)."""
-        self.t_start = now - state["elapsed"]
-        self.round, self.written = state["round"], written
-        self.J_initial, self.J_star, self.last_J = state["J_initial"], state.get("J_star"), state["last_J"]
-        for name in ROUND_SETS:
-            setattr(self, name, {int(k): v for k, v in state.get(name, {}).items()})
-        self.liveness.restarted(now)  # an agent whose token does not come back is dead (coordinator.liveness)
-        self.round_t = {int(k): [t + self.t_start for t in v] for k, v in state["round_t"].items()}
-        self.durations, self.events = list(state["durations"]), list(state["events"])
-        self.max_stall = state["max_stall"]
-        self.plan.restore(state["plan"])
-        self.last_digests = {int(i): d for i, d in state["digests"].items()}
-        self.agent_stats = {int(i): d for i, d in state["agent_stats"].items()}
-        for b in state["reports"]:
-            r = pr.decode(b)
-            if r.round > written:
-                self.reports.setdefault(r.round, {})[agent_of(r.sender)] = r
-        for b in state["evals"]:
-            e = pr.decode(b)
-            if e.round > written:
-                self.evals[e.round] = e
-        self.t_progress = -math.inf  # re-request the round at once (tick)
-        self.last_row_at = now
-        self._event(max(self.round, 0), now, "coordinator restarted")
+        records.restore(self, state, now, written)

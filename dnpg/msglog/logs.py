@@ -8,6 +8,8 @@
   a stored parameter vector is shown as ``data`` (flat, C order). ``--once``, ``--round A:B``
   (inclusive; ``A``, ``A:``, ``:B``), ``--agent I`` (sent by agent I or addressed to it: its
   reward), ``--field a.b`` (only that field).
+* ``decisions RUN_DIR``: what timing decided in the run (RUN_DIR/decisions.jsonl: dnpg.msglog.timeline), with its
+  processes' kills and restarts; ``--round``, ``--agent``.
 * ``stats RUN_DIR``: per key and per sender: count, bytes, publish-to-log latency p50/p90/p99,
   rejected messages, missing W steps (expected from the run's topology schedule and isolation:
   every step at which the agent had a neighbour; without config.toml, gaps in each round's steps).
@@ -32,7 +34,7 @@ from dnpg.msglog.reader import LOG_NAME, PREFIX, RAW_ENCODING, Log, Rec, _open, 
 from dnpg.msglog.stats import stats_text
 
 logs_app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                       help="Read a run's message log RUN_DIR/messages.mcap (info, echo, stats).")
+                       help="Read a run's message log RUN_DIR/messages.mcap (info, echo, stats) and its decisions.")
 
 
 def _utc(ns: int) -> str:
@@ -277,6 +279,15 @@ def stats(run_dir: Path = typer.Argument(..., help="run directory (or a .mcap fi
     """Per key and per sender: count, bytes, latency percentiles, rejected messages, missing W steps."""
     with _open(run_dir) as lg:
         typer.echo(stats_text(lg))
+
+
+@logs_app.command("decisions")
+def decisions(run_dir: Path = typer.Argument(..., help="run directory"),
+              rounds: Optional[str] = typer.Option(None, "--round", help="rounds A:B (inclusive), A:, :B or A"),
+              agent: Optional[int] = typer.Option(None, "--agent", help="decisions of or about agent I")):
+    """What timing decided in the run (decisions.jsonl) and its processes' faults, in round order."""
+    from dnpg.msglog.timeline import decisions_text
+    typer.echo(decisions_text(run_dir, parse_rounds(rounds), agent))
 
 
 def register(app: typer.Typer) -> None:

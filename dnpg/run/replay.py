@@ -5,9 +5,10 @@ replay is ``dnpg sim`` (dnpg.run.serial) with those decisions handed to the same
 round with the run's live and isolated sets and takes the reports the run took, the envserver uses the thetas the
 run's used, each agent mixes out the neighbours it mixed out at each step, leaves a round where it left it, and
 resumes -- from its own replayed checkpoint -- where its restarted process did. Its result is compared with the run:
-the sha256 digests of every theta_i and W_i (summary.json), J of every round (metrics.jsonl) and, from the message
-log (RUN_DIR/messages.mcap), the xxh3-128 of every per-step W_i(t) and the digests of every report. A difference
-is reported as the first one in (round, step, agent) order: the agent, round and critic step it came from.
+the sha256 digests of every theta_i and W_i (summary.json), J and the consensus error of every round (metrics.jsonl)
+and, from the message log (RUN_DIR/messages.mcap), the xxh3-128 of every per-step W_i(t) and the digests of every
+report. A difference is reported as the first one in (round, step, agent) order: the agent, round and critic step it
+came from.
 """
 from __future__ import annotations
 
@@ -134,8 +135,8 @@ def compare(run_dir: Path, summary: dict, rows: list[dict], got: dict, got_rows:
     rep_d = {str(k): v for k, v in got["digests"].items()}
     differ = sorted((k for k in run_d.keys() | rep_d.keys() if run_d.get(k) != rep_d.get(k)), key=int)
     same_digests = not differ
-    J_run = {r["round"]: r.get("J") for r in rows}
-    J_rep = {r["round"]: r.get("J") for r in got_rows}
+    J_run = {r["round"]: (r.get("J"), r.get("consensus_error")) for r in rows}
+    J_rep = {r["round"]: (r.get("J"), r.get("consensus_error")) for r in got_rows}
     J_bad = sorted(k for k in J_run.keys() | J_rep.keys() if not _same(J_run.get(k, "absent"), J_rep.get(k, "absent")))
     first = None
     log = logged(run_dir)
@@ -154,7 +155,7 @@ def compare(run_dir: Path, summary: dict, rows: list[dict], got: dict, got_rows:
                          "what": f"W_{i}({t})" if what == "W" else f"agent {i}'s report of round {k}",
                          "run": d if what == "W" else list(d), "replay": mine if what == "W" or mine is None else list(mine)}
     if first is None and J_bad:
-        first = {"round": J_bad[0], "what": f"J of round {J_bad[0]}", "run": J_run.get(J_bad[0]),
+        first = {"round": J_bad[0], "what": f"(J, consensus error) of round {J_bad[0]}", "run": J_run.get(J_bad[0]),
                  "replay": J_rep.get(J_bad[0])}
     if first is None and not same_digests:
         first = {"agent": int(differ[0]), "what": "the final digests", "run": run_d.get(differ[0]),
@@ -168,6 +169,8 @@ def compare(run_dir: Path, summary: dict, rows: list[dict], got: dict, got_rows:
 
 
 def _same(a, b) -> bool:
+    if isinstance(a, tuple) and isinstance(b, tuple):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
     if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
         return True
     return a == b
@@ -197,8 +200,8 @@ def verdict(report: dict) -> list[str]:
     W = (f"{report['W_compared']} per-step W_i(t) of the message log" if report["message_log"]
          else "no message log (per-step W not compared)")
     if report["equal"]:
-        return [head + "equal to the run",
-                f"  theta_i and W_i of {report['agents']} agents, J of {report['J_rounds']} rounds, {W}: the same bits"]
+        return [head + "equal to the run", f"  theta_i and W_i of {report['agents']} agents, J and the consensus error of "
+                f"{report['J_rounds']} rounds, {W}: the same bits"]
     f = report["first_difference"] or {}
     where = ", ".join(f"{k.replace('_', ' ')} {f[k]}" for k in ("agent", "round", "critic_step") if f.get(k) is not None)
     lines = [head + "differs from the run",

@@ -191,11 +191,7 @@ class WMsg:
 
 
 class Entry(TypedDict):
-    """One decision timing made for an agent (dnpg.wire.decisions): ``out`` (round, step: the neighbours ``agents``
-    mixed out from this critic step on, beyond the round's dead and isolated), ``stop`` (round, step: it left the
-    round there, no actor step; -1: before its critic started), ``skip`` (rounds round..until-1: their RoundStart never
-    reached it), ``resume`` (round: the first it took part in after its process started, from the checkpoint of round
-    ``ckpt``; -1: none)."""
+    """One decision timing made for an agent: out, stop, skip or resume (what each means: dnpg.wire.decisions)."""
     __pydantic_config__ = ConfigDict(extra="forbid", strict=True)  # type: ignore[misc]
     what: Literal["out", "stop", "skip", "resume"]
     round: Annotated[int, Field(ge=0)]
