@@ -1,7 +1,7 @@
 """Serial against distributed: ``dnpg sim`` and ``dnpg run`` of the same scenario, seed and rounds, interleaved.
 
     python bench/modes.py [--scenario scenarios/path-3-2-1.toml] [--rounds 40] [--repeats 2] [--set k=v ...]
-                          [--record off]
+                          [--record off] [--sim-rounds 1000 [--reference TREE]]
 
 Runs sim, run, sim, run, ... (``--repeats`` pairs) so that a change of load shows as a spread of both. The wall
 time per round of each comes from its metrics rows, start-up excluded: (wall_s of the last row - wall_s of the
@@ -9,11 +9,16 @@ first row) / (rows - 1), i.e. rounds 1..K-1 as the coordinator clocked them. Pri
 run's figure, the medians and their ratio distributed / serial, and whether the digests of the two modes agree.
 Both modes get the same ``--record`` (default off: ``dnpg run`` records by default, ``dnpg sim`` does not; the
 recorder's cost is bench/recording.py's).
+
+``--sim-rounds K``: also the whole wall time of ``dnpg sim`` for K rounds (start-up included, as a user waits for
+it), and with ``--reference TREE`` the same command of another checkout of dnpg (e.g. the commit before a change:
+``git worktree add /tmp/ref <commit>``) run from that tree, interleaved with this one's: their ratio.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -31,11 +36,12 @@ def per_round(run_dir: Path) -> float:
     return (rows[-1]["wall_s"] - rows[0]["wall_s"]) / (len(rows) - 1)
 
 
-def one(mode: str, scenario: str, out: Path, sets: list[str], record: str = "off") -> dict:
+def one(mode: str, scenario: str, out: Path, sets: list[str], record: str = "off", tree: Path = ROOT) -> dict:
     t0 = time.monotonic()
-    p = subprocess.run([sys.executable, "-m", "dnpg.cli", mode, scenario, "--out", str(out), "--quiet",
-                        "--record", record, *[x for s in sets for x in ("--set", s)]], cwd=ROOT,
-                       capture_output=True, text=True, timeout=3600)
+    env = {**os.environ, "PYTHONPATH": str(tree)}  # a reference tree's own code, with this venv's libraries
+    p = subprocess.run([sys.executable, "-m", "dnpg.cli", mode, str(ROOT / scenario), "--out", str(out), "--quiet",
+                        "--record", record, *[x for s in sets for x in ("--set", s)]], cwd=tree,
+                       capture_output=True, text=True, timeout=3600, env=env)
     if p.returncode != 0:
         raise RuntimeError(f"dnpg {mode} failed: {p.stderr[-2000:]}")
     s = json.loads((out / "summary.json").read_text())
@@ -50,6 +56,8 @@ def main() -> int:
     ap.add_argument("--set", dest="sets", action="append", default=[])
     ap.add_argument("--record", default="off", help="message log of both modes (off: the same work in both; "
                     "dnpg run records by default, what that costs is bench/recording.py's)")
+    ap.add_argument("--sim-rounds", type=int, default=0, help="also time dnpg sim for this many rounds (whole run)")
+    ap.add_argument("--reference", type=Path, default=None, help="a checkout of another dnpg to time beside it")
     a = ap.parse_args()
     sets = [f"train.rounds={a.rounds}", *a.sets]
     runs: list[dict] = []
@@ -57,12 +65,27 @@ def main() -> int:
         for r in range(a.repeats):
             for mode in ("sim", "run"):
                 runs.append(one(mode, a.scenario, Path(td, f"{mode}-{r}"), sets, a.record))
+        long: dict[str, list[float]] = {}
+        if a.sim_rounds:
+            trees = {"this": ROOT, **({"reference": a.reference.resolve()} if a.reference else {})}
+            for r in range(a.repeats):
+                for name, tree in trees.items():
+                    got = one("sim", a.scenario, Path(td, f"long-{name}-{r}"), [f"train.rounds={a.sim_rounds}",
+                                                                                *a.sets], a.record, tree)
+                    long.setdefault(name, []).append(got["wall_s"])
     med = {m: statistics.median(x["s_per_round"] for x in runs if x["mode"] == m) for m in ("sim", "run")}
     same = all(x["digests"] == runs[0]["digests"] for x in runs)
-    print(json.dumps({"scenario": a.scenario, "rounds": a.rounds, "overrides": a.sets, "record": a.record,
-                      "runs": [{k: v for k, v in x.items() if k != "digests"} for x in runs],
-                      "serial_s_per_round": med["sim"], "distributed_s_per_round": med["run"],
-                      "ratio": med["run"] / med["sim"], "digests_equal": same}, indent=2))
+    out = {"scenario": a.scenario, "rounds": a.rounds, "overrides": a.sets, "record": a.record,
+           "runs": [{k: v for k, v in x.items() if k != "digests"} for x in runs],
+           "serial_s_per_round": med["sim"], "distributed_s_per_round": med["run"],
+           "ratio": med["run"] / med["sim"], "digests_equal": same}
+    if long:
+        out["sim_rounds"] = a.sim_rounds
+        out["sim_wall_s"] = {k: {"runs": v, "median": statistics.median(v)} for k, v in long.items()}
+        if "reference" in long:
+            out["sim_reference"] = str(a.reference)
+            out["sim_wall_ratio"] = statistics.median(long["this"]) / statistics.median(long["reference"])
+    print(json.dumps(out, indent=2))
     return 0
 
 

@@ -32,7 +32,7 @@ def tree(tmp_path):
 def test_the_contracts_hold():
     got = lint(ROOT)
     assert got.returncode == 0, got.stdout[-3000:]
-    assert "6 kept, 0 broken" in got.stdout
+    assert "7 kept, 0 broken" in got.stdout
 
 
 @pytest.mark.parametrize("module,line,contract", [
@@ -47,6 +47,9 @@ def test_the_contracts_hold():
     ("coordinator/core.py", "import mpe2", "the environment packages only below"),
     ("dnpg/model/features.py", "import gymnasium", "the model, the wire and the store never import"),
     ("dnpg/envs/path.py", "import envserver.core", "layers"),                 # the envs sit below the envserver
+    ("dnpg/kernels/critic.py", "import dnpg.model.networks", "layers"),        # the kernels sit below the model
+    ("agent/steps.py", "import torch", "no role imports torch"),               # numerics in torch: CPU-dependent bits
+    ("dnpg/model/features.py", "import torch", "no role imports torch"),
 ])
 def test_a_forbidden_import_breaks_its_contract(tree, module, line, contract):
     path = tree / module
