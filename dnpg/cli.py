@@ -42,9 +42,9 @@ def sim(scenario: Path, out: Path = typer.Option(..., "--out", help="run directo
         record_every: int = typer.Option(10, "--record-every", help="with --record sample: full vectors every R-th round")):
     """Run Algorithm 1 in one process: the agents', envserver's and coordinator's cores on an in-memory bus."""
     from dnpg.msglog.recorder import check_record_options
-    from dnpg.run.serial import run_serial
     check_record_options(record, record_every)
-    problem = _problem(scenario, set_)
+    problem = _problem(scenario, set_)  # bad input is one line before the cores (and numba) are loaded
+    from dnpg.run.serial import run_serial
     _done(out, run_serial(problem, out, progress=not quiet, record=record, record_every=record_every))
 
 

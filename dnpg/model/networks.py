@@ -13,9 +13,6 @@ from functools import cached_property
 
 import numpy as np
 
-from dnpg.kernels import critic as critic_kernels
-from dnpg.kernels.mathlib import power
-
 
 @dataclass(frozen=True)
 class Init:
@@ -64,6 +61,7 @@ class Init:
 
 def shared_init(n: int, m: int, d: int, p: float, B: float, rng: np.random.Generator) -> Init:
     """Algorithm 1, Initialization: W_i(0) = W'(0), theta_j(0) = block j of W'(0)."""
+    from dnpg.kernels.mathlib import power  # the kernels load numba: only once a problem is initialised
     b = rng.choice(np.array([-1.0, 1.0]), size=(n, m))
     W0 = rng.standard_normal((n, m, d)) / np.sqrt(d)
     scale = power(float(m * n), -p)  # (mN)^-p with dnpg's own exp and log: the same bits on every CPU
@@ -73,6 +71,7 @@ def shared_init(n: int, m: int, d: int, p: float, B: float, rng: np.random.Gener
 # ---- the projection sets as seen by a receiver: distance of a flat float64 W from W(0) -----------
 def ball_distance(data, init: Init) -> float:
     """max over blocks j of ||W_j - W(0)_j|| for a W's float64 bytes (inf or NaN for non-finite values)."""
+    from dnpg.kernels import critic as critic_kernels
     return critic_kernels.ball_distance(np.frombuffer(data, "<f8"), init.W0_flat, init.n_agents)
 
 
