@@ -56,9 +56,9 @@ def sim(scenario: Optional[Path] = typer.Argument(None, help="scenario TOML (wit
         raise typer.Exit(0 if report["equal"] else 1)
     if scenario is None or out is None:
         raise UserError("dnpg sim needs a SCENARIO and --out DIR (or --replay RUN_DIR)")
-    from dnpg.run.serial import run_serial
     check_record_options(record, record_every)
-    problem = _problem(scenario, set_)
+    problem = _problem(scenario, set_)  # bad input is one line before the cores (and numba) are loaded
+    from dnpg.run.serial import run_serial
     _done(out, run_serial(problem, out, progress=not quiet, record=record, record_every=record_every))
 
 
