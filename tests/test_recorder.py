@@ -6,6 +6,7 @@ all``, ``dnpg run --record all``, ``dnpg run --record sample`` (its W stream log
 """
 from __future__ import annotations
 
+import collections
 import json
 import signal
 import stat
@@ -254,7 +255,7 @@ def test_a_recorder_attached_to_a_running_run_gets_the_W_stream_from_then_on(tmp
                     "--ready-file", str(ready), "--out", str(out), "--secret", str(run_dir / "secrets/recorder.secret"))
         wait_for(ready.exists, 60, "the recorder")
         first = metrics_rows(run_dir) + 1  # the first round that starts after the recorder is in
-        wait_for(lambda: metrics_rows(run_dir) >= first + 3, 120, "three more rounds")
+        wait_for(lambda: metrics_rows(run_dir) >= first + 6, 120, "six more rounds")
         rec.send_signal(signal.SIGTERM)
         assert rec.wait(timeout=30) == 0
     finally:
@@ -264,11 +265,15 @@ def test_a_recorder_attached_to_a_running_run_gets_the_W_stream_from_then_on(tmp
     assert not any(p.name.endswith(".partial") for p in tmp_path.iterdir())
     os.replace(out, tmp_path / "messages.mcap")  # Log reads RUN_DIR/messages.mcap
     W = W_by_step(tmp_path)
-    rounds = sorted({k for _, k, _ in W})
-    full = [k for k in rounds if first <= k < first + 2]
-    assert len(full) == 2
-    for k in full:  # matchings, no isolation: every agent publishes at every step
-        assert sum(1 for (_, kk, _) in W if kk == k) == N * T_C, k
+    # Each agent learns of the subscriber from Zenoh's matching status, a moment after the recorder is ready (a
+    # round of 10 steps may pass first): from the first round every agent logged whole, every round is whole --
+    # matchings, no isolation: every agent publishes at every step -- up to the round the recorder's stop cut.
+    per_round = collections.Counter(kk for (_, kk, _) in W)
+    whole = [k for k in sorted(per_round) if per_round[k] == N * T_C]
+    assert whole and whole[0] <= first + 3, (first, dict(per_round))
+    last = max(per_round)
+    assert all(per_round[k] == N * T_C for k in range(whole[0], last)), dict(per_round)
+    assert last - whole[0] >= 2, dict(per_round)
 
 
 def test_every_message_kind_is_logged_with_its_schema(tmp_path):

@@ -204,14 +204,20 @@ class Supervisor:
             req.unlink(missing_ok=True)
 
     def _scheduled(self) -> None:
-        k, now = self.k, time.monotonic()
-        while self.faults and self.faults[0]["round"] <= k:
-            f = self.faults[0]
-            due = self.due.setdefault(id(f), now) + f.get("after_s", 0.0)
-            if now < due:  # the run reached its round; it waits (a router restart: the rounds stand still meanwhile)
-                return
-            self.faults.pop(0)
+        """Every entry whose round the run reached and whose ``after_s`` has passed since. Each waits on its own: a
+        later entry waits only for the earlier ones of its own processes (a thaw 2.5 s off does not hold back another
+        agent's kill, which the rounds would otherwise run past)."""
+        k, now, waiting, left = self.k, time.monotonic(), set(), []
+        for f in self.faults:
             names = [f"agent-{i}" for i in f["agents"]] if f.get("target", "agents") == "agents" else [f["target"]]
+            if f["round"] > k:
+                left.append(f)
+                continue
+            due = self.due.setdefault(id(f), now) + f.get("after_s", 0.0)
+            if now < due or waiting.intersection(names):  # the run reached its round; it waits (a router restart:
+                waiting.update(names)                     # the rounds stand still meanwhile)
+                left.append(f)
+                continue
             for who in names:
                 try:
                     if f["action"] == "kill":
@@ -222,6 +228,7 @@ class Supervisor:
                         self.signal(who, f["action"])
                 except UserError as e:
                     self.say(f"dnpg run: scheduled {f['action']} of {who} at round {f['round']}: {e}")
+        self.faults = left
 
     # ---- actions ------------------------------------------------------------------------------
     def kill(self, who: str) -> int:
