@@ -1,6 +1,6 @@
 """What the message recorder costs: consensus steps/s with and without it, in the same run.
 
-    python bench/recording.py [--scenario scenarios/path-3-2-1.toml] [--t-c 100] [--phase 6]
+    python bench/recording.py [--scenario scenarios/path-3-2-1.toml] [--t-c 100] [--phase 40]
                               [--cycles 2] [--modes sample all] [--sim-rounds 20]
 
 Distributed: one ``dnpg run --record off`` (J evaluated only at the start, ``train.eval_every`` huge)
@@ -211,7 +211,8 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenario", default="scenarios/path-3-2-1.toml")
     ap.add_argument("--t-c", type=int, default=100)
-    ap.add_argument("--phase", type=int, default=6, help="rounds per phase (recorder on / off)")
+    ap.add_argument("--phase", type=int, default=40, help="rounds per phase (recorder on / off; with the compiled "
+                    "kernels a round is ~0.1 s: 6 rounds were too short, the recorder's first seconds dominated)")
     ap.add_argument("--cycles", type=int, default=2)
     ap.add_argument("--modes", nargs="+", default=["sample", "all"], choices=["null", "sample", "all"],
                     help="null: a plain subscriber that drops every sample (the Zenoh fan-out alone)")
