@@ -10,6 +10,7 @@ import json
 import signal
 import sys
 import threading
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -17,22 +18,33 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from dnpg.net.security import client_auth  # noqa: E402
 from dnpg.net.transport import client_config, open_session  # noqa: E402
+from dnpg.wire import protocol as pr  # noqa: E402
 
 
 def main() -> None:
     endpoint, secret, run, n, me, out = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5]), sys.argv[6]
-    seen: Counter = Counter()
-    odd: list[dict] = []  # samples on keys that are no agent's reward key: what they are
+    seen: Counter = Counter()  # samples by the key they came on
+    owner: Counter = Counter()  # samples by whose reward the payload is
+    odd: list[dict] = []  # samples on any key but its own reward key: what they are (key, whose reward, when)
     lock, done = threading.Lock(), threading.Event()
     session = open_session(client_config([endpoint], open_timeout_ms=30_000, **client_auth(secret)))
     root = f"dnpg/v1/{run}/env/reward"
 
     def count(sample) -> None:
-        key = str(sample.key_expr)
+        key, data = str(sample.key_expr), sample.payload.to_bytes()
+        try:  # whose reward it is: the payload says, whatever key it came on
+            msg = pr.decode(data)
+            whose = str(getattr(msg, "agent", None)) if msg.kind == "reward" else f"not a reward: {msg.kind}"
+        except Exception as e:  # noqa: BLE001 -- a report, whatever it is
+            msg, whose = None, f"undecodable: {type(e).__name__}"
         with lock:
             seen[key] += 1
-            if not key.startswith(root + "/") and len(odd) < 20:
-                odd.append({"key": key, "kind": str(sample.kind), "bytes": len(sample.payload.to_bytes())})
+            owner[whose] += 1
+            if key != f"{root}/{me}" and len(odd) < 20:  # anything but its own reward key: what it is
+                what = {"key": key, "kind": str(sample.kind), "bytes": len(data), "at": time.time(), "agent": whose}
+                if msg is not None:
+                    what.update(msg=msg.kind, sender=msg.sender, round=msg.round)
+                odd.append(what)
 
     subs = [session.declare_subscriber(f"{root}/{j}", count) for j in range(1, n + 1)]
     subs.append(session.declare_subscriber(f"{root}/**", count))
@@ -41,7 +53,7 @@ def main() -> None:
     done.wait()
     with lock:
         got = {k.removeprefix(root + "/"): v for k, v in seen.items()}
-    Path(out).write_text(json.dumps({"agent": me, "samples": got, "odd": odd}) + "\n")
+    Path(out).write_text(json.dumps({"agent": me, "samples": got, "owners": dict(owner), "odd": odd}) + "\n")
     for s in subs:
         s.undeclare()
     session.close()

@@ -15,7 +15,8 @@ a partition: the links of half the agents down for the lease + 1-3 s, then up. E
 
 * it finished (the coordinator exited 0 with summary.json), every round 0..K-1 is in metrics.jsonl exactly once;
 * no private reward reached another agent: an eavesdropper with agent 1's credentials, subscribed to every
-  ``env/reward/<j>`` and to ``env/reward/**`` for the whole run, got agent 1's only (and those: the control); every
+  ``env/reward/<j>`` and to ``env/reward/**`` for the whole run, got agent 1's only (by the payload's agent; and those:
+  the control; its own rewards on another agent's key are counted apart, a Zenoh labelling glitch); every
   reward in the message log went to the key of its own agent; no agent rejected a reward as another's;
 * run digests == replay digests: ``dnpg sim --replay RUN_DIR`` gives the same theta_i, W_i (sha256), J of every
   round and every per-step W_i(t) of the message log (xxh3-128), or the first difference.
@@ -266,8 +267,13 @@ def checks(run_dir: Path, rounds: int, spy: dict | None) -> dict:
     out = {"lost_rounds": sum(1 for k in range(rounds) if seen[k] == 0),
            "duplicated_rounds": sum(1 for c in seen.values() if c > 1)}
     # private rewards: the eavesdropper, the message log, the agents' own rejections
-    leaks = {k: v for k, v in (spy or {}).get("samples", {}).items() if k not in ("1",)}
-    control = (spy or {}).get("samples", {}).get("1", 0)
+    # a leak is another agent's reward in the payload, whatever key it came on; the key alone can mislead: Zenoh
+    # (1.x) has delivered, after a partition healed, a few of agent 1's own rewards to this session labelled with the
+    # key of another agent's reward that the router had refused it (docs/robustness.md): counted apart, not a leak
+    owners = (spy or {}).get("owners", {})
+    leaks = {k: v for k, v in owners.items() if k != "1"}
+    control = owners.get("1", 0)
+    mislabelled = sum(v for k, v in (spy or {}).get("samples", {}).items() if k != "1") - sum(leaks.values())
     bad_log = 0
     if (run_dir / "messages.mcap").exists():
         from dnpg.msglog.reader import Log
@@ -275,7 +281,9 @@ def checks(run_dir: Path, rounds: int, spy: dict | None) -> dict:
             for r in lg.records("env/reward/*", vectors=False):
                 bad_log += r.kind != "reward" or lg.rel(r.key) != f"env/reward/{r.doc.get('agent')}"
     rejected = sum(v.get("sender", 0) for r in rows for v in r.get("rejected_by_agent", {}).values())
-    out.update({"eavesdropper_own_rewards": control, "eavesdropper_others": leaks, "log_misrouted_rewards": bad_log,
+    out.update({"eavesdropper_own_rewards": control, "eavesdropper_others": leaks,
+                "eavesdropper_own_on_other_keys": mislabelled,
+                "eavesdropper_odd": (spy or {}).get("odd", []), "log_misrouted_rewards": bad_log,
                 "agents_rejected_foreign": rejected,
                 "rewards_private": spy is not None and control > 0 and not leaks and bad_log == 0 and rejected == 0})
     return out
@@ -343,7 +351,8 @@ def one(seed: int, rounds: int, tmp: Path, use_ns: bool) -> dict:
 def table(r: dict) -> str:
     lines = [f"schedule {r['seed']}: {r['rounds']} rounds, {'netns' if r['netns'] else 'loopback'}, "
              f"{r['wall_s']} s; finished {r['finished']}, lost {r['lost_rounds']}, duplicated {r['duplicated_rounds']}, "
-             f"rewards private {r['rewards_private']}, replay == run {r['replay_equal']} "
+             f"rewards private {r['rewards_private']} (own on other keys {r.get('eavesdropper_own_on_other_keys', 0)}), "
+             f"replay == run {r['replay_equal']} "
              f"({r['replay'].get('W_compared')} per-step W compared)",
              "  | fault | at round | detail | recovered in |", "  |---|---|---|---|"]
     for f in r.get("faults_done", []):
@@ -406,6 +415,7 @@ def main() -> None:
               "lost_rounds": sum(r["lost_rounds"] for r in runs),
               "duplicated_rounds": sum(r["duplicated_rounds"] for r in runs),
               "rewards_private": sum(r["rewards_private"] for r in runs),
+              "own_rewards_on_other_keys": sum(r.get("eavesdropper_own_on_other_keys", 0) for r in runs),
               "replay_equal": sum(r["replay_equal"] for r in runs), "faults": dict(tot), "runs": runs}
     a.out.write_text(json.dumps(report, indent=1) + "\n")
     print(summary_table(runs, kinds))
