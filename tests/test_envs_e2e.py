@@ -108,6 +108,9 @@ def test_simple_spread_agent_killed_restarted_isolated_healed_logs_and_dashboard
     out = dnpg("logs", "info", str(run_dir)).stdout
     assert "env/batch" in out and "env/reward/2" in out, out
     assert all(not alive(p) for p in pids(run_dir))
+    # what the agents computed through the kill, the restart and the isolation: the run replays bit for bit
+    rep = json.loads(dnpg("sim", "--replay", str(run_dir), "--out", str(tmp_path / "replay"), "--json", "--quiet").stdout)
+    assert rep["equal"] and rep["digests_equal"] and rep["W_compared"] > 0, rep
 
 
 def test_nan_mid_run_stops_dnpg_run_cleanly(tmp_path):
