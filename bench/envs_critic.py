@@ -20,10 +20,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from _spread import clone_spread, critic_q  # noqa: E402
 
 
 def main() -> int:
@@ -34,13 +36,11 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--set", dest="sets", action="append", default=[])
     a = ap.parse_args()
-    torch.set_num_threads(1)
     import tempfile
 
     import dnpg.run.serial as serial
     from agent.core import AgentCore
     from dnpg.envs.probe import resolve
-    from dnpg.model import networks as nw
     from dnpg.model.config import load_scenario
     from dnpg.model.features import features
     from dnpg.model.problem import Problem
@@ -63,7 +63,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as td:
         serial.run_serial(p, td, progress=False)
     train_s = time.monotonic() - t0
-    thetas = torch.stack([ag.theta for ag in agents])
+    thetas = np.stack([ag.theta for ag in agents])
     pol, R, g = PolicySampler(p.world, p.feature_name, p.init, thetas), p.world.reward_scale, p.world.gamma
     names, n = list(p.world.agents), p.n
     masks = np.ones((1, n, p.world.a_max), dtype=bool)
@@ -71,16 +71,6 @@ def main() -> int:
 
     def act(env, r):
         return pol.act(env.state().astype(np.float64)[None], masks, r)[0]
-
-    def clone(env):
-        e2 = simple_spread_v4.parallel_env(**kw)
-        e2.reset(seed=0)
-        for x, y in zip(env.unwrapped.world.entities, e2.unwrapped.world.entities):
-            y.state.p_pos, y.state.p_vel = x.state.p_pos.copy(), x.state.p_vel.copy()
-            if getattr(x.state, "c", None) is not None:
-                y.state.c = x.state.c.copy()
-        e2.unwrapped.steps = env.unwrapped.steps
-        return e2
 
     def rollout(env, first, r) -> np.ndarray:
         ret, disc, act_now = np.zeros(n), 1.0, first
@@ -104,11 +94,11 @@ def main() -> int:
             ret, crit = [], []
             for rep in range(a.reps):
                 r = np.random.default_rng(10_000 * k + rep)  # common random numbers across agent 1's actions
-                e2 = clone(env)
+                e2 = clone_spread(env, kw)
                 joint = act(e2, r)
                 joint[0] = a1
                 ret.append(rollout(e2, joint, r)[0])
-                crit.append(float(nw.critic_q(agents[0].W, features(p.feature_name, p.world, st, joint[None]), p.init)))
+                crit.append(float(critic_q(agents[0].W, features(p.feature_name, p.world, st, joint[None]), p.init)[0]))
             q_mc[a1], q_cr[a1] = np.mean(ret), np.mean(crit)
         mc_adv.append(q_mc - q_mc.mean())
         cr_adv.append(q_cr - q_cr.mean())

@@ -30,6 +30,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 N, A, G = 3, 5, 0.9
 
 
@@ -53,20 +54,11 @@ def collect(a):
 
 
 def mc(a):
+    from _spread import clone_spread
     from mpe2 import simple_spread_v4
     p = problem()
     kw, names, R = p.scenario.env.kwargs, list(p.world.agents), p.world.reward_scale
     rng = np.random.default_rng(2)
-
-    def clone(e):
-        e2 = simple_spread_v4.parallel_env(**kw)
-        e2.reset(seed=0)
-        for x, y in zip(e.unwrapped.world.entities, e2.unwrapped.world.entities):
-            y.state.p_pos, y.state.p_vel = x.state.p_pos.copy(), x.state.p_vel.copy()
-            if getattr(x.state, "c", None) is not None:
-                y.state.c = x.state.c.copy()
-        e2.unwrapped.steps = e.unwrapped.steps
-        return e2
 
     def rollout(e, first, r):
         ret, disc, act = np.zeros(N), 1.0, first
@@ -94,7 +86,7 @@ def mc(a):
                     rr.integers(0, A, N)
                     joint = base.copy()
                     joint[i] = ai
-                    q[i, ai] += rollout(clone(e), joint, rr)
+                    q[i, ai] += rollout(clone_spread(e, kw), joint, rr)
         states.append(e.state().astype(np.float64))
         Q.append(q / a.reps)
     np.savez(a.out / "mc.npz", s=np.array(states), Q=np.array(Q))
@@ -191,7 +183,6 @@ def lstd(a):
 
 
 def policies(a):
-    sys.path.insert(0, str(ROOT / "bench"))
     from envs_learning import ScriptedSpread
     from dnpg.envs import make_env
     from dnpg.model.rng import stream

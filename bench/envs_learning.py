@@ -75,14 +75,12 @@ class ScriptedSpread:
 
 def references(scenario: Path, episodes: int, seed: int = 0) -> dict:
     """J of the uniform and the scripted policy, Monte Carlo with the evaluator every run uses."""
-    import torch
     from dnpg.envs import make_env
     from dnpg.envs.probe import resolve
     from dnpg.model.config import load_scenario
     from dnpg.model.problem import Problem
     from dnpg.model.rng import stream
     from envserver.sampler import UniformPolicy, monte_carlo_J
-    torch.set_num_threads(1)
     p = Problem(resolve(load_scenario(scenario), in_process=True))
     env = make_env(p)
     out = {}
