@@ -1,6 +1,7 @@
 """The nemesis's eavesdropper (bench/chaos.py): a Zenoh client with agent I's own credentials that subscribes to every
 agent's private reward key, and to all of them at once, for the whole run; on SIGTERM it writes how many samples
-arrived on which key. Agent I's own key is the control (it must arrive); any other is a leak.
+arrived on which key and whose reward each payload is. Agent I's own rewards are the control (they must arrive);
+another agent's is a leak. ``privacy`` is the nemesis's verdict from that file, the run's message log and metrics.
 
     python bench/_eavesdrop.py ENDPOINT SECRET RUN N I OUT.json
 """
@@ -16,12 +17,35 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from dnpg.net.security import client_auth  # noqa: E402
-from dnpg.net.transport import client_config, open_session  # noqa: E402
-from dnpg.wire import protocol as pr  # noqa: E402
+
+
+def privacy(run_dir: Path, rows: list[dict], spy: dict | None, me: int = 1) -> dict:
+    """Did a private reward reach another agent? The eavesdropper's file (``spy``), the message log's reward keys and
+    the agents' own rejections (``rows``: metrics.jsonl). A leak is another agent's reward in the payload, whatever
+    key it came on; the key alone can mislead: Zenoh (1.x) has delivered, after a partition healed, a few of agent
+    1's own rewards to this session labelled with the key of another agent's reward that the router had refused it
+    (docs/robustness.md): counted apart, not a leak."""
+    owners = (spy or {}).get("owners", {})
+    leaks = {k: v for k, v in owners.items() if k != str(me)}
+    control = owners.get(str(me), 0)
+    mislabelled = sum(v for k, v in (spy or {}).get("samples", {}).items() if k != str(me)) - sum(leaks.values())
+    bad_log = 0
+    if (run_dir / "messages.mcap").exists():
+        from dnpg.msglog.reader import Log
+        with Log(run_dir) as lg:
+            for r in lg.records("env/reward/*", vectors=False):
+                bad_log += r.kind != "reward" or lg.rel(r.key) != f"env/reward/{r.doc.get('agent')}"
+    rejected = sum(v.get("sender", 0) for r in rows for v in r.get("rejected_by_agent", {}).values())
+    return {"eavesdropper_own_rewards": control, "eavesdropper_others": leaks,
+            "eavesdropper_own_on_other_keys": mislabelled, "eavesdropper_odd": (spy or {}).get("odd", []),
+            "log_misrouted_rewards": bad_log, "agents_rejected_foreign": rejected,
+            "rewards_private": spy is not None and control > 0 and not leaks and bad_log == 0 and rejected == 0}
 
 
 def main() -> None:
+    from dnpg.net.security import client_auth
+    from dnpg.net.transport import client_config, open_session
+    from dnpg.wire import protocol as pr
     endpoint, secret, run, n, me, out = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5]), sys.argv[6]
     seen: Counter = Counter()  # samples by the key they came on
     owner: Counter = Counter()  # samples by whose reward the payload is
