@@ -23,6 +23,7 @@ import numpy as np
 
 from agent import checks, steps
 from agent.decisions import Notes
+from agent.receive import Receive
 from agent.state import Critic, Mix, RoundState, Row
 from dnpg.model.features import action_features, features
 from dnpg.model.networks import digest
@@ -33,7 +34,7 @@ from dnpg.wire.wframe import WFrames
 from dnpg.wire.machine import Checkpoint, CoreBase, Instruction, Notice, Publish, Tick
 from dnpg.wire.routes import agent_of, subscriptions
 
-class AgentCore(CoreBase):
+class AgentCore(Receive, CoreBase):
     W_range_checked = True  # every W_j(t) goes through the range check, which also rejects non-finite values
 
     def __init__(self, problem: Problem, agent_id: int, run: str, forced=None):
@@ -72,6 +73,7 @@ class AgentCore(CoreBase):
         self.checks.update({"round": self.check_round, "live": self.check_live, "batch": self.check_batch,
                             "reward": self.check_reward, "W": self.check_W})
         self.on_event[Tick] = self.on_tick
+        self._frames_expected()
 
     def handle(self, event, now: float) -> list[Instruction]:
         if getattr(event, "kind", None) == "W":  # the hot path, straight to its handler
@@ -129,10 +131,6 @@ class AgentCore(CoreBase):
 
     def check_reward(self, msg: pr.Reward) -> str | None:
         return checks.reward(self.p, msg, self.i, self.round, self.r.reward is not None, self._path)
-
-    def check_W(self, msg: pr.WMsg) -> str | None:
-        v = self._W_verdict(msg, keep=False)
-        return v if isinstance(v, str) else None
 
     def _agent_set(self, ids: list[int]) -> bool:
         return len(set(ids)) == len(ids) and all(1 <= j <= self.p.n for j in ids)
@@ -213,48 +211,7 @@ class AgentCore(CoreBase):
         rs.t, rs.waiting_since = 0, now
         return self._publish_W(self._mix(0)) + self._advance(now)
 
-    # ---- the distributed critic step, eqs. (28a)-(28c) -----------------------------------------
-    def on_W(self, msg: pr.WMsg, now: float) -> list[Instruction]:
-        """The hot path: T_c of these per neighbour and round."""
-        v = self._W_verdict(msg)
-        if type(v) is not tuple:
-            return [] if v is None else self._reject(v, f"W from {msg.sender}, round {msg.round} step {msg.step}")
-        self.stats["W_received"] += 1
-        rs = self.r
-        return self._advance(now) if msg.step == rs.t and msg.round == rs.k else []
-
-    def _W_verdict(self, msg: pr.WMsg, keep: bool = True) -> str | None | tuple[np.ndarray, float]:
-        """A W_j(t): the rejection reason; None to drop it unread (stale: a resend, or a step already mixed without
-        it); or, to keep it, (W_j(t), its distance from W(0)) -- put in the inbox with ``keep`` (without it,
-        ``check_W``: a pure test, nothing changes). The range check comes first: it is also the finite check (the
-        shell skips that pass), so a malformed W is counted even when it is stale."""
-        W = msg.W
-        if W.shape != self._W_shape or W.dtype != "<f8":
-            return "shape"
-        j = self._sender_ids.get(msg.sender)
-        if j is None:
-            return "sender"
-        got = self.ws.receive(W.data)  # (a read-only view of W_j(t), its distance from W(0)): one pass
-        if not got[1] <= self._radius_ok:  # every W_j(t) a peer sends is projected onto S_B^W
-            return "range" if np.isfinite(got[0]).all() else "nonfinite"
-        rnd, step, rs = msg.round, msg.step, self.r
-        if rnd < rs.k or (rnd == rs.k and step < rs.t):
-            return None  # stale
-        if rnd > rs.k + 1 or step >= self.T_c:
-            return "window"
-        if j not in self.phase_nbrs[(rnd * self.T_c + step) % self.period]:
-            return "phase"  # published on the key of a phase in which j is our neighbour, for a step of another
-        box = self.inbox.get((rnd, step))
-        if box is not None and j in box:
-            return "duplicate"  # the first W_j(t) counts; a second one cannot replace it
-        if keep:  # the message is kept with its view: in dnpg sim it is the sender's frame, which it must not reuse
-            entry = (got[0], got[1], msg)
-            if box is None:
-                self.inbox[(rnd, step)] = {j: entry}
-            else:
-                box[j] = entry
-        return got
-
+    # ---- the distributed critic step, eqs. (28a)-(28c) (what comes in: agent.receive) ---------------
     def _mix(self, t: int) -> Mix:
         """Agent i's row of the mixing matrix A(t): the schedule's Metropolis weights without the isolated, the
         dead and the neighbours given up on at step t (their weight goes to both diagonals)."""
@@ -282,7 +239,7 @@ class AgentCore(CoreBase):
     def _advance(self, now: float) -> list[Instruction]:
         """Every critic step whose W_j(t) are all in, then (after step T_c - 1) the actor step."""
         rs, c, out = self.r, self.r.critic, []
-        inbox, T_c, stats, end = self.inbox, self.T_c, self.stats, self.r.end
+        inbox, T_c, stats, end, ws, gamma = self.inbox, self.T_c, self.stats, self.r.end, self.ws, self.gamma
         noted = rs.dead is not rs.dead0 or bool(rs.missing)  # someone is mixed out (a death, a deadline): note it
         while 0 <= rs.t < end:
             t = rs.t
@@ -306,9 +263,9 @@ class AgentCore(CoreBase):
             x, x2, r, eta, gamma_next, x_max = c.steps[t]
             stats["W_mixed"] += len(nbrs)
             c.eta_sum += eta
-            frame = self.frames.take(busy=self.frame)  # W_i(t+1) goes straight into the frame it travels in
-            delta = self.ws.step(frame.data, c.acc, self.W, Ws, mix.weights, mix.own_pos, x, x2, r, eta, self.gamma,
-                                 gamma_next, far, x_max)
+            frame = self.frames.take(self.frame)  # W_i(t+1) goes straight into the frame it travels in
+            delta = ws.step(frame.data, c.acc, self.W, Ws, mix.weights, mix.own_pos, x, x2, r, eta, gamma, gamma_next,
+                            far, x_max)
             self.frame, self.W = frame, frame.data
             c.td_abs += abs(delta)
             rs.t, rs.waiting_since = t + 1, now

@@ -18,7 +18,11 @@ import numpy as np
 
 from dnpg.kernels import actor as ka
 from dnpg.kernels import critic as kc
+from dnpg.kernels.jit import entry
 from dnpg.model import networks as nw
+
+
+_critic_step, _ball_distance = entry(kc.critic_step), entry(kc.ball_distance)  # the hot path's calls
 
 
 class CriticStep:
@@ -42,10 +46,14 @@ class CriticStep:
         self.dist = 0.0  # own = W(0) at the start
 
     def receive(self, data) -> tuple[np.ndarray, float]:
-        """A received W_j(t) (its float64 bytes) as the step reads it, and its max_j ||W_j - W(0)_j|| (the range
-        check: inf or NaN when it is not finite), in one pass."""
+        """A received W_j(t) (its float64 bytes) as the step reads it, and its distance from W(0)."""
         w = np.frombuffer(data, "<f8")
-        return w, kc.ball_distance(w, self.W0, self.n_blocks)
+        return w, _ball_distance(w, self.W0, self.n_blocks)
+
+    def distance(self, w: np.ndarray) -> float:
+        """max_j ||W_j - W(0)_j|| of a received W (a read-only float64 view of ``size`` floats): the range check,
+        inf or NaN when it is not finite, in one pass."""
+        return _ball_distance(w, self.W0, self.n_blocks)
 
     def step(self, out: np.ndarray, acc: np.ndarray, own: np.ndarray, nbrs: list[np.ndarray], weights: np.ndarray,
              own_pos: int, x: np.ndarray, x2: np.ndarray, r: float, eta: float, gamma: float, gamma_next: float,
@@ -54,12 +62,19 @@ class CriticStep:
         order, ``weights`` the row's a_ij(t) (i at ``own_pos``), ``x``, ``x2`` (N, d) the features of z and z',
         ``r`` its own reward r_i(z), ``far`` >= the neighbours' max_j ||W_k,j - W(0)_j||, ``x_max`` >= max_j
         ||x_j||; ``acc += eta * own`` (eq. 29's numerator). Returns delta_i(t)."""
-        k, none = len(nbrs), self.none
-        rest = np.stack(nbrs[3:]) if k > 3 else self.none2
-        delta, self.dist, _ = kc.critic_step(out, acc, own, nbrs[0] if k > 0 else none, nbrs[1] if k > 1 else none,
-                                             nbrs[2] if k > 2 else none, rest, weights, own_pos, x, x2, self.pre,
-                                             self.pre2, self.W0, self.sb, self.coef, r, eta, gamma, gamma_next,
-                                             self.radius, eta, max(self.dist, far), self.step_bound * x_max)
+        k = len(nbrs)
+        if k == 1:  # the common rows: one or two neighbours
+            nb0, nb1, nb2, rest = nbrs[0], self.none, self.none, self.none2
+        elif k == 2:
+            nb0, nb1, nb2, rest = nbrs[0], nbrs[1], self.none, self.none2
+        else:
+            none = self.none
+            nb0, nb1, nb2 = nbrs[0] if k > 0 else none, nbrs[1] if k > 1 else none, nbrs[2] if k > 2 else none
+            rest = np.stack(nbrs[3:]) if k > 3 else self.none2
+        dist = self.dist
+        delta, self.dist, _ = _critic_step(out, acc, own, nb0, nb1, nb2, rest, weights, own_pos, x, x2, self.pre,
+                                           self.pre2, self.W0, self.sb, self.coef, r, eta, gamma, gamma_next,
+                                           self.radius, eta, far if far > dist else dist, self.step_bound * x_max)
         return delta
 
 

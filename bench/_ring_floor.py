@@ -1,8 +1,8 @@
 """The per-step work a dnpg agent cannot skip, on the raw ring (``_ring_worker.py --scenario FILE``).
 
 The raw ring averages bare vectors. This variant does, per step and neighbour, what every dnpg agent
-must do with a W_j(t) whatever its protocol: decode it with dnpg's codec (the W frame's header checks),
-check it against its key (run, sender), measure its distance from W(0) (the range check of S_B^W, also the
+must do with a W_j(t) whatever its protocol: check its frame as the agent does (agent.receive: its header's bytes
+against the sender's, or dnpg's codec for anything else), check it against its key (run, sender), measure its distance from W(0) (the range check of S_B^W, also the
 finite check), and, once both neighbours are in, the critic step of ``agent.steps.CriticStep`` (the TD
 semi-gradient, the mix in row order, the bound or the projection, W_i,out's accumulator) written into the frame
 W_i(t+1) travels in. It leaves out the agent's protocol state machine (rounds, inbox, deadlines, stats):
@@ -21,7 +21,7 @@ import numpy as np
 
 from agent import steps
 from dnpg.wire import protocol as pr
-from dnpg.wire.wframe import WFrames
+from dnpg.wire.wframe import WFrames, expected_frame
 from dnpg.wire import routes
 from dnpg.model.config import load_scenario
 from dnpg.model.features import features
@@ -29,6 +29,7 @@ from dnpg.model.problem import Problem
 
 
 PARTS = ("codec", "step")
+_STEP = struct.Struct("<q")  # a W frame's step (bytes 16..24)
 _HDR = struct.Struct("<qd")  # without the codec: step t, the sender's bound on its distance from W(0)
 
 
@@ -70,6 +71,7 @@ class FloorRing:
         self.own_pos = ids.index(i)
         self.weights = np.full(len(ids), 1.0 / 3.0)
         self.rejected = 0
+        self.expected = {j: expected_frame(run_id, f"agent/{j + 1}", self.shape) for j in self.others}
 
     def key(self, j: int) -> str:
         return self.keys.W(j + 1, 0)  # a ring: one phase
@@ -84,17 +86,23 @@ class FloorRing:
         if not self.codec:
             step, dist = _HDR.unpack_from(data)
             return self.ring.keep(step, j, (np.frombuffer(data, "<f8", offset=_HDR.size), dist))
-        try:
-            msg = pr.decode(data, self.cap, finite_W=False)  # the range check is the finite one
-            routes.check(self.keys, key, msg)
-        except pr.ProtocolError:
-            self.rejected += 1
-            return
-        got = self.ws.receive(msg.W.data)
+        e = self.expected[j]  # the agent's shortcut (agent.receive): a frame with the bytes of j's frames
+        if len(data) == e[3] and data[:8] == e[0] and data[32:e[2]] == e[1]:
+            step = _STEP.unpack_from(data, 16)[0]
+            w = np.frombuffer(data, "<f8", self.ws.size, e[2])
+            got = (w, self.ws.distance(w))
+        else:  # anything else: decoded and checked
+            try:
+                msg = pr.decode(data, self.cap, finite_W=False)  # the range check is the finite one
+                routes.check(self.keys, key, msg)
+            except pr.ProtocolError:
+                self.rejected += 1
+                return
+            step, got = msg.step, self.ws.receive(msg.W.data)
         if not got[1] <= self.p.init.radius * (1 + 1e-9):
             self.rejected += 1
             return
-        self.ring.keep(msg.step, j, got)
+        self.ring.keep(step, j, got)
 
     def step(self, got: dict[int, tuple[np.ndarray, float]]) -> None:
         """W_i(t+1) by the agent's critic step, with the neighbours' W_j(t) in row order."""

@@ -32,6 +32,7 @@ from dnpg.model.networks import ball_distance  # noqa: E402
 from dnpg.model.problem import Problem  # noqa: E402
 from dnpg.wire import protocol as pr  # noqa: E402
 from dnpg.wire import routes  # noqa: E402
+from dnpg.wire.machine import received  # noqa: E402
 
 RUN = "parts"
 
@@ -53,7 +54,7 @@ def core_steps(problem: Problem, i: int, repeat: int) -> float:
     T_c = problem.scenario.critic.T_c
     core = AgentCore(problem, i, RUN)
     keys = routes.Keys(RUN)
-    n = problem.n
+    n, cap = problem.n, pr.message_cap(problem)
     z = np.repeat(problem.world.start[None], T_c, 0)
     T = pr.Tensor.of
     core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, n + 1))), 0.0)
@@ -71,10 +72,10 @@ def core_steps(problem: Problem, i: int, repeat: int) -> float:
         nbrs = sorted(core.phase_nbrs[phase])
         payloads = [(keys.W(j, phase), pr.encode(pr.w_message(RUN, f"agent/{j}", 0, t, t + 1, W, shape))) for j in nbrs]
         t0 = time.perf_counter()
-        for key, p in payloads:
-            msg = pr.decode(p, finite_W=not core.W_range_checked)  # as the shell decodes it
-            routes.check(keys, key, msg)
-            out = core.handle(msg, 0.0)
+        for key, p in payloads:  # as the shell delivers it (dnpg.net.node.Node._deliver)
+            out = received(core, keys, key, p, cap, 0.0, core.on_W_frame)
+            if type(out) is not list:
+                out = core.handle(out, 0.0)
         for o in out:  # the shell encodes what it publishes
             pr.encode(o.msg)
         per_step.append((time.perf_counter() - t0) * 1e6)

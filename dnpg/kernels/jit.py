@@ -37,3 +37,11 @@ def kernel(*signatures, inline: str = "never"):
 def device(fn):
     """A helper of the kernels (compiled with them for the types they call it with; LLVM inlines it)."""
     return numba.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath=False)(fn)
+
+
+def entry(kernel_fn):
+    """The machine code of a kernel's one signature, called without numba's dispatch (which looks up the types of
+    every argument on every call: a microsecond for the critic step's 24). For the hot path only, whose arguments
+    are its own buffers of exactly the declared types: a call with other types is not caught here."""
+    (sig,) = kernel_fn.signatures
+    return kernel_fn.overloads[sig].entry_point

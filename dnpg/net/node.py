@@ -26,7 +26,8 @@ from dnpg.net.transport import Shell, client_config, shm_pool_bytes
 from dnpg.net.wlog import WLogTap
 from dnpg.wire import protocol as pr
 from dnpg.wire import routes
-from dnpg.wire.machine import Checkpoint, Core, Defer, Finished, Instruction, Link, Malformed, Notice, Publish, Rejected, Tick, Token
+from dnpg.wire.machine import (Checkpoint, Core, Defer, Finished, Instruction, Link, Notice, Publish, Rejected, Tick,
+                               Token, received)
 
 log = logging.getLogger("dnpg.node")
 
@@ -69,6 +70,7 @@ class Node:
         # interval (default 5 ms) keeps that hand-over from waiting behind another thread's compute.
         sys.setswitchinterval(0.0002)
         self.core, self.keys, self.max_bytes = core, routes.Keys(run), max_bytes
+        self.on_frame = getattr(core, "on_W_frame", None)  # a core's door for raw W frames (the agent's hot path)
         self.on = on or {}
         self.tick_s, self.t0 = tick_s, time.monotonic()
         self.lock = threading.Lock()
@@ -109,18 +111,17 @@ class Node:
                 self.pending.append((key, payload))
 
     def _deliver(self, key: str, payload: bytes) -> None:
-        """Under the lock: decode, check, hand to the core, carry out what it says."""
-        try:
-            msg = pr.decode(payload, self.max_bytes, finite_W=not self.core.W_range_checked)
-            routes.check(self.keys, key, msg)
-        except pr.ProtocolError as e:
-            self._run(self.core.handle(Malformed(key, e.reason, str(e)), self.now()))
+        """Under the lock: decode, check, hand to the core, carry out what it says (``machine.received``: a W frame
+        the current step waits for goes through the agent's own door, undecoded)."""
+        got = received(self.core, self.keys, key, payload, self.max_bytes, self.now(), self.on_frame)
+        if type(got) is list:
+            self._run(got)
             return
-        if msg.kind == "resend":  # answered here, never by a core
+        if getattr(got, "kind", None) == "resend":  # answered here, never by a core
             if self.sent is not None:
-                self._resend(msg)
+                self._resend(got)
             return
-        self._run(self.core.handle(msg, self.now()))
+        self._run(self.core.handle(got, self.now()))
 
     def _event(self, ev) -> None:
         with self.lock:

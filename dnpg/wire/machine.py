@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol, Union
 
 from dnpg.wire import protocol as pr
+from dnpg.wire import routes
 from dnpg.wire.routes import Keys, sender_name
 
 
@@ -182,3 +183,20 @@ class CoreBase:
     def _publish(self, key: str, cls: type[pr.Header], **fields) -> Publish:
         self.seq += 1
         return Publish(key, cls.model_construct(run=self.keys.run, sender=self.sender, seq=self.seq, **fields))
+
+
+def received(core: "Core", keys: Keys, key: str, payload: bytes, max_bytes: int, now: float,
+             on_frame: Callable | None = None) -> "list[Instruction] | Event":
+    """What a shell makes of a payload off the wire: the instructions of the core's own door for W frames
+    (``on_frame``: the agent's ``on_W_frame``, which settles the W_j(t) its current step waits for) when that takes
+    it; else the message, decoded and checked against its key, for ``core.handle``; else a Malformed event."""
+    if on_frame is not None and payload[:2] == pr.W_MAGIC:
+        out = on_frame(key, payload, now)
+        if out is not None:
+            return out
+    try:
+        msg = pr.decode(payload, max_bytes, finite_W=not core.W_range_checked)
+        routes.check(keys, key, msg)
+    except pr.ProtocolError as e:
+        return Malformed(key, e.reason, str(e))
+    return msg

@@ -11,6 +11,23 @@ import numpy as np
 from dnpg.wire.protocol import _DIMS, _W_HEAD, VERSION, W_MAGIC, Vector, WMsg
 
 
+def frame_head(run: str, sender: str, shape: list[int]) -> bytes:
+    """The header of every W frame ``sender`` writes in ``run`` with round, step and seq 0 (bytes 8..32 hold
+    them): its fixed part, the same in all of them."""
+    r, snd = run.encode(), sender.encode()
+    head = _W_HEAD.pack(W_MAGIC, VERSION, len(shape), len(r), len(snd), 0, 0, 0) + _DIMS[len(shape)].pack(*shape)
+    return head + r + snd + bytes(-(len(head) + len(r) + len(snd)) % 8)
+
+
+def expected_frame(run: str, sender: str, shape: list[int]) -> tuple[bytes, bytes, int, int]:
+    """What every W frame of ``sender`` in ``run`` looks like: (its bytes 0..8, its bytes from 32 to the data, the
+    data's offset, the frame's length). A payload with exactly these bytes there is a frame ``decode`` and
+    ``routes.check`` accept from ``sender`` on its keys (only round, step and seq, bytes 8..32, are left to check):
+    the receiver's shortcut past decoding (agent.receive)."""
+    head = frame_head(run, sender, shape)
+    return head[:8], head[32:], len(head), len(head) + 8 * math.prod(shape)
+
+
 class WFrames:
     """The frames one sender writes its W_i(t) into, each with the W message that travels in it: the critic kernel
     writes W_i(t+1) straight into a frame's data (``take``), ``message`` stamps round, step and seq into the frame's
@@ -24,16 +41,15 @@ class WFrames:
 
     def __init__(self, run: str, sender: str, shape: list[int]):
         self.shape, self.n = list(shape), math.prod(shape)
-        r, snd = run.encode(), sender.encode()
-        head = _W_HEAD.pack(W_MAGIC, VERSION, len(shape), len(r), len(snd), 0, 0, 0) + _DIMS[len(shape)].pack(*shape)
-        self.head = head + r + snd + bytes(-(len(head) + len(r) + len(snd)) % 8)
+        self.head = frame_head(run, sender, shape)
         self.run, self.sender = run, sender
         self.pool: list[Frame] = []
 
     def take(self, busy: "Frame | None" = None) -> "Frame":
         """A free frame (``Frame.data``: a writable float64 view of its n floats)."""
+        refs = sys.getrefcount
         for f in self.pool:
-            if f is not busy and sys.getrefcount(f.buf) <= f.free_buf and sys.getrefcount(f.msg) <= f.free_msg:
+            if f is not busy and refs(f.buf) <= f.free_buf and refs(f.msg) <= f.free_msg:
                 return f
         f = self._new()
         f.free_buf, f.free_msg = sys.getrefcount(f.buf), sys.getrefcount(f.msg)  # what the frame alone holds
