@@ -238,9 +238,7 @@ class AgentCore(Receive, CoreBase):
 
     def _advance(self, now: float) -> list[Instruction]:
         """Every critic step whose W_j(t) are all in, then (after step T_c - 1) the actor step."""
-        rs, c, out = self.r, self.r.critic, []
-        inbox, T_c, stats, end, ws, gamma = self.inbox, self.T_c, self.stats, self.r.end, self.ws, self.gamma
-        noted = rs.dead is not rs.dead0 or bool(rs.missing)  # someone is mixed out (a death, a deadline): note it
+        rs, out, inbox, end = self.r, [], self.inbox, self.r.end
         while 0 <= rs.t < end:
             t = rs.t
             mix = self._mix(t)
@@ -260,26 +258,38 @@ class AgentCore(Receive, CoreBase):
                 Ws, far = [], 0.0
             if got is not None:
                 del inbox[key]
-            x, x2, r, eta, gamma_next, x_max = c.steps[t]
-            stats["W_mixed"] += len(nbrs)
-            c.eta_sum += eta
-            frame = self.frames.take(self.frame)  # W_i(t+1) goes straight into the frame it travels in
-            delta = ws.step(frame.data, c.acc, self.W, Ws, mix.weights, mix.own_pos, x, x2, r, eta, gamma, gamma_next,
-                            far, x_max)
-            self.frame, self.W = frame, frame.data
-            c.td_abs += abs(delta)
-            rs.t, rs.waiting_since = t + 1, now
-            if noted and self.notes.step(rs.k, t, rs.dead, rs.dead0, rs.missing.get(t)):  # before the W it shaped
-                out += self._decided()
-            if t + 1 < T_c:
-                out += self._publish_W(self._mix(t + 1))
-        if rs.t == T_c:
-            if self.done_round < rs.k:
-                out += self._actor(now)
-        elif rs.t == end and self._left():  # a replay: the run left the round here
-            self._sit_out()
-            out += self._decided()
+            out += self._critic_step(t, mix, Ws, far, now)
+        return out + self._after_steps(now)
+
+    def _critic_step(self, t: int, mix: Mix, Ws: list[np.ndarray], far: float, now: float) -> list[Instruction]:
+        """Critic step t, eqs. (28a)-(28c), with the neighbours' W_j(t) ``Ws`` (``far``: their largest distance from
+        W(0)): W_i(t+1) straight into the frame it travels in, published to the neighbours of step t + 1."""
+        rs, c = self.r, self.r.critic
+        x, x2, r, eta, gamma_next, x_max = c.steps[t]
+        self.stats["W_mixed"] += len(mix.nbrs)
+        c.eta_sum += eta
+        frame = self.frames.take(self.frame)
+        delta = self.ws.step(frame.data, c.acc, self.W, Ws, mix.weights, mix.own_pos, x, x2, r, eta, self.gamma,
+                             gamma_next, far, x_max)
+        self.frame, self.W = frame, frame.data
+        c.td_abs += abs(delta)
+        rs.t, rs.waiting_since = t + 1, now
+        out = []
+        if (rs.dead is not rs.dead0 or rs.missing) and self.notes.step(rs.k, t, rs.dead, rs.dead0, rs.missing.get(t)):
+            out = self._decided()  # someone was mixed out (a death, a deadline): noted before the W it shaped
+        if t + 1 < self.T_c:
+            out += self._publish_W(self._mix(t + 1))
         return out
+
+    def _after_steps(self, now: float) -> list[Instruction]:
+        """After the critic's last step the actor step; a replay's round that the run left here, left."""
+        rs = self.r
+        if rs.t == self.T_c:
+            return self._actor(now) if self.done_round < rs.k else []
+        if rs.t == rs.end and self._left():  # (end < T_c)
+            self._sit_out()
+            return self._decided()
+        return []
 
     def _publish_W(self, mix: Mix) -> list[Instruction]:
         """W_i(t) on the key of step t's phase: it reaches the neighbours of step t only. Step 0 publishes the W_i a

@@ -23,6 +23,7 @@ from dnpg.wire.machine import Instruction
 from dnpg.wire.wframe import expected_frame
 
 _RSQ = struct.Struct("<qqq")  # round, step, seq: bytes 8..32 of a W frame
+_view, _F8 = np.frombuffer, np.dtype("<f8")
 
 
 class Receive:
@@ -51,15 +52,18 @@ class Receive:
         box = self.inbox.get((rnd, step))
         if box is not None and j in box:
             return None  # a duplicate: on_W counts it
-        w = np.frombuffer(payload, "<f8", self.ws.size, e[4])
+        w = _view(payload, _F8, self.ws.size, e[4])
         far = self.ws.distance(w)
         if not far <= self._radius_ok:
             return None  # out of range or not finite: on_W rejects it
+        self.stats["W_received"] += 1
+        mix = self._mix(step)
+        if box is None and mix.nbrs == (j,):  # the step needs this W only: mixed at once, past the inbox
+            return self._critic_step(step, mix, [w], far, now) + self._advance(now)
         if box is None:
             self.inbox[(rnd, step)] = {j: (w, far, None)}
         else:
             box[j] = (w, far, None)
-        self.stats["W_received"] += 1
         return self._advance(now)
 
     def on_W(self, msg: pr.WMsg, now: float) -> list[Instruction]:

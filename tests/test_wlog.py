@@ -25,9 +25,25 @@ class _Status:
 
 
 class _Pub:
+    """A publisher whose matching status the test sets (``match``); like Zenoh's, it tells its matching listeners."""
+
     def __init__(self):
-        self.match = False
+        self._match, self.listeners = False, []
         self.matching_status = _Status(self)
+
+    @property
+    def match(self):
+        return self._match
+
+    @match.setter
+    def match(self, value):
+        changed, self._match = value != self._match, value
+        for handler in self.listeners if changed else []:
+            handler(self.matching_status)
+
+    def declare_matching_listener(self, handler):
+        self.listeners.append(handler)
+        return handler
 
 
 class _Shell:

@@ -211,10 +211,10 @@ def _term(l, own_pos, own, nb0, nb1, nb2, rest):
 @device
 def _mix_pass(out, acc, own, nb0, nb1, nb2, rest, weights, own_pos, xf, coef, delta, eta, acc_eta, m, d):
     """Pass 2 (eq. 28b and the TD step), row by row: out = sum_l a_l W_l (row order) - (eta (coef_q delta)) x_j;
-    acc += acc_eta own. Rows of up to 4 terms in one loop each, longer ones term by term: the same operations in
-    the same order either way."""
+    acc += acc_eta own. Rows of up to 4 terms in a loop of their own each (the row length chosen once, outside the
+    loop over rows, so LLVM vectorises each), longer ones term by term: the same operations in the same order
+    either way."""
     k = weights.size
-    nq = coef.size
     s0 = _term(0, own_pos, own, nb0, nb1, nb2, rest)
     s1 = _term(1, own_pos, own, nb0, nb1, nb2, rest) if k > 1 else own
     s2 = _term(2, own_pos, own, nb0, nb1, nb2, rest) if k > 2 else own
@@ -223,27 +223,19 @@ def _mix_pass(out, acc, own, nb0, nb1, nb2, rest, weights, own_pos, xf, coef, de
     a1 = weights[1] if k > 1 else 0.0
     a2 = weights[2] if k > 2 else 0.0
     a3 = weights[3] if k > 3 else 0.0
-    for row in range(nq):
-        base = U(row * d)
-        xb = U((row // m) * d)
-        c = eta * (coef[row] * delta)
-        if k == 1:
-            for e in range(d):
-                p = base + U(e)
-                out[p] = s0[p] * a0 - c * xf[xb + U(e)]
-        elif k == 2:
-            for e in range(d):
-                p = base + U(e)
-                out[p] = (s0[p] * a0 + s1[p] * a1) - c * xf[xb + U(e)]
-        elif k == 3:
-            for e in range(d):
-                p = base + U(e)
-                out[p] = ((s0[p] * a0 + s1[p] * a1) + s2[p] * a2) - c * xf[xb + U(e)]
-        elif k == 4:
-            for e in range(d):
-                p = base + U(e)
-                out[p] = (((s0[p] * a0 + s1[p] * a1) + s2[p] * a2) + s3[p] * a3) - c * xf[xb + U(e)]
-        else:
+    if k == 1:
+        _rows1(out, s0, a0, xf, coef, delta, eta, m, d)
+    elif k == 2:
+        _rows2(out, s0, s1, a0, a1, xf, coef, delta, eta, m, d)
+    elif k == 3:
+        _rows3(out, s0, s1, s2, a0, a1, a2, xf, coef, delta, eta, m, d)
+    elif k == 4:
+        _rows4(out, s0, s1, s2, s3, a0, a1, a2, a3, xf, coef, delta, eta, m, d)
+    else:
+        for row in range(coef.size):
+            base = U(row * d)
+            xb = U((row // m) * d)
+            c = eta * (coef[row] * delta)
             for e in range(d):
                 out[base + U(e)] = s0[base + U(e)] * a0
             for l in range(1, k):
@@ -253,9 +245,52 @@ def _mix_pass(out, acc, own, nb0, nb1, nb2, rest, weights, own_pos, xf, coef, de
                     out[base + U(e)] = out[base + U(e)] + src[base + U(e)] * a
             for e in range(d):
                 out[base + U(e)] = out[base + U(e)] - c * xf[xb + U(e)]
+    for p in range(out.size):
+        acc[U(p)] = acc[U(p)] + own[U(p)] * acc_eta
+
+
+@device
+def _rows1(out, s0, a0, xf, coef, delta, eta, m, d):
+    for row in range(coef.size):
+        base = U(row * d)
+        xb = U((row // m) * d)
+        c = eta * (coef[row] * delta)
         for e in range(d):
             p = base + U(e)
-            acc[p] = acc[p] + own[p] * acc_eta
+            out[p] = s0[p] * a0 - c * xf[xb + U(e)]
+
+
+@device
+def _rows2(out, s0, s1, a0, a1, xf, coef, delta, eta, m, d):
+    for row in range(coef.size):
+        base = U(row * d)
+        xb = U((row // m) * d)
+        c = eta * (coef[row] * delta)
+        for e in range(d):
+            p = base + U(e)
+            out[p] = (s0[p] * a0 + s1[p] * a1) - c * xf[xb + U(e)]
+
+
+@device
+def _rows3(out, s0, s1, s2, a0, a1, a2, xf, coef, delta, eta, m, d):
+    for row in range(coef.size):
+        base = U(row * d)
+        xb = U((row // m) * d)
+        c = eta * (coef[row] * delta)
+        for e in range(d):
+            p = base + U(e)
+            out[p] = ((s0[p] * a0 + s1[p] * a1) + s2[p] * a2) - c * xf[xb + U(e)]
+
+
+@device
+def _rows4(out, s0, s1, s2, s3, a0, a1, a2, a3, xf, coef, delta, eta, m, d):
+    for row in range(coef.size):
+        base = U(row * d)
+        xb = U((row // m) * d)
+        c = eta * (coef[row] * delta)
+        for e in range(d):
+            p = base + U(e)
+            out[p] = (((s0[p] * a0 + s1[p] * a1) + s2[p] * a2) + s3[p] * a3) - c * xf[xb + U(e)]
 
 
 @kernel(types.Tuple((f8, f8, i8))(F1, F1, R1, R1, R1, R1, R2, F1, i8, F2, F2, F1, F1, F1, F1, F1,

@@ -9,8 +9,8 @@ bytes (about 2 us, while the frame it just wrote is in the cache: no frame is ke
 (when it publishes anything but a W: its theta or report) sends them as one :class:`dnpg.wire.protocol.WLog` on
 ``agent/<i>/wlog``. The recorder writes one W record per entry, as it would have for the message itself.
 
-Only while a subscriber matches ``agent/<i>/wlog`` (Zenoh's matching status: the recorder of ``dnpg run`` or a
-``dnpg recorder`` attached later); without one nothing is computed or kept. At most :attr:`WLogTap.KEEP` entries
+Only while a subscriber matches ``agent/<i>/wlog`` (Zenoh's matching status, which a matching listener keeps: the
+recorder of ``dnpg run`` or a ``dnpg recorder`` attached later); without one nothing is computed or kept. At most :attr:`WLogTap.KEEP` entries
 wait for the round's end; past that they go out at once.
 """
 from __future__ import annotations
@@ -29,8 +29,14 @@ class WLogTap:
         self.pub = shell.publisher(self.key)  # declared now: its matching status is known before round 0
         self.run, self.sender, self.shape = keys.run, f"agent/{ident}", list(shape)
         self.kept: list[tuple] = []  # (round, step, phase, seq, wire bytes, put time ns, norm, xxh3-128)
-        self.active = False  # a subscriber matched at the last look
+        # whether a subscriber matches: told by Zenoh when it changes (a query per W put costs 1.5 us), and looked
+        # at again at every flush
+        self.listener = self.pub.declare_matching_listener(self._on_matching)
+        self.active = self.matched()
         self.seq = self.sent = self.entries = 0
+
+    def _on_matching(self, status) -> None:  # a Zenoh thread
+        self.active = bool(status.matching)
 
     def matched(self) -> bool:
         try:
@@ -41,9 +47,7 @@ class WLogTap:
     def add(self, key: str, msg: pr.WMsg, size: int) -> None:
         """A W message just put on ``key``: its entry, digest and norm taken while its frame is in the cache."""
         if not self.active:
-            self.active = self.matched()
-            if not self.active:
-                return
+            return
         self.kept.append((msg.round, msg.step, int(key.rsplit("/", 1)[1]), msg.seq, size, time.time_ns(),
                           *pr.W_summary(msg.W.data)))
         if len(self.kept) >= self.KEEP:
