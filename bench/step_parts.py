@@ -7,14 +7,18 @@ bench/consensus.py): the critic step (agent.steps.CriticStep), encoding a W mess
 (protocol.decode, routes.check), the range check (ball_distance), and the whole agent-step as the core runs it
 (``AgentCore.handle`` of every neighbour's W_j(t) of a step, through the critic step, to the W_i(t+1) it
 publishes, instructions included), with the neighbours' messages pre-encoded and decoded as the shell does.
-Median microseconds per call over ``--repeat`` calls. Prints JSON. The live system's per-step time comes from
-bench/consensus.py and bench/profile_agent.py; the difference is what running it in processes adds.
+Median microseconds per call over ``--repeat`` calls. Prints JSON. ``--against TREE`` runs the same bench of another
+checkout (the code before a change) in turn with this one, in one run: the figures side by side and their ratio.
+The live system's per-step time comes from bench/consensus.py and bench/profile_agent.py; the difference is what
+running it in processes adds.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -82,12 +86,39 @@ def core_steps(problem: Problem, i: int, repeat: int) -> float:
     return statistics.median(per_step)
 
 
+def side_by_side(a) -> int:
+    """This tree and every --against tree, each in its own process (PYTHONPATH = the tree), in turn, --rounds times."""
+    trees = [ROOT] + [Path(t).resolve() for t in a.against]
+    args = ["--repeat", str(a.repeat)] + (["--ring", str(a.ring)] if a.ring else
+                                          ["--scenario", str((Path.cwd() / a.scenario).resolve())])
+    runs: dict[str, list[dict]] = {str(t): [] for t in trees}
+    for _ in range(a.rounds):
+        for t in trees:
+            env = {**os.environ, "PYTHONPATH": str(t)}
+            out = subprocess.run([sys.executable, str(t / "bench" / "step_parts.py"), *args], cwd=t, env=env,
+                                 capture_output=True, text=True, check=True).stdout
+            runs[str(t)].append(json.loads(out))
+    best = {t: {part: min(r["us"][part] for r in rs) for part in rs[0]["us"]} for t, rs in runs.items()}
+    me = best[str(ROOT)]["agent_step_in_core"]
+    print(json.dumps({"scenario": runs[str(ROOT)][0]["scenario"], "rounds": a.rounds, "us": best,
+                      "agent_step_ratio": {t: me / b["agent_step_in_core"] for t, b in best.items() if t != str(ROOT)},
+                      "runs": runs}, indent=2))
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenario", default="scenarios/path-3-2-1.toml")
     ap.add_argument("--ring", type=int, default=None, help="the ring-N scenario of bench/consensus.py instead")
     ap.add_argument("--repeat", type=int, default=2000)
+    ap.add_argument("--against", action="append", default=[], metavar="TREE",
+                    help="also the code in TREE (another checkout, its own bench/step_parts.py), interleaved with this "
+                         "one --rounds times in one run: each tree's least disturbed (smallest) figure per part, and "
+                         "this tree's over each TREE's")
+    ap.add_argument("--rounds", type=int, default=3)
     a = ap.parse_args()
+    if a.against:
+        return side_by_side(a)
     with tempfile.TemporaryDirectory() as td:
         if a.ring:
             from consensus import scenario_for
