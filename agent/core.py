@@ -278,7 +278,8 @@ class AgentCore(Receive, CoreBase):
         if (rs.dead is not rs.dead0 or rs.missing) and self.notes.step(rs.k, t, rs.dead, rs.dead0, rs.missing.get(t)):
             out = self._decided()  # someone was mixed out (a death, a deadline): noted before the W it shaped
         if t + 1 < self.T_c:
-            out += self._publish_W(self._mix(t + 1))
+            rs.mix_next = self._mix(t + 1)
+            out += self._publish_W(rs.mix_next)
         return out
 
     def _after_steps(self, now: float) -> list[Instruction]:

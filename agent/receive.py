@@ -59,7 +59,11 @@ class Receive:
         self.stats["W_received"] += 1
         mix = self._mix(step)
         if box is None and mix.nbrs == (j,):  # the step needs this W only: mixed at once, past the inbox
-            return self._critic_step(step, mix, [w], far, now) + self._advance(now)
+            out = self._critic_step(step, mix, [w], far, now)
+            t = rs.t
+            if t < rs.end and rs.mix_next.nbrs and (rnd, t) not in self.inbox:
+                return out  # the next step waits for its W_j(t + 1): nothing else to do (what _advance would find)
+            return out + self._advance(now)
         if box is None:
             self.inbox[(rnd, step)] = {j: (w, far, None)}
         else:

@@ -46,3 +46,4 @@ class RoundState:
     waiting_since: float = 0.0            # when step t began waiting for its W_j(t) (its deadline's start)
     missing: dict[int, frozenset[int]] = field(default_factory=dict)  # step -> neighbours given up on
     plain: list = field(default_factory=list)  # phase -> the Mix of a step with nobody dead or given up on
+    mix_next: Mix | None = None           # the Mix of step t, as the critic step before it published W_i(t) with it
