@@ -60,6 +60,18 @@ class Ring:
             if step > self.done_step:
                 self.buf.setdefault(step, {})[j] = value
                 self.cond.notify_all()
+        if self.arrived is not None:
+            self.arrived()
+
+    arrived = None  # --drive callback: what the receiving thread does next (Callback.arrived)
+
+    def ready(self, step: int) -> dict[int, object] | None:
+        """Both neighbours' step values, taken, if both are in (no waiting)."""
+        with self.cond:
+            if len(self.buf.get(step, ())) != (1 if self.left == self.right else 2):
+                return None
+            self.done_step = step
+            return self.buf.pop(step)
 
     def take(self, step: int, timeout: float) -> dict[int, object] | None:
         """Both neighbours' step values by neighbour, or None if not both within ``timeout`` s."""
@@ -72,6 +84,40 @@ class Ring:
             got = self.buf.pop(step)
             self.done_step = step
             return got
+
+
+class Callback:
+    """``--drive callback``: each step is made by the Zenoh thread whose sample completes it, which then puts the next
+    message itself, as a dnpg agent's node does (dnpg.net.node: the core runs in the receiving thread); the main
+    thread only starts, re-puts on silence and waits. ``--drive main`` hands every step to the main thread instead."""
+
+    def __init__(self, ring: Ring, floor, x: np.ndarray, pub, steps: int, me) -> None:
+        self.ring, self.floor, self.x, self.pub, self.steps, self.me = ring, floor, x, pub, steps, me
+        self.lock, self.done = threading.Lock(), threading.Event()
+        self.t = 0
+        self.t0 = self.end = time.perf_counter()
+        self.cpu0 = self.cpu_end = 0.0
+
+    def message(self, t: int) -> bytes:
+        return _HDR.pack(t) + self.x.tobytes() if self.floor is None else self.floor.message(t)
+
+    def arrived(self) -> None:
+        with self.lock:
+            while self.t < self.steps:
+                got = self.ring.ready(self.t)
+                if got is None:
+                    return
+                if self.floor is None:
+                    self.x = (got[self.ring.left] + self.x + got[self.ring.right]) / 3.0
+                else:
+                    self.floor.step(got)
+                self.t += 1
+                if self.t == 1:  # timing starts when step 0 is complete
+                    self.t0, self.cpu0 = time.perf_counter(), sum(self.me.cpu_times()[:2])
+                if self.t < self.steps:
+                    self.pub.put(self.message(self.t))
+            self.end, self.cpu_end = time.perf_counter(), sum(self.me.cpu_times()[:2])
+            self.done.set()
 
 
 class Members:
@@ -102,7 +148,8 @@ class Members:
 
 
 def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
-        timeout: float, scenario: str | None = None, parts: tuple[str, ...] | None = None) -> dict:
+        timeout: float, scenario: str | None = None, parts: tuple[str, ...] | None = None,
+        drive: str = "main") -> dict:
     """The ring; with ``scenario``, each step does a dnpg agent's unavoidable work (``_ring_floor``)."""
     deadline = time.monotonic() + timeout
     batch_scheduling()  # the same scheduling policy as dnpg's processes (dnpg.threads; DNPG_SCHED_BATCH=0: off)
@@ -130,7 +177,19 @@ def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
         resends: list[int] = []  # steps at which we re-put (should stay empty)
         t0, me = time.perf_counter(), psutil.Process()
         cpu0 = sum(me.cpu_times()[:2])
-        for t in range(steps):
+        if drive == "callback":
+            cb = Callback(ring, floor, x, pub, steps, me)
+            ring.arrived = cb.arrived
+            pub.put(cb.message(0))
+            while not cb.done.wait(RESEND_S):
+                if sh.stop.is_set() or time.monotonic() > deadline:
+                    raise TimeoutError(f"worker {i}: stuck at step {cb.t}")
+                with cb.lock:
+                    if cb.t < steps:
+                        pub.put(cb.message(cb.t))  # insurance against a lost message; receivers dedupe by step
+                        resends.append(cb.t)
+            t0, cpu0, x, elapsed_at, cpu_at = cb.t0, cb.cpu0, cb.x, cb.end, cb.cpu_end
+        for t in range(steps if drive == "main" else 0):
             msg = _HDR.pack(t) + x.tobytes() if floor is None else floor.message(t)
             pub.put(msg)
             while True:
@@ -149,8 +208,9 @@ def run(i: int, n: int, steps: int, payload: int, connect: str, run_id: str,
                 raise TimeoutError(f"worker {i}: out of time at step {t}")
             if t == 0:
                 t0, cpu0 = time.perf_counter(), sum(me.cpu_times()[:2])
-        elapsed = time.perf_counter() - t0
-        cpu = sum(me.cpu_times()[:2]) - cpu0
+        if drive == "main":
+            elapsed_at, cpu_at = time.perf_counter(), sum(me.cpu_times()[:2])
+        elapsed, cpu = elapsed_at - t0, cpu_at - cpu0
         rss = psutil.Process().memory_info().rss
 
         sh.token(f"{prefix}/done/{i}")
@@ -179,9 +239,12 @@ def main() -> int:
     ap.add_argument("--scenario", default=None, help="the dnpg floor: decode, check, range check, critic step")
     ap.add_argument("--parts", nargs="+", default=None,
                     help="with --scenario: which of the agent's work to do (codec, step; default both)")
+    ap.add_argument("--drive", choices=["main", "callback"], default="main",
+                    help="who makes each step: the main thread (handed over by the receiving thread), or the receiving "
+                         "thread itself, as a dnpg agent does")
     a = ap.parse_args()
     res = run(a.i, a.n, a.steps, a.payload, a.connect, a.run, a.timeout, a.scenario,
-              tuple(a.parts) if a.parts else None)
+              tuple(a.parts) if a.parts else None, a.drive)
     tmp = a.out + ".tmp"
     with open(tmp, "w") as f:
         json.dump(res, f)

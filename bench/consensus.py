@@ -138,6 +138,9 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=2000, help="raw ring steps")
     ap.add_argument("--rounds", type=int, default=6)
     ap.add_argument("--t-c", type=int, default=200)
+    ap.add_argument("--drive", choices=["callback", "main"], default="callback",
+                    help="the rings' steps made by the receiving Zenoh thread, as dnpg's agents make theirs (default), "
+                         "or handed to each worker's main thread (the rings before 2026-12-22)")
     ap.add_argument("--no-auth-too", action="store_true", help="also run dnpg without authentication / ACL")
     ap.add_argument("--tls-too", action="store_true", help="also run dnpg over TLS (dnpg run --tls)")
     ap.add_argument("--dashboard-too", action="store_true", help="also run dnpg with its dashboard open "
@@ -149,15 +152,16 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="dnpg-bench-") as td:
         for n in a.n:
             scen, size = scenario_for(n, Path(td))
-            raw1 = run_raw_ring(n=n, steps=a.steps, payload=size)
+            raw1 = run_raw_ring(n=n, steps=a.steps, payload=size, drive=a.drive)
             dn = run_dnpg(n, a.rounds, a.t_c, Path(td))
             tls = run_dnpg(n, a.rounds, a.t_c, Path(td), ("--tls",)) if a.tls_too else None
             board = run_dnpg(n, a.rounds, a.t_c, Path(td), ("--dashboard", "--dashboard-port", "0")) \
                 if a.dashboard_too else None
-            raw2 = run_raw_ring(n=n, steps=a.steps, payload=size)
-            floor = run_raw_ring(n=n, steps=a.steps, payload=size, floor_scenario=scen)
+            raw2 = run_raw_ring(n=n, steps=a.steps, payload=size, drive=a.drive)
+            floor = run_raw_ring(n=n, steps=a.steps, payload=size, floor_scenario=scen, drive=a.drive)
             raw = (raw1["steps_per_s"] + raw2["steps_per_s"]) / 2
-            res[str(n)] = {"raw_steps_per_s": raw, "raw_runs_steps_per_s": [raw1["steps_per_s"], raw2["steps_per_s"]],
+            res[str(n)] = {"drive": a.drive, "raw_steps_per_s": raw,
+                           "raw_runs_steps_per_s": [raw1["steps_per_s"], raw2["steps_per_s"]],
                            "raw_cpu_ms_per_step": raw1["cpu_ms_per_step"],
                            "dnpg_steps_per_s": dn["steps_per_s"], "ratio": dn["steps_per_s"] / raw,
                            "floor_steps_per_s": floor["steps_per_s"], "floor_ratio": floor["steps_per_s"] / raw,
@@ -167,7 +171,8 @@ def main() -> int:
                            "dnpg": dn}
             if a.floor_parts:
                 for part in ("codec", "step"):
-                    got = run_raw_ring(n=n, steps=a.steps, payload=size, floor_scenario=scen, floor_parts=(part,))
+                    got = run_raw_ring(n=n, steps=a.steps, payload=size, floor_scenario=scen, floor_parts=(part,),
+                                       drive=a.drive)
                     res[str(n)][f"floor_{part}_only_steps_per_s"] = got["steps_per_s"]
                     res[str(n)][f"floor_{part}_only_ratio"] = got["steps_per_s"] / raw
             if tls is not None:

@@ -53,10 +53,11 @@ def _cpu_s(pid: int) -> float:
 
 def run_raw_ring(n: int = 6, steps: int = 2000, payload: int = 3744,
                  timeout: float = 120.0, floor_scenario: Path | None = None,
-                 floor_parts: tuple[str, ...] = ()) -> dict:
+                 floor_parts: tuple[str, ...] = (), drive: str = "main") -> dict:
     """Run the ring once; raise ``RuntimeError``/``TimeoutError`` on any failure. With ``floor_scenario`` (a
     scenario of n agents) every worker does a dnpg agent's unavoidable per-step work (bench/_ring_floor.py), or
-    only the ``floor_parts`` of it (empty: all)."""
+    only the ``floor_parts`` of it (empty: all). ``drive``: who makes each step, the workers' main thread or the
+    Zenoh thread whose sample completes it (``callback``, as a dnpg agent's node does)."""
     if n < 2:
         raise ValueError("n must be >= 2")
     run_id = uuid.uuid4().hex[:8]
@@ -84,7 +85,7 @@ def run_raw_ring(n: int = 6, steps: int = 2000, payload: int = 3744,
                      "--steps", str(steps), "--payload", str(payload), "--connect", endpoint,
                      "--run", run_id, "--timeout", str(timeout), "--out", str(outs[i]),
                      *(["--scenario", str(floor_scenario)] if floor_scenario else []),
-                     *(["--parts", *floor_parts] if floor_scenario and floor_parts else [])],
+                     *(["--parts", *floor_parts] if floor_scenario and floor_parts else []), "--drive", drive],
                     cwd=ROOT, env=child_env(), stdout=logs[-1], stderr=subprocess.STDOUT))
 
             def finished() -> bool:
@@ -107,7 +108,7 @@ def run_raw_ring(n: int = 6, steps: int = 2000, payload: int = 3744,
                 f.close()
     rates = [r["steps_per_s"] for r in results]
     return {
-        "n": n, "payload_bytes": payload * 8, "steps": steps,
+        "n": n, "payload_bytes": payload * 8, "steps": steps, "drive": drive,
         "steps_per_s": statistics.median(rates),
         "steps_per_s_min": min(rates), "steps_per_s_max": max(rates),
         "rss_mb": {"router": router_rss,

@@ -50,14 +50,15 @@ def onehot(world: World, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
     """One-hot of every robot's node (N*|V|) then one-hot of a_j (A_max), divided by sqrt(N+1)."""
     n, v, a_max = world.n_agents, world.n_nodes, world.a_max
     b = states.shape[0]
+    one = 1.0 / np.sqrt(n + 1.0)  # what 1 / sqrt(N+1) rounds to: the entries, written scaled (no pass to divide)
     x = np.zeros((b, n, n * v + a_max))
     pos = states + v * np.arange(n)  # (B, N) column of robot k's node
     rows = np.arange(b)[:, None]
     shared = np.zeros((b, n * v))
-    shared[rows, pos] = 1.0  # state part shared by every robot's x_j: built once, broadcast to all j
+    shared[rows, pos] = one  # state part shared by every robot's x_j: built once, broadcast to all j
     x[:, :, :n * v] = shared[:, None, :]
-    x[rows, np.arange(n)[None, :], n * v + actions] = 1.0
-    return x / np.sqrt(n + 1.0)
+    x[rows, np.arange(n)[None, :], n * v + actions] = one
+    return x
 
 
 @register("onehot-id", dim=lambda w: w.n_agents * w.n_nodes + w.a_max + w.n_agents)
