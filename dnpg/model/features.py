@@ -146,6 +146,28 @@ def vector_centered(world: VectorWorld, states: np.ndarray, actions: np.ndarray)
     return (u[:, None, :, None] * c[:, :, None, :]).reshape(b, n, (world.state_dim + 1) * A)
 
 
+SPLIT_BETA = 0.9  # vector-split: the weight of the action-independent state part
+
+
+@register("vector-split", dim=lambda w: (w.state_dim + 1) * (w.a_max + 1), kind="vector")
+def vector_split(world: VectorWorld, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """[sqrt(1 - beta^2) u(s) (x) c_j(a_j), beta u(s)], beta = 0.9: ``vector-centered``'s product beside the state
+    part u(s) alone (u and c_j as there). With the product alone every pre-activation averages to zero over an
+    agent's actions, so a critic block carries a state value only through its ReLUs' asymmetry; the
+    action-independent part u gives it a direct one (measured offline on simple_spread: advantage correlation 0.23 against
+    0.08, bench/envs_critic_offline.py). ||x_j||^2 = (1 - beta^2) + beta^2 = 1. Dimension (D + 1)(A_max + 1)."""
+    b, n, A = states.shape[0], world.n_agents, world.a_max
+    u = np.ones((b, world.state_dim + 1))
+    u[:, :-1] = (states - world.center) / world.scale
+    u /= np.sqrt((u * u).sum(-1, keepdims=True))
+    c = _vector_codes(world)[np.arange(n)[None, :], actions]  # (B, N, A)
+    x = np.empty((b, n, (world.state_dim + 1) * (A + 1)))
+    k = (world.state_dim + 1) * A
+    x[:, :, :k] = (np.sqrt(1.0 - SPLIT_BETA * SPLIT_BETA) * u[:, None, :, None] * c[:, :, None, :]).reshape(b, n, k)
+    x[:, :, k:] = SPLIT_BETA * u[:, None, :]
+    return x
+
+
 AUTO = "auto"
 AUTO_MAX_W_FLOATS = 2 ** 17  # 1 MiB of float64: the largest critic parameter W_i for which "auto" is onehot-centered
 
@@ -159,7 +181,7 @@ def resolve(name: str, world: World, m: int) -> str:
     if name != AUTO:
         return name
     if kind_of(world) == "vector":
-        return "vector-centered"
+        return "vector-split"
     return "onehot-centered" if world.n_agents * m * feature_dim("onehot-centered", world) <= AUTO_MAX_W_FLOATS \
         else "onehot"
 
