@@ -81,8 +81,12 @@ def actor_gradient(i: int, theta: np.ndarray, W_out: np.ndarray, X: np.ndarray, 
 
     X (B, N, d): features of z_b; Xa (B, N, A, d): every robot's features for every local action;
     valid (B, N, A); a (B, N). estimator "baseline" subtracts E_{a'~pi_i} Q_i(s, a', a_-i)
-    (unbiased: E_{a_i}[grad log pi_i] = 0), "paper" uses Q_i alone.
+    (unbiased: E_{a_i}[grad log pi_i] = 0), "paper" uses Q_i alone, "expected" replaces the sampled a_i by the sum
+    over all of agent i's actions, sum_a pi_i(a|s) (Q_i(s, a, a_-i) - V) grad log pi_i(a|s) (the expectation of
+    "baseline" over a_i ~ pi_i: no sampling noise from robot i's own action).
     """
+    if estimator == "expected":
+        return ka.actor_gradient_expected(theta, W_out, Xa, valid, i - 1, init.sb_flat, init.b_np[i - 1], init.scale)
     return ka.actor_gradient(theta, W_out, X, Xa, valid, a, i - 1, init.sb_flat, init.b_np[i - 1], init.scale,
                              estimator == "baseline")
 

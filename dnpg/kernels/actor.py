@@ -229,3 +229,57 @@ def actor_step(theta, theta0, g, gH, tau, eta_a, radius):
         for c in range(n):
             tf[c] = t0[c] + (tf[c] - t0[c]) * f_
     return t
+
+
+@kernel(F2(F2, F3, F4, B3, i8, F1, F1, f8))
+def actor_gradient_expected(theta, W_out, Xa, valid, k, sb, b, scale):
+    """The all-action estimate g_i = (1/|B|) sum_b sum_a pi_i(a|s_b) (Q_i,out(s_b, a, a_-i) - V_b) grad log
+    pi_i(a|s_b) over agent i's valid actions, V_b = sum_a pi_i(a|s_b) Q_i,out(s_b, a, a_-i): the expectation over
+    a_i ~ pi_i of the baseline estimate (the taken a_i is not read). Only block k of the critic reads robot i's
+    action, so Q - V is block k's q_k(a) - sum_c pi(c) q_k(c); and sum_a pi (Q - V) = 0 turns grad log pi(a) =
+    psi(a) - E_pi[psi] (eq. 25) into psi(a). Fixed order: V over the actions and g over the batch each in four
+    partial sums by index mod 4, combined (s0 + s1) + (s2 + s3)."""
+    B, N, A, d = Xa.shape
+    m = theta.shape[0]
+    g = np.zeros((4, m, d))
+    f = np.empty(A)
+    pi = np.empty(A)
+    pre = np.empty((A, m))
+    qk = np.empty(A)
+    part = np.empty(4)
+    xa = Xa.ravel()
+    va = valid.ravel()
+    wf = W_out.ravel()
+    for s in range(B):
+        base_a = (s * N + k) * A * d
+        vb = (s * N + k) * A
+        _policy_at(theta, xa, base_a, va, vb, A, b, scale, f, pre, pi)
+        part[:] = 0.0
+        for c in range(A):
+            qk[c] = 0.0
+            if not va[vb + c]:
+                continue
+            q = 0.0  # block k of Q_i,out with robot i's action c, its neurons in order
+            for r in range(m):
+                p = _dot(wf, U((k * m + r) * d), xa, U(base_a + c * d), d)
+                if p > 0.0:
+                    q += p * sb[k * m + r]
+            qk[c] = q
+            part[c % 4] += pi[c] * q
+        V = (part[0] + part[1]) + (part[2] + part[3])
+        gs = g[s % 4]
+        for c in range(A):
+            if not va[vb + c]:
+                continue
+            wc = pi[c] * (qk[c] - V)
+            for r in range(m):
+                if not pre[c, r] > 0.0:
+                    continue
+                cr = wc * (scale * b[r])
+                for e in range(d):
+                    gs[r, e] += cr * xa[base_a + c * d + e]
+    out = np.empty((m, d))
+    for r in range(m):
+        for e in range(d):
+            out[r, e] = ((g[0, r, e] + g[1, r, e]) + (g[2, r, e] + g[3, r, e])) / B
+    return out
