@@ -100,7 +100,7 @@ def test_probe_writes_a_deterministic_spec_and_the_envserver_checks_it():
     assert all(math.isfinite(c) for c in spec["center"]) and all(v > 0 for v in spec["scale"])
     sc = resolve(scenario_from_dict({"env": cfg.model_dump()}, "toy"), in_process=True)
     p = Problem(sc)
-    assert p.n == 3 and p.feature_name == "vector-centered" and p.d == (4 + 1) * 3
+    assert p.n == 3 and p.feature_name == "vector-split" and p.d == (4 + 1) * (3 + 1)
     from dnpg.envs import make_env
     make_env(p)  # matches
     data = sc.model_dump(mode="json")
@@ -119,9 +119,9 @@ def test_vector_features_are_unit_norm_and_zero_sum_over_actions():
     rng = np.random.default_rng(0)
     s = rng.normal(size=(7, p.world.state_dim)) * 3
     for a in range(3):
-        x = features(p.feature_name, p.world, s, np.full((7, 2), a))
+        x = features("vector-centered", p.world, s, np.full((7, 2), a))
         assert np.allclose(np.sqrt((x * x).sum(-1)), 1.0, atol=1e-15)
-    total = sum(features(p.feature_name, p.world, s, np.full((7, 2), a)) for a in range(3))
+    total = sum(features("vector-centered", p.world, s, np.full((7, 2), a)) for a in range(3))
     assert np.abs(total).max() < 1e-15
 
 

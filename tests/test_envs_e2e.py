@@ -144,4 +144,4 @@ def test_prepare_writes_the_env_spec_for_every_host(tmp_path):
     dnpg("prepare", "scenarios/mpe-speaker-listener.toml", "--out", str(out), "--router", "tcp/127.0.0.1:7447")
     p = Problem(load_scenario(out / "config.toml"))
     assert p.world.agents == ("speaker_0", "listener_0") and p.world.n_actions_agent.tolist() == [3, 5]
-    assert p.world.state_dim == 14 and p.feature_name == "vector-centered" and p.d == 15 * 5
+    assert p.world.state_dim == 14 and p.feature_name == "vector-split" and p.d == 15 * 6
