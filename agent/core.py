@@ -373,7 +373,7 @@ class AgentCore(CoreBase):
             X = features(self.p.feature_name, world, bs, ba)
             Xa = action_features(self.p.feature_name, world, bs)
             valid = rs.batch.bm.numpy().astype(bool)  # the masks of the s_b (checked: the path's own)
-            g = steps.actor_gradient(self.i, self.theta, W_out, X, Xa, valid, ba, self.init, self.p.estimator)
+            g = steps.actor_gradient(self.i, self.theta, W_out, X, Xa, valid, ba, self.init, sc.actor.estimator)
             tau = steps.entropy_temperature(rs.k, sc.actor.entropy,
                                             steps.entropy_rounds(sc.train.rounds, sc.actor.entropy_anneal))
             # the exploration term (an extension; tau = 0: eq. 31 exactly): theta_i and the batch only

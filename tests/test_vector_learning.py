@@ -35,16 +35,15 @@ def _batch(p, b, rng, masked=False):
     return s, a, valid
 
 
-def test_auto_rules_for_vector_worlds_and_path_networks(problem):
-    """"auto": vector-split and the expected estimator on a vector state; a path network is unchanged
-    (onehot-centered, baseline)."""
+def test_auto_features_rule_for_vector_worlds_and_path_networks(problem):
+    """model.features = "auto": vector-split on a vector state; a path network is unchanged (onehot-centered); a
+    named map is kept. The estimator's default is baseline everywhere ("expected" is opt-in)."""
     p = _vector_problem()
     assert p.scenario.model.features == "auto" and p.feature_name == "vector-split"
-    assert p.scenario.actor.estimator == "auto" and p.estimator == "expected"
-    q = problem("path-3-2-1")
-    assert q.feature_name == "onehot-centered" and q.estimator == "baseline"
-    assert _vector_problem(actor={"estimator": "baseline"}).estimator == "baseline"
+    assert p.scenario.actor.estimator == "baseline"
+    assert problem("path-3-2-1").feature_name == "onehot-centered"
     assert _vector_problem(model={"features": "vector-centered"}).feature_name == "vector-centered"
+    assert _vector_problem(actor={"estimator": "expected"}).scenario.actor.estimator == "expected"
 
 
 def test_vector_split_definition_norm_dimension_and_action_sums():

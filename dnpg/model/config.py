@@ -176,7 +176,8 @@ class ModelConfig(_Section):
     p: float = Field(0.55, description="output scale exponent, (mN)^-p, with 1/2 < p < 1")
     B: float = Field(200.0, gt=0, description="projection radius; every block stays within B/sqrt(N) of its init")
     features: str = Field("auto", description="feature map phi_i(s, a_i) (registry in dnpg.model.features); auto: "
-                          "onehot-centered while the critic's W_i (N x m x d floats) fits in 1 MiB, else onehot")
+                          "onehot-centered while the critic's W_i (N x m x d floats) fits in 1 MiB, else onehot; "
+                          "vector-split for a vector state (any env but the path network)")
 
     @field_validator("p")
     @classmethod
@@ -202,10 +203,9 @@ class ActorConfig(_Section):
     eta_a: float = Field(16000.0, gt=0, description="actor step size")
     batch: int = Field(64, ge=1, description="|B|, samples from the visitation measure per round")
     warmup: int = Field(20, ge=0, description="rounds at the start with the critic step only (theta unchanged)")
-    estimator: Literal["auto", "paper", "baseline", "expected"] = Field(
-        "auto", description="paper: Q_i * grad log pi_i; baseline: subtract E_{a_i'~pi_i} Q_i(s, a_i', a_-i); "
-        "expected: sum over agent i's actions a of pi_i(a) (Q_i(s, a, a_-i) - V) grad log pi_i(a); auto: baseline "
-        "on a path network, expected on a vector state (dnpg.model.problem.Problem.estimator)")
+    estimator: Literal["paper", "baseline", "expected"] = Field(
+        "baseline", description="paper: Q_i * grad log pi_i; baseline: subtract E_{a_i'~pi_i} Q_i(s, a_i', a_-i); "
+        "expected: sum over agent i's actions a of pi_i(a) (Q_i(s, a, a_-i) - V) grad log pi_i(a)")
     entropy: float = Field(0.01, ge=0, description="tau_0, initial temperature of the entropy bonus tau_k grad H(pi_i) "
                            "added to the actor gradient (0: the paper's actor step exactly; docs/learning.md)")
     entropy_anneal: float = Field(0.6, gt=0, le=1, description="K_tau as a fraction of train.rounds: tau_k anneals "

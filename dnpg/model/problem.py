@@ -44,15 +44,6 @@ class Problem:
         return resolve(name, self.world, self.scenario.model.m)
 
     @cached_property
-    def estimator(self) -> str:
-        """The actor's estimator in use: ``actor.estimator``, with ``"auto"`` resolved from the world's kind (one
-        rule for every env): "baseline" on a path network, "expected" on a vector state (docs/learning.md)."""
-        name = self.scenario.actor.estimator
-        if name != AUTO:
-            return name
-        return "expected" if kind_of(self.world) == "vector" else "baseline"
-
-    @cached_property
     def d(self) -> int:
         return feature_dim(self.feature_name, self.world)
 
