@@ -187,7 +187,19 @@ class AgentCore(Receive, CoreBase):
     # ---- the round's samples: the critic starts once both are in ------------------------------
     def on_batch(self, msg: pr.Batch, now: float) -> list[Instruction]:
         self.r.batch = msg
+        self.r.prepared = self._critic_inputs(msg)  # while the reward is on its way (the envserver sends it next)
         return self._start_critic(now)
+
+    def _critic_inputs(self, b: pr.Batch) -> list[tuple]:
+        """Per step t of the round, what the critic step needs of the batch: (x_t, x'_t, eta_{c,t}, the bootstrap
+        factor of z'_t, max_j ||x_j(z_t)||)."""
+        sc, world = self.p.scenario, self.p.world
+        X = features(self.p.feature_name, world, b.s.numpy(), b.a.numpy())
+        X2 = features(self.p.feature_name, world, b.s2.numpy(), b.a2.numpy())
+        x_max = (np.sqrt((X * X).sum(-1)).max(-1) * (1 + 1e-12)).tolist()  # a bound only: rounded up
+        etas = [steps.step_size(t, sc.critic.eta_c, sc.critic.schedule, self.gamma) for t in range(self.T_c)]
+        gamma_next = [0.0 if d else self.gamma for d in b.done.numpy().tolist()]  # no bootstrap after an episode's end
+        return list(zip(X, X2, etas, gamma_next, x_max))
 
     def on_reward(self, msg: pr.Reward, now: float) -> list[Instruction]:
         self.r.reward = msg
@@ -197,17 +209,12 @@ class AgentCore(Receive, CoreBase):
         rs = self.r
         if rs.batch is None or rs.reward is None or rs.t >= 0 or rs.end < 0:
             return []  # (end < 0: a replay of a round the run left before its critic started)
-        sc, b, world = self.p.scenario, rs.batch, self.p.world
-        X = features(self.p.feature_name, world, b.s.numpy(), b.a.numpy())
-        X2 = features(self.p.feature_name, world, b.s2.numpy(), b.a2.numpy())
-        if not sc.critic.warm_start:  # the paper's analysis: every round's critic starts from W'(0)
+        if not self.p.scenario.critic.warm_start:  # the paper's analysis: every round's critic starts from W'(0)
             self._new_W(self.init.W0_flat)
             self.ws.dist = 0.0
-        x_max = (np.sqrt((X * X).sum(-1)).max(-1) * (1 + 1e-12)).tolist()  # a bound only: rounded up
-        etas = [steps.step_size(t, sc.critic.eta_c, sc.critic.schedule, self.gamma) for t in range(self.T_c)]
-        gamma_next = [0.0 if d else self.gamma for d in b.done.numpy().tolist()]  # no bootstrap after an episode's end
         r = rs.reward.r.numpy().tolist()
-        rs.critic = Critic(list(zip(X, X2, r, etas, gamma_next, x_max)), started=now, acc=np.zeros(self.ws.size))
+        rs.critic = Critic([(x, x2, r_t, eta, g, x_max) for (x, x2, eta, g, x_max), r_t in zip(rs.prepared, r)],
+                           started=now, acc=np.zeros(self.ws.size))
         rs.t, rs.waiting_since = 0, now
         return self._publish_W(self._mix(0)) + self._advance(now)
 

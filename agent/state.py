@@ -40,6 +40,7 @@ class RoundState:
     dead0: frozenset[int] = frozenset()   # those not live at its start (``dead`` is this object until a death)
     end: int = 0                          # the step the round's critic ends at: T_c (a replay: where the run stopped)
     batch: pr.Batch | None = None
+    prepared: list | None = None          # the critic's inputs from the batch (AgentCore._critic_inputs)
     reward: pr.Reward | None = None
     critic: Critic | None = None
     t: int = -1                           # critic step in progress (-1: not started, T_c: done)
