@@ -47,7 +47,8 @@ class Receive:
         rnd, step, seq = _RSQ.unpack_from(payload, 8)
         rs = self.r
         j = e[0]
-        if rnd != rs.k or step != rs.t or seq < 0 or not 0 <= step < rs.end or (rnd * self.T_c + step) % self.period != e[1]:
+        if (rnd != rs.k or step != rs.t or seq < 0 or not 0 <= step < rs.end
+                or (rnd * self.T_c + step) % self.period != e[1]):
             return None
         box = self.inbox.get((rnd, step))
         if box is not None and j in box:

@@ -2,10 +2,10 @@
 
 The raw ring averages bare vectors. This variant does, per step and neighbour, what every dnpg agent
 must do with a W_j(t) whatever its protocol: check its frame as the agent does (agent.receive: its header's bytes
-against the sender's, or dnpg's codec for anything else), check it against its key (run, sender), measure its distance from W(0) (the range check of S_B^W, also the
-finite check), and, once both neighbours are in, the critic step of ``agent.steps.CriticStep`` (the TD
-semi-gradient, the mix in row order, the bound or the projection, W_i,out's accumulator) written into the frame
-W_i(t+1) travels in. It leaves out the agent's protocol state machine (rounds, inbox, deadlines, stats):
+against the sender's, or dnpg's codec for anything else) and against its key (run, sender), measure its distance
+from W(0) (the range check of S_B^W, also the finite check), and, once both neighbours are in, the critic step of
+``agent.steps.CriticStep`` (the TD semi-gradient, the mix in row order, the bound or the projection, W_i,out's
+accumulator) written into the frame W_i(t+1) travels in. It leaves out the agent's protocol state machine (rounds, inbox, deadlines, stats):
 ``bench/consensus.py`` reports dnpg against this floor and the floor against the raw ring, which
 splits the gap between the stack (the kernels, the codec, validation) and dnpg's own glue.
 

@@ -48,7 +48,9 @@ def test_faulty_run_replays_bit_for_bit(faulty_run, tmp_path):
     assert p.returncode == 0 and rep["equal"], rep
     assert rep["digests_equal"] and not rep["J_differ"] and rep["W_compared"] > 3000, rep
     dec = rep["decisions"]
-    assert dec.get("agent out", 0) >= 4 and dec.get("agent resume") == 2 and dec.get("coord end", 0) >= 3, dec
+    # the frozen agent's two neighbours mix it out of round 26 (it was live when the round began); whether a kill also
+    # gives "out" entries depends on when it lands (between rounds, the round's live set records it instead)
+    assert dec.get("agent out", 0) >= 2 and dec.get("agent resume") == 2 and dec.get("coord end", 0) >= 3, dec
     assert dec.get("agent stop", 0) + dec.get("agent skip", 0) >= 1, dec  # the frozen agent's round
     # the faults changed the bits: the plain serial run of the scenario is not the run
     dnpg("sim", "scenarios/path-3-2-1.toml", "--out", str(tmp_path / "sim"), *SETS, "--quiet")

@@ -9,9 +9,9 @@ bytes (about 2 us, while the frame it just wrote is in the cache: no frame is ke
 (when it publishes anything but a W: its theta or report) sends them as one :class:`dnpg.wire.protocol.WLog` on
 ``agent/<i>/wlog``. The recorder writes one W record per entry, as it would have for the message itself.
 
-Only while a subscriber matches ``agent/<i>/wlog`` (Zenoh's matching status, which a matching listener keeps: the
-recorder of ``dnpg run`` or a ``dnpg recorder`` attached later); without one nothing is computed or kept. At most :attr:`WLogTap.KEEP` entries
-wait for the round's end; past that they go out at once.
+Only while a subscriber matches ``agent/<i>/wlog`` (Zenoh's matching status, kept by a matching listener): the
+recorder of ``dnpg run`` or a ``dnpg recorder`` attached later; without one nothing is computed or kept. At most
+:attr:`WLogTap.KEEP` entries wait for the round's end; past that they go out at once.
 """
 from __future__ import annotations
 
