@@ -20,7 +20,7 @@ import numpy as np
 
 from dnpg.wire import protocol as pr
 from dnpg.wire.machine import Instruction
-from dnpg.wire.wframe import expected_frame
+from dnpg.wire.wframe import expected_frame, frame_matches
 
 _RSQ = struct.Struct("<qqq")  # round, step, seq: bytes 8..32 of a W frame
 _view, _F8 = np.frombuffer, np.dtype("<f8")
@@ -30,30 +30,30 @@ class Receive:
     """The mixin of ``agent.core.AgentCore`` that receives W_j(t) (its state: ``inbox``, ``r``, ``ws``, ...)."""
 
     def _frames_expected(self) -> None:
-        """key of (j, phase) -> (j, phase, the frame's first 8 bytes, its bytes after seq up to the data, the data's
-        offset, the frame's length): for every neighbour j of every phase, what its frames look like."""
+        """key of (j, phase) -> (j, phase, what j's frames look like: ``wframe.expected_frame``), for every neighbour
+        j of every phase."""
         self._frame_of: dict[str, tuple] = {}
         for phase, nbrs in enumerate(self.phase_nbrs):
             for j in nbrs:
-                self._frame_of[self.keys.W(j, phase)] = (j, phase, *expected_frame(self.keys.run, f"agent/{j}",
-                                                                                    self._W_shape))
+                self._frame_of[self.keys.W(j, phase)] = (j, phase, expected_frame(self.keys.run, f"agent/{j}",
+                                                                                   self._W_shape))
 
     def on_W_frame(self, key: str, payload: bytes, now: float) -> list[Instruction] | None:
         """A W frame off the wire: the instructions, if it is the W_j(t) the current step waits for (it then
         counts exactly as ``on_W`` would count it); None for anything else: decode it, check it, ``handle`` it."""
         e = self._frame_of.get(key)
-        if e is None or len(payload) != e[5] or payload[:8] != e[2] or payload[32:e[4]] != e[3]:
+        if e is None or not frame_matches(payload, e[2]):
             return None
+        j, phase, frame = e
         rnd, step, seq = _RSQ.unpack_from(payload, 8)
         rs = self.r
-        j = e[0]
         if (rnd != rs.k or step != rs.t or seq < 0 or not 0 <= step < rs.end
-                or (rnd * self.T_c + step) % self.period != e[1]):
+                or (rnd * self.T_c + step) % self.period != phase):
             return None
         box = self.inbox.get((rnd, step))
         if box is not None and j in box:
             return None  # a duplicate: on_W counts it
-        w = _view(payload, _F8, self.ws.size, e[4])
+        w = _view(payload, _F8, self.ws.size, frame[2])  # the data's offset
         far = self.ws.distance(w)
         if not far <= self._radius_ok:
             return None  # out of range or not finite: on_W rejects it

@@ -48,7 +48,7 @@ class CriticStep:
     def receive(self, data) -> tuple[np.ndarray, float]:
         """A received W_j(t) (its float64 bytes) as the step reads it, and its distance from W(0)."""
         w = np.frombuffer(data, "<f8")
-        return w, _ball_distance(w, self.W0, self.n_blocks)
+        return w, self.distance(w)
 
     def distance(self, w: np.ndarray) -> float:
         """max_j ||W_j - W(0)_j|| of a received W (a read-only float64 view of ``size`` floats): the range check,

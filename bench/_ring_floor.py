@@ -21,7 +21,7 @@ import numpy as np
 
 from agent import steps
 from dnpg.wire import protocol as pr
-from dnpg.wire.wframe import WFrames, expected_frame
+from dnpg.wire.wframe import WFrames, expected_frame, frame_matches
 from dnpg.wire import routes
 from dnpg.model.config import load_scenario
 from dnpg.model.features import features
@@ -87,7 +87,7 @@ class FloorRing:
             step, dist = _HDR.unpack_from(data)
             return self.ring.keep(step, j, (np.frombuffer(data, "<f8", offset=_HDR.size), dist))
         e = self.expected[j]  # the agent's shortcut (agent.receive): a frame with the bytes of j's frames
-        if len(data) == e[3] and data[:8] == e[0] and data[32:e[2]] == e[1]:
+        if frame_matches(data, e):
             step = _STEP.unpack_from(data, 16)[0]
             w = np.frombuffer(data, "<f8", self.ws.size, e[2])
             got = (w, self.ws.distance(w))

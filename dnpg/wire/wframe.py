@@ -28,6 +28,12 @@ def expected_frame(run: str, sender: str, shape: list[int]) -> tuple[bytes, byte
     return head[:8], head[32:], len(head), len(head) + 8 * math.prod(shape)
 
 
+def frame_matches(payload: bytes, expected: tuple[bytes, bytes, int, int]) -> bool:
+    """Whether ``payload`` has the bytes of an :func:`expected_frame` (round, step and seq aside)."""
+    head8, tail, start, size = expected
+    return len(payload) == size and payload[:8] == head8 and payload[32:start] == tail
+
+
 class WFrames:
     """The frames one sender writes its W_i(t) into, each with the W message that travels in it: the critic kernel
     writes W_i(t+1) straight into a frame's data (``take``), ``message`` stamps round, step and seq into the frame's
