@@ -18,6 +18,8 @@ import struct
 import msgpack
 import numpy as np
 
+from dnpg.wire.protocol import KINDS  # the schema: which fields a message cannot do without
+
 # The W frame (dnpg.wire.protocol), written out again here: this module is imported by a process without torch,
 # and an independent codec is the better oracle. Header: magic, version, rank, len(run), len(sender), round, step,
 # seq, then rank int64 dims, run, sender, zero padding to 8 bytes, float64 data.
@@ -90,9 +92,22 @@ def op_random_msgpack(rng, p, d, cap):
 
 
 def op_delete(rng, p, d, cap):
+    return _delete(rng, d, [k for k in d if k not in ("seq",) and not (k in (
+        "isolated", "reason", "step", "missed", "rejected", "J_half_width", "grad_norm", "forward_prob", "final", "J"))])
+
+
+def op_delete_required(rng, p, d, cap):
+    """A field the message cannot do without: one of its model's required fields, its kind, or (a W) any field,
+    since a W without one is no frame. Deleting a field with a default gives a valid message (a valid Theta of the
+    template's theta_i, say), which no receiver can tell from its sender's."""
+    cls = KINDS.get(d.get("kind"))
+    need = set(d) if d.get("kind") == "W" or cls is None else \
+        {n for n, f in cls.model_fields.items() if f.is_required()} | {"kind"}
+    return _delete(rng, d, [k for k in d if k in need])
+
+
+def _delete(rng, d, keys):
     d = dict(d)
-    keys = [k for k in d if k not in ("seq",) and not (k in ("isolated", "reason", "step", "missed", "rejected",
-                                                             "J_half_width", "grad_norm", "forward_prob", "final", "J"))]
     t = _tensors(d)
     if t and rng.random() < 0.4:
         f = t[int(rng.integers(len(t)))]
@@ -219,7 +234,7 @@ OPS = [op_bitflip, op_truncate, op_garbage, op_random_msgpack, op_delete, op_swa
        op_sender, op_kind, op_round, op_nonfinite, op_shape, op_dtype, op_range, op_huge]
 # always detectable whatever the receiver's state (op_truncate: a cut msgpack map never decodes;
 # op_shape kind 0 is caught by every core's shape check)
-DEFINITE = [op_truncate, op_garbage, op_random_msgpack, op_delete, op_swap, op_extra, op_version, op_run, op_sender,
+DEFINITE = [op_truncate, op_garbage, op_random_msgpack, op_delete_required, op_swap, op_extra, op_version, op_run, op_sender,
             op_kind, op_round, op_nonfinite, op_shape, op_dtype, op_range, op_huge]
 
 

@@ -28,7 +28,7 @@ from coordinator.core import CoordCore
 from dnpg.wire import protocol as pr
 from dnpg.wire import routes
 from dnpg.wire.bus import key_matches
-from dnpg.wire.machine import Defer, Publish, Rejected
+from dnpg.wire.machine import Defer, Publish, Rejected, received
 from dnpg.model.config import load_scenario
 from tests.numerics_common import path_batch
 from dnpg.model.problem import Problem
@@ -158,10 +158,64 @@ def test_every_reason_reaches_the_metrics_counter(problem):
     assert [type(o) for o in out] == [Rejected] and out[0].reason == "range" and core.rejected == {"range": 1}
 
 
+def test_live_mutants_are_rejected_in_every_state_through_the_shells_delivery(tmp_path):
+    """The live fuzz's oracle: before every message of a serial run, definite mutants of the live templates go
+    through the shells' own delivery (``machine.received``: the agent's W frame door first, then decode + check)
+    to every core that subscribes to their key. Each one must be rejected and counted by every receiver -- a W
+    may instead be left unread as stale, with no instruction -- and the run must end with the clean run's digests.
+    (A mutant that is a valid message, e.g. a Report without a field that has a default, is indistinguishable
+    from its sender's own: the live run cannot survive it unchanged, so the mutator must never send one.)"""
+    over = ["critic.T_c=5", "train.rounds=3"]
+    problem = Problem(load_scenario(ROOT / "scenarios" / "path-1-1.toml", over))
+    keys, cap = routes.Keys(RUN), pr.message_cap(problem)
+    tpl = templates_of(problem, RUN)["templates"]
+    coord, env = CoordCore(problem, RUN), EnvCore(problem, RUN)
+    cores = [coord, env, *(AgentCore(problem, i, RUN) for i in range(1, problem.n + 1))]
+    for c in cores:
+        c.rejected = Counter()
+    subs = [(e, c) for c in cores for e in c.subscriptions()]
+    rng, queue, sent = np.random.default_rng(3), [], Counter()
+
+    def deliver(c, key: str, payload: bytes) -> list:
+        got = received(c, keys, key, payload, cap, 0.0, getattr(c, "on_W_frame", None))
+        return got if type(got) is list else c.handle(got, 0.0)
+
+    def enqueue(instructions, core) -> None:
+        for o in instructions:
+            if type(o) is Publish:
+                queue.append((o.key, bytes(pr.encode(o.msg))))
+            elif type(o) is Defer:
+                enqueue(core.handle(o.event, 0.0), core)
+
+    enqueue(announce(coord, 0.0), coord)
+    while queue:
+        for tkey, payload in tpl.items():
+            receivers = [c for e, c in subs if key_matches(e, tkey)]
+            for m in mutate.mutants(payload, rng, 12, cap, definite=True):
+                sent[tkey] += 1
+                for c in receivers:
+                    before = sum(c.rejected.values())
+                    out = deliver(c, tkey, m)
+                    counted = sum(c.rejected.values()) - before
+                    stale = counted == 0 and out == [] and m[:2] == pr.W_MAGIC
+                    assert stale or (counted == 1 and [type(o) for o in out] == [Rejected]), \
+                        (tkey, type(c).__name__, c.round, mutate.decoded(m).keys(), out)
+        key, payload = queue.pop(0)
+        for c in [c for e, c in subs if key_matches(e, key)]:
+            enqueue(deliver(c, key, payload), c)
+    assert coord.finished and min(sent.values()) >= 500, sent
+    ref = Problem(load_scenario(ROOT / "scenarios" / "path-1-1.toml", over))
+    clean = run_serial(ref, tmp_path / "clean", run=RUN, progress=False)
+    assert {str(k): v for k, v in coord.last_digests.items()} == {str(k): v for k, v in clean["digests"].items()}
+
+
 # ---- live ----------------------------------------------------------------------------------
 def templates(run_dir, run: str) -> dict:
     """One well-formed message of each type for this run, encoded (the injector mutates them)."""
-    problem = Problem(load_scenario(run_dir / "config.toml"))
+    return templates_of(Problem(load_scenario(run_dir / "config.toml")), run)
+
+
+def templates_of(problem: Problem, run: str) -> dict:
     sc, n, init = problem.scenario, problem.n, problem.init
     keys, T = routes.Keys(run), pr.Tensor.of
     zi = lambda *shape: np.zeros(shape, dtype=np.int64)  # noqa: E731
