@@ -4,6 +4,8 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 RUNS ?= runs
+# the suite runs on this many pytest-xdist workers: its e2e tests wait on processes more than they compute
+TEST_WORKERS ?= 2
 
 .PHONY: venv demo test bench clean image image-base wheelhouse test-compose
 
@@ -22,7 +24,7 @@ demo: venv
 
 test: venv
 	$(BIN)/lint-imports  # the layers and contracts of pyproject.toml [tool.importlinter]
-	$(BIN)/python -m pytest -q -m 'not slow' tests
+	$(BIN)/python -m pytest -q -m 'not slow' -n $(TEST_WORKERS) tests
 
 bench: venv
 	$(BIN)/python bench/learning.py
