@@ -281,6 +281,8 @@ class AgentCore(Receive, CoreBase):
         self.frame, self.W = frame, frame.data
         c.td_abs += abs(delta)
         rs.t, rs.waiting_since = t + 1, now
+        if t == 0:
+            c.first_done = now
         out = []
         if (rs.dead is not rs.dead0 or rs.missing) and self.notes.step(rs.k, t, rs.dead, rs.dead0, rs.missing.get(t)):
             out = self._decided()  # someone was mixed out (a death, a deadline): noted before the W it shaped
@@ -359,6 +361,7 @@ class AgentCore(Receive, CoreBase):
         return [Checkpoint(self.checkpoint()),  # the round is done: checkpoint, then report
                 self._publish(self.keys.report(self.i), pr.Report, round=rs.k, td_error=c.td_abs / self.T_c,
                               critic_s=max(now - c.started, 0.0), missed=self.stats["missed"],
+                              steps_s=max(now - c.first_done, 0.0) if c.first_done is not None else 0.0,
                               W_mixed=self.stats["W_mixed"], resumed_from=resumed, rejected=dict(self.rejected),
                               theta_digest=digest(self.theta), W_digest=digest(self.W), numerics=fingerprint(),
                               decisions=self.notes.report(rs.k))]

@@ -59,17 +59,29 @@ class Receive:
             return None  # out of range or not finite: on_W rejects it
         self.stats["W_received"] += 1
         mix = self._mix(step)
-        if box is None and mix.nbrs == (j,):  # the step needs this W only: mixed at once, past the inbox
-            out = self._critic_step(step, mix, [w], far, now)
-            t = rs.t
-            if t < rs.end and rs.mix_next.nbrs and (rnd, t) not in self.inbox:
-                return out  # the next step waits for its W_j(t + 1): nothing else to do (what _advance would find)
-            return out + self._advance(now)
+        nbrs = mix.nbrs
         if box is None:
-            self.inbox[(rnd, step)] = {j: (w, far, None)}
+            if nbrs == (j,):  # the step needs this W only: mixed at once, past the inbox
+                return self._mix_now(step, mix, [w], far, now)
+            self.inbox[(rnd, step)] = box = {j: (w, far, None)}
         else:
             box[j] = (w, far, None)
-        return self._advance(now)
+        if not nbrs:
+            return self._advance(now)
+        for k in nbrs:
+            if k not in box:
+                return []  # the step still waits for W_k(t) (where _advance would stop, with nothing to do)
+        del self.inbox[(rnd, step)]  # the step's last W_j(t): mixed at once, as _advance would mix it
+        return self._mix_now(step, mix, [box[k][0] for k in nbrs], max(box[k][1] for k in nbrs), now)
+
+    def _mix_now(self, step: int, mix, Ws: list, far: float, now: float) -> list[Instruction]:
+        """Critic step ``step`` with its neighbours' W_j(t) ``Ws`` (all in), then what ``_advance`` would do next."""
+        out = self._critic_step(step, mix, Ws, far, now)
+        rs = self.r
+        t = rs.t
+        if t < rs.end and rs.mix_next.nbrs and (rs.k, t) not in self.inbox:
+            return out  # the next step waits for its W_j(t + 1): nothing else to do (what _advance would find)
+        return out + self._advance(now)
 
     def on_W(self, msg: pr.WMsg, now: float) -> list[Instruction]:
         """A decoded W_j(t)."""

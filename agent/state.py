@@ -29,6 +29,7 @@ class Critic:
     acc: np.ndarray          # sum_t eta_{c,t} W_i(t): W_i,out's numerator (flat)
     eta_sum: float = 0.0
     td_abs: float = 0.0
+    first_done: float | None = None  # when step 0 ended (its W_j(0) in: the round's start skew is behind)
 
 
 @dataclass

@@ -1,6 +1,7 @@
 """Where a live agent's time goes: py-spy on one agent process of a real ``dnpg run``, summed by frame.
 
-    python bench/profile_agent.py [--n 6] [--t-c 200] [--rounds 40] [--seconds 8] [--agent 1] [--native] [--top 25]
+    python bench/profile_agent.py [--n 6] [--t-c 200] [--rounds 40] [--seconds 8] [--agent 1] [--role agent]
+                                  [--native] [--top 25]
 
 Starts ``dnpg run`` on the ring-N scenario of bench/consensus.py (J evaluated only at the start and the
 end), waits until round 2 has a metrics row, then ``py-spy record --pid PID --threads -f raw`` for
@@ -72,6 +73,8 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=40)
     ap.add_argument("--seconds", type=int, default=8)
     ap.add_argument("--agent", type=int, default=1)
+    ap.add_argument("--role", default="agent", choices=["agent", "envserver", "coordinator"],
+                    help="the process to profile (--agent picks among agents)")
     ap.add_argument("--rate", type=int, default=250)
     ap.add_argument("--native", action="store_true", help="py-spy --native (torch and Zenoh frames)")
     ap.add_argument("--top", type=int, default=25)
@@ -99,7 +102,7 @@ def main() -> int:
                     break
                 time.sleep(0.2)
             procs = json.loads((out / "processes.json").read_text())
-            pid = next(p["pid"] for p in procs if p["role"] == "agent" and p["id"] == a.agent)
+            pid = next(p["pid"] for p in procs if p["role"] == a.role and (a.role != "agent" or p["id"] == a.agent))
             raw = Path(td) / "profile.txt"
             cmd = [spy, "record", "--pid", str(pid), "-d", str(max(1, round(a.seconds))), "-r", str(a.rate), "--threads",
                    "-f", "raw", "-o", str(raw)] + (["--native"] if a.native else ["--nonblocking"])
@@ -115,7 +118,7 @@ def main() -> int:
                 run.kill()
                 run.wait()
     res.update(scenario=a.scenario or f"ring-{a.n}", T_c=None if a.scenario else a.t_c, seconds=a.seconds,
-               agent=a.agent, native=a.native)
+               role=a.role, agent=a.agent if a.role == "agent" else None, native=a.native)
     print(json.dumps(res, indent=1))
     return 0
 

@@ -207,6 +207,7 @@ def test_agent_core_emits_exact_messages(problem):
     assert [type(o) for o in out] == [Checkpoint, Publish]  # checkpoint the round, then report it
     assert out[0].state["round"] == 0 and out[1].key == core.keys.report(1)
     assert out[1].msg.round == 0 and out[1].msg.critic_s == pytest.approx(0.6 - 0.2)
+    assert out[1].msg.steps_s == pytest.approx(0.6 - 0.3)  # T_c - 1 steps, from step 0's end (its W_2(0) at 0.3)
 
 
 def test_agent_subscribes_to_its_neighbours_of_each_phase_only(problem):

@@ -215,6 +215,7 @@ class Report(Header):
     kind: Literal["report"] = "report"
     td_error: float
     critic_s: float = Field(ge=0)  # from the critic's first step to its last (the caller's clock)
+    steps_s: float = Field(0.0, ge=0)  # from the end of its step 0 to the end of its last: T_c - 1 steps, steady
     missed: int = Field(0, ge=0)
     W_mixed: int = Field(0, ge=0)  # neighbours' W_j(t) that entered a critic step so far
     resumed_from: int = Field(-1, ge=-1)  # first report after a restart: the checkpointed round
