@@ -1,6 +1,6 @@
 """Consensus throughput: dnpg's critic-step loop against a raw Zenoh ring, side by side.
 
-    python bench/consensus.py [--n 6 12] [--steps 2000] [--rounds 6] [--t-c 200] [--floor-parts] [--no-auth-too]
+    python bench/consensus.py [--n 6 12] [--steps 2000] [--rounds 6] [--t-c 200] [--repeat 2] [--floor-parts] [--no-auth-too]
                               [--tls-too] [--dashboard-too]
 
 For each N, interleaved so that a change of load shows as a spread of the raw figures: (1) the raw ring
@@ -15,9 +15,14 @@ critic step; with ``--no-auth-too`` (7) the same ``dnpg run --no-auth`` (what au
 control cost); with ``--tls-too`` (2b, right after (2)) the same ``dnpg run --tls`` (every link TLS
 with a per-run CA and client certificates: what encryption costs on top of auth + ACL); with ``--dashboard-too``
 (2c) the same ``dnpg run --dashboard`` with an SSE client reading its page's events (what watching costs). floor / raw is what the stack (the kernels, the codec, the checks) costs; dnpg / floor is what
-dnpg's own glue costs. dnpg's steps/s is T_c / critic time of a round (median
-over rounds, round 0 excluded), read from the agents' reports; the ratio is against the mean of
-the two raw runs. RSS of every process is sampled while the run goes on. Prints one JSON object.
+dnpg's own glue costs. The rings are timed from the end of step 0 (their start skew left out), each
+worker's steps/s the median over workers; dnpg's steps/s is measured alike: (T_c - 1) / ``steps_s`` of a round
+(the median agent's critic from the end of its step 0 to its last step, median over rounds, round 0 excluded),
+from the agents' reports. ``dnpg_critic_s_steps_per_s`` is T_c / the slowest agent's critic_s instead (from the
+reward that starts its critic: the round's start skew included, 2-7% at N = 12). dnpg / raw is against the mean
+of the two raw runs; with ``--repeat R`` dnpg and the floor run alternately (floor, dnpg, floor, ..., floor), and
+dnpg / floor is the median over the dnpg runs of each against the mean of the floor runs beside it (the machine's
+load changes within minutes). RSS of every process is sampled while the run goes on. Prints one JSON object.
 """
 from __future__ import annotations
 
@@ -105,9 +110,9 @@ def cpu_per_step(cpu: dict, t_c: int) -> dict:
     return {k: round(v, 3) for k, v in sorted(out.items())}
 
 
-def run_dnpg(n: int, rounds: int, t_c: int, tmp: Path, extra: tuple[str, ...] = ()) -> dict:
+def run_dnpg(n: int, rounds: int, t_c: int, tmp: Path, extra: tuple[str, ...] = (), rep: int = 0) -> dict:
     scen, size = scenario_for(n, tmp)
-    out = tmp / ("-".join([f"run-{n}", *(x.strip("-") for x in extra)]))
+    out = tmp / ("-".join([f"run-{n}", *(x.strip("-") for x in extra), *([f"r{rep}"] if rep else [])]))
     stop, peaks, cpu, sse = threading.Event(), {}, {}, {}
     th = threading.Thread(target=sample_rss, args=(out, stop, peaks, cpu, rounds), daemon=True)
     th.start()
@@ -127,7 +132,9 @@ def run_dnpg(n: int, rounds: int, t_c: int, tmp: Path, extra: tuple[str, ...] = 
         raise RuntimeError(f"dnpg run failed: {p.stderr[-2000:]}")
     rows = [json.loads(line) for line in open(out / "metrics.jsonl")]
     rates = [t_c / r["critic_s"] for r in rows[1:] if r.get("critic_s")]
-    return {"steps_per_s": statistics.median(rates), "rounds": rounds, "T_c": t_c, "payload_floats": size,
+    steady = [(t_c - 1) / r["steps_s"] for r in rows[1:] if r.get("steps_s")]
+    return {"steps_per_s": statistics.median(rates), "steady_steps_per_s": statistics.median(steady) if steady else None,
+            "rounds": rounds, "T_c": t_c, "payload_floats": size,
             "wall_s": time.monotonic() - t0, "rss_mb": {k: round(v, 1) for k, v in peaks.items()},
             "cpu_ms_per_step": cpu_per_step(cpu, t_c), **({"dashboard_sse": sse} if sse else {})}
 
@@ -138,6 +145,8 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=2000, help="raw ring steps")
     ap.add_argument("--rounds", type=int, default=6)
     ap.add_argument("--t-c", type=int, default=200)
+    ap.add_argument("--repeat", type=int, default=2, help="dnpg and the floor ring, alternately, this many times each "
+                    "(dnpg / floor: the median of each dnpg run against the floor runs beside it)")
     ap.add_argument("--drive", choices=["callback", "main"], default="callback",
                     help="the rings' steps made by the receiving Zenoh thread, as dnpg's agents make theirs (default), "
                          "or handed to each worker's main thread (the rings before 2026-12-22)")
@@ -153,20 +162,35 @@ def main() -> int:
         for n in a.n:
             scen, size = scenario_for(n, Path(td))
             raw1 = run_raw_ring(n=n, steps=a.steps, payload=size, drive=a.drive)
-            dn = run_dnpg(n, a.rounds, a.t_c, Path(td))
+            dns, floors = [], []
+            for rep in range(a.repeat):  # floor, dnpg, floor, dnpg, ..., floor: each dnpg between two floors
+                floors.append(run_raw_ring(n=n, steps=a.steps, payload=size, floor_scenario=scen, drive=a.drive))
+                dns.append(run_dnpg(n, a.rounds, a.t_c, Path(td), rep=rep))
+            floors.append(run_raw_ring(n=n, steps=a.steps, payload=size, floor_scenario=scen, drive=a.drive))
+            dn = dns[len(dns) // 2]
             tls = run_dnpg(n, a.rounds, a.t_c, Path(td), ("--tls",)) if a.tls_too else None
             board = run_dnpg(n, a.rounds, a.t_c, Path(td), ("--dashboard", "--dashboard-port", "0")) \
                 if a.dashboard_too else None
             raw2 = run_raw_ring(n=n, steps=a.steps, payload=size, drive=a.drive)
-            floor = run_raw_ring(n=n, steps=a.steps, payload=size, floor_scenario=scen, drive=a.drive)
             raw = (raw1["steps_per_s"] + raw2["steps_per_s"]) / 2
+            fl = [f["steps_per_s"] for f in floors]
+            beside = [(fl[k] + fl[k + 1]) / 2 for k in range(len(dns))]  # the floor runs before and after dnpg run k
+            floor = statistics.median(fl)
             res[str(n)] = {"drive": a.drive, "raw_steps_per_s": raw,
                            "raw_runs_steps_per_s": [raw1["steps_per_s"], raw2["steps_per_s"]],
                            "raw_cpu_ms_per_step": raw1["cpu_ms_per_step"],
-                           "dnpg_steps_per_s": dn["steps_per_s"], "ratio": dn["steps_per_s"] / raw,
-                           "floor_steps_per_s": floor["steps_per_s"], "floor_ratio": floor["steps_per_s"] / raw,
-                           "dnpg_vs_floor": dn["steps_per_s"] / floor["steps_per_s"],
-                           "floor_rss_mb": floor["rss_mb"], "floor_rejected": floor["rejected"],
+                           # like the rings (timed from the end of step 0, the median worker): the T_c - 1 steps after
+                           # step 0 of the median agent (steps_s); critic_s-based: the slowest agent from its start
+                           "dnpg_steps_per_s": statistics.median(d["steady_steps_per_s"] for d in dns),
+                           "dnpg_runs_steps_per_s": [d["steady_steps_per_s"] for d in dns],
+                           "dnpg_critic_s_steps_per_s": [d["steps_per_s"] for d in dns],
+                           "ratio": statistics.median(d["steady_steps_per_s"] for d in dns) / raw,
+                           "floor_steps_per_s": floor, "floor_runs_steps_per_s": fl, "floor_ratio": floor / raw,
+                           "floor_cpu_ms_per_step": floors[0]["cpu_ms_per_step"],
+                           "dnpg_vs_floor": statistics.median(d["steady_steps_per_s"] / b for d, b in zip(dns, beside)),
+                           "dnpg_vs_floor_runs": [d["steady_steps_per_s"] / b for d, b in zip(dns, beside)],
+                           "dnpg_critic_s_vs_floor": statistics.median(d["steps_per_s"] / b for d, b in zip(dns, beside)),
+                           "floor_rss_mb": floors[0]["rss_mb"], "floor_rejected": sum(f["rejected"] for f in floors),
                            "payload_bytes": size * 8, "dnpg_rss_mb": dn["rss_mb"], "raw_rss_mb": raw1["rss_mb"],
                            "dnpg": dn}
             if a.floor_parts:
@@ -176,14 +200,14 @@ def main() -> int:
                     res[str(n)][f"floor_{part}_only_steps_per_s"] = got["steps_per_s"]
                     res[str(n)][f"floor_{part}_only_ratio"] = got["steps_per_s"] / raw
             if tls is not None:
-                res[str(n)].update(dnpg_tls_steps_per_s=tls["steps_per_s"], ratio_tls=tls["steps_per_s"] / raw,
-                                   tls_vs_tcp=tls["steps_per_s"] / dn["steps_per_s"], dnpg_tls=tls)
+                res[str(n)].update(dnpg_tls_steps_per_s=tls["steady_steps_per_s"], ratio_tls=tls["steady_steps_per_s"] / raw,
+                                   tls_vs_tcp=tls["steady_steps_per_s"] / dn["steady_steps_per_s"], dnpg_tls=tls)
             if board is not None:
-                res[str(n)].update(dnpg_dashboard_steps_per_s=board["steps_per_s"], ratio_dashboard=board["steps_per_s"] / raw,
-                                   dashboard_vs_plain=board["steps_per_s"] / dn["steps_per_s"], dnpg_dashboard=board)
+                res[str(n)].update(dnpg_dashboard_steps_per_s=board["steady_steps_per_s"], ratio_dashboard=board["steady_steps_per_s"] / raw,
+                                   dashboard_vs_plain=board["steady_steps_per_s"] / dn["steady_steps_per_s"], dnpg_dashboard=board)
             if a.no_auth_too:
                 na = run_dnpg(n, a.rounds, a.t_c, Path(td), ("--no-auth",))
-                res[str(n)].update(dnpg_no_auth_steps_per_s=na["steps_per_s"], ratio_no_auth=na["steps_per_s"] / raw)
+                res[str(n)].update(dnpg_no_auth_steps_per_s=na["steady_steps_per_s"], ratio_no_auth=na["steady_steps_per_s"] / raw)
     print(json.dumps(res, indent=2))
     return 0
 
