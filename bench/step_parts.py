@@ -1,6 +1,7 @@
 """What one agent-step costs, part by part, in one process: the isolated cost of each piece of the hot path.
 
     python bench/step_parts.py [--scenario scenarios/path-3-2-1.toml] [--ring N] [--repeat 2000]
+    python bench/step_parts.py --ring N --vs-floor [--rounds 7]
 
 For the agent core of a real problem (the shipped 3-2-1, or with ``--ring N`` the ring-N scenario of
 bench/consensus.py): the critic step (agent.steps.CriticStep), encoding a W message, decoding + checking one
@@ -86,6 +87,43 @@ def core_steps(problem: Problem, i: int, repeat: int) -> float:
     return statistics.median(per_step)
 
 
+def floor_steps(scenario: str, n: int) -> float:
+    """Median us per step of the floor ring's worker 0 (bench/_ring_floor.py) as its receiving thread runs it, with the
+    same fresh payloads as ``core_steps``: both W_j(t) checked and kept, the critic step, W_i(t+1) encoded."""
+    from _ring_floor import FloorRing
+    from _ring_worker import Ring
+    ring = Ring(n - 1, 1)
+    fl = FloorRing(scenario, 0, n, RUN, ring)
+    W, per = fl.p.init.W0_np.tobytes(), []
+    for t in range(fl.p.scenario.critic.T_c - 1):
+        payloads = [(j, fl.key(j), pr.encode(pr.w_message(RUN, f"agent/{j + 1}", 0, t, t + 1, W, fl.shape)))
+                    for j in fl.others]
+        t0 = time.perf_counter()
+        for j, key, p in payloads:
+            fl.on_sample(j, key, p)
+        fl.step(ring.ready(t))
+        fl.message(t + 1)
+        per.append((time.perf_counter() - t0) * 1e6)
+    return statistics.median(per)
+
+
+def vs_floor(a) -> int:
+    """dnpg's agent-step in its core against the floor ring's step, alternately in this process, --rounds times: the
+    per-step glue the agent adds to the work no agent can skip, without Zenoh or the machine's load in the ratio."""
+    with tempfile.TemporaryDirectory() as td:
+        from consensus import scenario_for
+        scen = str(scenario_for(a.ring, Path(td))[0])
+        problem = Problem(load_scenario(scen, ["critic.T_c=200"]))
+        floor, dnpg = [], []
+        for _ in range(a.rounds):
+            floor.append(floor_steps(scen, a.ring))
+            dnpg.append(core_steps(problem, 1, 0))
+    ratios = [d / f for d, f in zip(dnpg, floor)]
+    print(json.dumps({"scenario": f"ring-{a.ring}", "floor_us": floor, "dnpg_us": dnpg, "dnpg_over_floor": ratios,
+                      "median_dnpg_over_floor": statistics.median(ratios)}, indent=2))
+    return 0
+
+
 def side_by_side(a) -> int:
     """This tree and every --against tree, each in its own process (PYTHONPATH = the tree), in turn, --rounds times."""
     trees = [ROOT] + [Path(t).resolve() for t in a.against]
@@ -116,7 +154,13 @@ def main() -> int:
                          "one --rounds times in one run: each tree's least disturbed (smallest) figure per part, and "
                          "this tree's over each TREE's")
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--vs-floor", action="store_true", help="with --ring N: the agent-step against the floor ring's "
+                    "step (bench/_ring_floor.py), alternately --rounds times in this process")
     a = ap.parse_args()
+    if a.vs_floor:
+        if not a.ring:
+            ap.error("--vs-floor needs --ring N")
+        return vs_floor(a)
     if a.against:
         return side_by_side(a)
     with tempfile.TemporaryDirectory() as td:
