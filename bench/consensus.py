@@ -1,7 +1,7 @@
 """Consensus throughput: dnpg's critic-step loop against a raw Zenoh ring, side by side.
 
-    python bench/consensus.py [--n 6 12] [--steps 2000] [--rounds 6] [--t-c 200] [--repeat 2] [--floor-parts] [--no-auth-too]
-                              [--tls-too] [--dashboard-too]
+    python bench/consensus.py [--n 6 12] [--steps 2000] [--rounds 6] [--t-c 200] [--repeat 2] [--floor-parts]
+                              [--no-auth-too] [--tls-too] [--dashboard-too]
 
 For each N, interleaved so that a change of load shows as a spread of the raw figures: (1) the raw ring
 of bench/raw_ring.py (N processes, each publishes its vector and waits for both neighbours' step-t
@@ -189,7 +189,8 @@ def main() -> int:
                            "floor_cpu_ms_per_step": floors[0]["cpu_ms_per_step"],
                            "dnpg_vs_floor": statistics.median(d["steady_steps_per_s"] / b for d, b in zip(dns, beside)),
                            "dnpg_vs_floor_runs": [d["steady_steps_per_s"] / b for d, b in zip(dns, beside)],
-                           "dnpg_critic_s_vs_floor": statistics.median(d["steps_per_s"] / b for d, b in zip(dns, beside)),
+                           "dnpg_critic_s_vs_floor": statistics.median(d["steps_per_s"] / b
+                                                                       for d, b in zip(dns, beside)),
                            "floor_rss_mb": floors[0]["rss_mb"], "floor_rejected": sum(f["rejected"] for f in floors),
                            "payload_bytes": size * 8, "dnpg_rss_mb": dn["rss_mb"], "raw_rss_mb": raw1["rss_mb"],
                            "dnpg": dn}

@@ -19,7 +19,7 @@ def metrics_row(k: int, wall_s: float, ev, reps: dict, live: list[int], iso: lis
         "round": k, "wall_s": wall_s, "J": ev.J, "J_half_width": ev.J_half_width, "grad_norm": ev.grad_norm,
         "consensus_error": ev.consensus_error, "td_error": sum(td) / len(td) if td else math.nan,
         "critic_s": max((r.critic_s for r in reps.values()), default=0.0),
-        "steps_s": statistics.median([r.steps_s for r in reps.values()]) if reps else 0.0,  # per agent: its T_c - 1 steps after step 0
+        "steps_s": statistics.median([r.steps_s for r in reps.values()]) if reps else 0.0,  # the median agent's
         "rejected": _sum_counts(r.rejected for r in reps.values()),
         "rejected_by_agent": {str(i): r.rejected for i, r in sorted(reps.items()) if r.rejected},
         "forward_prob": ev.forward_prob, "live": list(live), "isolated": list(iso), "round_s": dur, "stall_s": stall,

@@ -92,14 +92,15 @@ def op_random_msgpack(rng, p, d, cap):
 
 
 def op_delete(rng, p, d, cap):
-    return _delete(rng, d, [k for k in d if k not in ("seq",) and not (k in (
-        "isolated", "reason", "step", "missed", "rejected", "J_half_width", "grad_norm", "forward_prob", "final", "J"))])
+    kept = ("seq", "isolated", "reason", "step", "missed", "rejected", "J_half_width", "grad_norm", "forward_prob",
+            "final", "J")
+    return _delete(rng, d, [k for k in d if k not in kept])
 
 
 def op_delete_required(rng, p, d, cap):
     """A field the message cannot do without: one of its model's required fields, its kind, or (a W) any field,
-    since a W without one is no frame. Deleting a field with a default gives a valid message (a valid Theta of the
-    template's theta_i, say), which no receiver can tell from its sender's."""
+    since a W without one is no frame. Deleting a field with a default gives a valid message (a Report without
+    ``W_mixed``, say), which no receiver can tell from its sender's (tests/test_fuzz.py checks the oracle)."""
     cls = KINDS.get(d.get("kind"))
     need = set(d) if d.get("kind") == "W" or cls is None else \
         {n for n, f in cls.model_fields.items() if f.is_required()} | {"kind"}
@@ -234,8 +235,8 @@ OPS = [op_bitflip, op_truncate, op_garbage, op_random_msgpack, op_delete, op_swa
        op_sender, op_kind, op_round, op_nonfinite, op_shape, op_dtype, op_range, op_huge]
 # always detectable whatever the receiver's state (op_truncate: a cut msgpack map never decodes;
 # op_shape kind 0 is caught by every core's shape check)
-DEFINITE = [op_truncate, op_garbage, op_random_msgpack, op_delete_required, op_swap, op_extra, op_version, op_run, op_sender,
-            op_kind, op_round, op_nonfinite, op_shape, op_dtype, op_range, op_huge]
+DEFINITE = [op_truncate, op_garbage, op_random_msgpack, op_delete_required, op_swap, op_extra, op_version, op_run,
+            op_sender, op_kind, op_round, op_nonfinite, op_shape, op_dtype, op_range, op_huge]
 
 
 def decoded(payload: bytes) -> dict:
