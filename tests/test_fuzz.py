@@ -194,12 +194,12 @@ def test_live_mutants_are_rejected_in_every_state_through_the_shells_delivery(tm
             for m in mutate.mutants(payload, rng, 12, cap, definite=True):
                 sent[tkey] += 1
                 for c in receivers:
-                    before = sum(c.rejected.values())
+                    before, taken = sum(c.rejected.values()), getattr(c, "stats", {}).get("W_received")
                     out = deliver(c, tkey, m)
                     counted = sum(c.rejected.values()) - before
-                    stale = counted == 0 and out == [] and m[:2] == pr.W_MAGIC
+                    stale = counted == 0 and out == [] and m[:2] == pr.W_MAGIC and c.stats["W_received"] == taken
                     assert stale or (counted == 1 and [type(o) for o in out] == [Rejected]), \
-                        (tkey, type(c).__name__, c.round, mutate.decoded(m).keys(), out)
+                        (tkey, type(c).__name__, c.round, m[:80], out)
         key, payload = queue.pop(0)
         for c in [c for e, c in subs if key_matches(e, key)]:
             enqueue(deliver(c, key, payload), c)
