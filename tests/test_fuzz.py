@@ -237,7 +237,9 @@ def templates_of(problem: Problem, run: str) -> dict:
 def live_fuzz(tmp_path, per_type: int, rounds: int) -> dict:
     import msgpack
     run_dir, sim_dir = tmp_path / "run", tmp_path / "sim"
-    sets = ["--set", f"train.rounds={rounds}", "--set", "critic.T_c=5"]
+    # a lease of 20 s, not 2: the flood (and a test running beside this one) must not starve a session's keepalives
+    # into a lease expiry -- a fault the run would survive, but one that changes its bits
+    sets = ["--set", f"train.rounds={rounds}", "--set", "critic.T_c=5", "--set", "runtime.lease_s=20"]
     proc = start("run", "scenarios/path-1-1.toml", "--out", str(run_dir), *sets, "--quiet",
                  env={"DNPG_TEST_CHANNEL": "1"})
     inj = None
@@ -261,7 +263,15 @@ def live_fuzz(tmp_path, per_type: int, rounds: int) -> dict:
         kill_all(run_dir, proc, *([inj] if inj else []))
     dnpg("sim", "scenarios/path-1-1.toml", "--out", str(sim_dir), *sets, "--quiet")
     run_s, sim_s = (json.loads((d / "summary.json").read_text()) for d in (run_dir, sim_dir))
-    assert run_s["digests"] == sim_s["digests"]
+    faults = [e for e in (json.loads(line) for line in open(run_dir / "decisions.jsonl") if line.strip())
+              if e["what"] != "event" or e.get("event") != "resend"]  # a resend changes nothing
+    # the run replays bit for bit from its own log, whose flood of hostile messages (the recorder logs every key)
+    # the replay's comparison must pass over as the run's receivers did
+    p = dnpg("sim", "--replay", str(run_dir), "--out", str(tmp_path / "replay"), "--json", "--quiet",
+             check=False, timeout=600)
+    assert p.returncode == 0 and json.loads(p.stdout)["equal"], (faults, p.stdout[-2000:], p.stderr[-2000:])
+    if not faults:  # (the load may make the run mix someone out -- a lease, a deadline -- which its replay redoes)
+        assert run_s["digests"] == sim_s["digests"]
     assert metrics_rows(run_dir) == rounds
     rejected = Counter()
     for p in (run_dir / "logs").glob("*.log"):

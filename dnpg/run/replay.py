@@ -107,8 +107,11 @@ def load(run_dir: Path, scenario: Path | None = None, overrides: list[str] | Non
     return problem, summary, rows, decisions
 
 
-def logged(run_dir: Path):
-    """The run's per-step W digests and report digests from its message log (None: no log)."""
+def logged(run_dir: Path, rounds: int, T_c: int):
+    """The run's per-step W digests and report digests from its message log (None: no log). The first of each
+    (agent, round, step) counts, as it did for the run's receivers; a message for a round or step the run never had
+    is left out: the log holds whatever was put on the run's keys, a hostile message every receiver rejected too
+    (a Report of round 10^6, say)."""
     if not (Path(run_dir) / "messages.mcap").is_file():
         return None
     from dnpg.msglog.reader import Log
@@ -120,8 +123,10 @@ def logged(run_dir: Path):
             sender = str(d.get("sender", ""))
             if not sender.startswith("agent/"):
                 continue
-            i = int(sender[6:])
-            if r.kind == "W" and isinstance(d.get("W"), dict) and "xxh3_128" in d["W"]:
+            i, k = int(sender[6:]), d.get("round")
+            if type(k) is not int or not 0 <= k < rounds:
+                continue
+            if r.kind == "W" and isinstance(d.get("W"), dict) and "xxh3_128" in d["W"] and 0 <= d["step"] < T_c:
                 W.setdefault((i, d["round"], d["step"]), d["W"]["xxh3_128"])
             elif r.kind == "report":
                 reports.setdefault((i, d["round"]), (d.get("theta_digest"), d.get("W_digest")))
@@ -139,7 +144,7 @@ def compare(run_dir: Path, summary: dict, rows: list[dict], got: dict, got_rows:
     J_rep = {r["round"]: (r.get("J"), r.get("consensus_error")) for r in got_rows}
     J_bad = sorted(k for k in J_run.keys() | J_rep.keys() if not _same(J_run.get(k, "absent"), J_rep.get(k, "absent")))
     first = None
-    log = logged(run_dir)
+    log = logged(run_dir, int(summary["rounds"]), T_c)
     W_count = missing = 0
     if log is not None:
         W_run, rep_run = log
