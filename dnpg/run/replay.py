@@ -121,12 +121,13 @@ def logged(run_dir: Path, rounds: int, T_c: int):
         for r in lg.records(vectors=False):
             d = r.doc
             sender = str(d.get("sender", ""))
-            if not sender.startswith("agent/"):
+            if not sender.startswith("agent/") or not sender[6:].isdigit():
                 continue
             i, k = int(sender[6:]), d.get("round")
             if type(k) is not int or not 0 <= k < rounds:
                 continue
-            if r.kind == "W" and isinstance(d.get("W"), dict) and "xxh3_128" in d["W"] and 0 <= d["step"] < T_c:
+            if r.kind == "W" and isinstance(d.get("W"), dict) and "xxh3_128" in d["W"] \
+                    and type(d.get("step")) is int and 0 <= d["step"] < T_c:
                 W.setdefault((i, d["round"], d["step"]), d["W"]["xxh3_128"])
             elif r.kind == "report":
                 reports.setdefault((i, d["round"]), (d.get("theta_digest"), d.get("W_digest")))
