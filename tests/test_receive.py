@@ -5,7 +5,10 @@ W_i(t) bits, the same instructions, the same counters; the frame door takes ever
 from __future__ import annotations
 
 import struct
+import threading
+from collections import deque
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -54,6 +57,33 @@ class Door:
             self.taken += 1
             return got
         return self.core.handle(got, 0.0)
+
+
+class NodeDoor:
+    """The core behind a real ``dnpg.net.node.Node`` without a session: each payload goes in through
+    ``Node._on_sample``, as a Zenoh thread delivers it (the door call and the lone W_i(t) put of its hot path); what the
+    node puts is recorded."""
+
+    def __init__(self, problem: Problem, i: int):
+        from dnpg.net.node import Node
+        self.core, self.puts = AgentCore(problem, i, RUN), []
+        node = self.node = Node.__new__(Node)
+        node.core, node.keys, node.max_bytes = self.core, routes.Keys(RUN), pr.message_cap(problem)
+        node.on_frame, node.on, node.t0, node.lock = self.core.on_W_frame, {}, 0.0, threading.Lock()
+        node.serving, node.served, node.pending, node.finished, node.done = True, False, [], None, threading.Event()
+        node.sent, node.sent_W, node.write_ahead, node.resent, node.wlog = [], deque(maxlen=3), False, 0, None
+        node.shell = SimpleNamespace(put=lambda key, payload: self.puts.append((key, bytes(payload))))
+
+    def handle(self, msg) -> list:
+        out = self.core.handle(msg, 0.0)
+        self.node._run(out)
+        return out
+
+    def deliver(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
+        """What the node put for this payload: (key, bytes)."""
+        self.puts.clear()
+        self.node._on_sample(SimpleNamespace(key_expr=key, payload=SimpleNamespace(to_bytes=lambda: payload)))
+        return list(self.puts)
 
 
 def summary(out: list) -> list:
@@ -125,11 +155,12 @@ def test_both_doors_give_the_same_bits_and_counts(which, tmp_path):
     keys, i = routes.Keys(RUN), 2
     peers = [Door(problem, j, fast=True) for j in range(1, problem.n + 1) if j != i]  # they make the real frames
     doors = [Door(problem, i, fast=True), Door(problem, i, fast=False)]
+    node, node_W = NodeDoor(problem, i), []
     W_bytes = problem.init.W0_np.size * 8
     rng = np.random.default_rng(0)
     stale = None
     for k in range(2):
-        started = start_round(peers + doors, problem, k)
+        started = start_round(peers + doors + [node], problem, k)
         sent = {p.core.i: W_frames(started[id(p)]) for p in peers}  # W_j(0)
         own = W_frames(started[id(doors[0])])
         assert own == W_frames(started[id(doors[1])])
@@ -147,6 +178,11 @@ def test_both_doors_give_the_same_bits_and_counts(which, tmp_path):
                 got = [d.deliver(key, payload) for d in doors]
                 assert summary(got[0]) == summary(got[1]), (k, t, key)
                 assert state(doors[0].core) == state(doors[1].core), (k, t)
+                put = node.deliver(key, payload)  # the shell carries out what the door says (a report's timing aside)
+                assert [p for p in put if p[1][:2] == pr.W_MAGIC] == W_frames(got[0]), (k, t, key)
+                assert [p[0] for p in put] == [o.key for o in got[0] if type(o) is Publish], (k, t, key)
+                assert state(node.core) == state(doors[0].core), (k, t)
+                node_W += [p[1] for p in put if p[1][:2] == pr.W_MAGIC]
                 published += W_frames(got[0])
             stale = deliveries[-1]
             # the peers mix step t (every W_j(t), the door's own W_i(t) included) and publish their W_j(t+1)
@@ -159,7 +195,8 @@ def test_both_doors_give_the_same_bits_and_counts(which, tmp_path):
     assert doors[0].taken == 2 * T_C * per_step and doors[1].taken == 0
     rej = doors[0].core.rejected
     assert rej.get("nonfinite", 0) > 0 and rej.get("range", 0) > 0 and rej.get("schema", 0) > 0, rej
-    assert doors[0].core.stats == doors[1].core.stats
+    assert doors[0].core.stats == doors[1].core.stats == node.core.stats
+    assert [bytes(e[2]) for e in node.node.sent_W] == node_W[-3:]  # what a Resend would put again
 
 
 def test_the_frame_door_takes_only_the_awaited_step(tmp_path):

@@ -3,7 +3,10 @@
 Zenoh delivers each sample on one of its own threads. The node decodes and checks it there (``dnpg.wire.protocol``,
 ``dnpg.wire.routes.check``), hands the message -- or, if it was malformed, a ``Malformed`` event -- to the core under
 a lock, and carries out the core's instructions at once: no queue, no hand-over to another thread on the critical
-path. The main thread only ticks the core (deadlines, re-requests) and watches for SIGINT/SIGTERM.
+path. A W frame goes to the core's own door first (the agent's ``on_W_frame``); when the door takes it, the lone
+W_i(t) it may answer with is put at once (``_put_W``), past the general instruction loop: the consensus loop's
+per-sample glue is one call and one put. The main thread only ticks the core (deadlines, re-requests) and watches
+for SIGINT/SIGTERM.
 
 Instructions (``dnpg.wire.machine``): Publish is encoded and put here, and kept for a Resend; Rejected is logged
 (the first 20 of a reason, then every 1000th); Defer hands its event to the core right away (after what came
@@ -28,6 +31,8 @@ from dnpg.wire import protocol as pr
 from dnpg.wire import routes
 from dnpg.wire.machine import (Checkpoint, Core, Defer, Finished, Instruction, Link, Notice, Publish, Rejected, Tick,
                                Token, received)
+
+_W_MAGIC, _WMsg, _monotonic = pr.W_MAGIC, pr.WMsg, time.monotonic
 
 log = logging.getLogger("dnpg.node")
 
@@ -106,14 +111,28 @@ class Node:
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
         with self.lock:
             if self.serving:
+                door = self.on_frame
+                if door is not None and payload[:2] == _W_MAGIC:  # the hot path: one call, then at most one put
+                    out = door(key, payload, _monotonic() - self.t0)
+                    if out is not None:
+                        if out:
+                            ins = out[0]
+                            if len(out) == 1 and type(ins) is Publish and type(ins.msg) is _WMsg:
+                                self._put_W(ins.key, ins.msg)
+                            else:
+                                self._run(out)
+                        return
+                    self._deliver(key, payload, door=False)  # declined: decoded and checked
+                    return
                 self._deliver(key, payload)
             elif not self.served:
                 self.pending.append((key, payload))
 
-    def _deliver(self, key: str, payload: bytes) -> None:
+    def _deliver(self, key: str, payload: bytes, door: bool = True) -> None:
         """Under the lock: decode, check, hand to the core, carry out what it says (``machine.received``: a W frame
-        the current step waits for goes through the agent's own door, undecoded)."""
-        got = received(self.core, self.keys, key, payload, self.max_bytes, self.now(), self.on_frame)
+        the current step waits for goes through the agent's own door, undecoded). ``_on_sample`` makes the same
+        door call itself, and carries out a lone W_i(t) Publish with ``_put_W``: what ``_run`` would do with it."""
+        got = received(self.core, self.keys, key, payload, self.max_bytes, self.now(), self.on_frame if door else None)
         if type(got) is list:
             self._run(got)
             return
@@ -129,6 +148,15 @@ class Node:
                 self._run(self.core.handle(ev, self.now()))
             elif not self.served:
                 self.pending.append(ev)
+
+    def _put_W(self, key: str, msg: pr.WMsg) -> None:
+        """A lone W_i(t) Publish, as ``_run`` carries it out (remembered for a Resend, put, noted in the W log)."""
+        payload = pr.encode(msg)
+        if self.sent is not None:
+            self.sent_W.append((msg.round, key, payload))
+        self.shell.put(key, payload)
+        if self.wlog is not None:
+            self.wlog.add(key, msg, len(payload))
 
     def _run(self, instructions: list[Instruction]) -> None:
         # write-ahead (a role whose checkpoint keeps its resend buffer): what comes before a Checkpoint is remembered, the
