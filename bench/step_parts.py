@@ -7,7 +7,10 @@ For the agent core of a real problem (the shipped 3-2-1, or with ``--ring N`` th
 bench/consensus.py): the critic step (agent.steps.CriticStep), encoding a W message, decoding + checking one
 (protocol.decode, routes.check), the range check (ball_distance), and the whole agent-step as the core runs it
 (``AgentCore.handle`` of every neighbour's W_j(t) of a step, through the critic step, to the W_i(t+1) it
-publishes, instructions included), with the neighbours' messages pre-encoded and decoded as the shell does.
+publishes, instructions included), with the neighbours' messages pre-encoded and decoded as the shell does; and
+the same through a session-less ``dnpg.net.node.Node`` (``agent_step_in_node``: the shell's lock, the door call,
+the put of W_i(t+1) and its resend buffer, as a Zenoh thread runs it). ``--vs-floor`` reports both against the
+floor ring's step.
 Median microseconds per call over ``--repeat`` calls. Prints JSON. ``--against TREE`` runs the same bench of another
 checkout (the code before a change) in turn with this one, in one run: the figures side by side and their ratio.
 The live system's per-step time comes from bench/consensus.py and bench/profile_agent.py; the difference is what
@@ -53,22 +56,28 @@ def timed(fn, repeat: int) -> float:
     return statistics.median(out)
 
 
+def _round_start(problem: Problem, i: int) -> list:
+    """Round 0's RoundStart, Batch and agent i's Reward (every state the start state): the critic then waits for
+    its neighbours' W_j(0)."""
+    T_c, n, T = problem.scenario.critic.T_c, problem.n, pr.Tensor.of
+    z = np.repeat(problem.world.start[None], T_c, 0)
+    zb = np.repeat(problem.world.start[None], problem.scenario.actor.batch, 0)
+    return [pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, n + 1))),
+            pr.Batch(run=RUN, sender="env", round=0, s=T(z * 1.0), a=T(np.zeros_like(z)), s2=T(z * 1.0),
+                     a2=T(np.zeros_like(z)), done=T(np.zeros(T_c, dtype=np.int64)), bs=T(zb * 1.0),
+                     ba=T(np.zeros_like(zb)), bm=T(problem.world.valid(zb).astype(np.int64))),
+            pr.Reward(run=RUN, sender="env", round=0, agent=i, r=T(np.full(T_c, -0.5)))]
+
+
 def core_steps(problem: Problem, i: int, repeat: int) -> float:
     """Median us per agent-step of AgentCore.handle: each step, the W_j(t) of every neighbour of step t (decoded
     from real payloads, as the shell hands them over) -> the critic step -> the W_i(t+1) to publish."""
     T_c = problem.scenario.critic.T_c
     core = AgentCore(problem, i, RUN)
     keys = routes.Keys(RUN)
-    n, cap = problem.n, pr.message_cap(problem)
-    z = np.repeat(problem.world.start[None], T_c, 0)
-    T = pr.Tensor.of
-    core.handle(pr.RoundStart(run=RUN, sender="coord", round=0, live=list(range(1, n + 1))), 0.0)
-    b = problem.scenario.actor.batch
-    zb = np.repeat(problem.world.start[None], b, 0)
-    core.handle(pr.Batch(run=RUN, sender="env", round=0, s=T(z * 1.0), a=T(np.zeros_like(z)), s2=T(z * 1.0),
-                         a2=T(np.zeros_like(z)), done=T(np.zeros(T_c, dtype=np.int64)), bs=T(zb * 1.0),
-                         ba=T(np.zeros_like(zb)), bm=T(problem.world.valid(zb).astype(np.int64))), 0.0)
-    core.handle(pr.Reward(run=RUN, sender="env", round=0, agent=i, r=T(np.full(T_c, -0.5))), 0.0)
+    cap = pr.message_cap(problem)
+    for msg in _round_start(problem, i):
+        core.handle(msg, 0.0)
     W = problem.init.W0_np.tobytes()
     shape = list(problem.init.W0_np.shape)
     per_step = []
@@ -84,6 +93,34 @@ def core_steps(problem: Problem, i: int, repeat: int) -> float:
         for o in out:  # the shell encodes what it publishes
             pr.encode(o.msg)
         per_step.append((time.perf_counter() - t0) * 1e6)
+    return statistics.median(per_step)
+
+
+def node_steps(problem: Problem, i: int) -> float:
+    """Median us per agent-step as a live agent makes it: ``core_steps``'s payloads through a session-less
+    ``dnpg.net.node.Node`` (``Node._on_sample``: the lock, the core's door, the put of W_i(t+1) with its resend
+    buffer), the put itself a no-op."""
+    from types import SimpleNamespace
+
+    from dnpg.net.node import Node
+    T_c = problem.scenario.critic.T_c
+    core = AgentCore(problem, i, RUN)
+    node = Node.detached(core, RUN, lambda key, payload: None, max_bytes=pr.message_cap(problem), resend=True)
+    keys = node.keys
+    for msg in _round_start(problem, i):
+        node._run(core.handle(msg, node.now()))
+    W, shape, per_step = problem.init.W0_np.tobytes(), list(problem.init.W0_np.shape), []
+    for t in range(T_c - 1):
+        phase = t % core.period
+        samples = [SimpleNamespace(key_expr=keys.W(j, phase), payload=SimpleNamespace(to_bytes=lambda p=p: p))
+                   for j in sorted(core.phase_nbrs[phase])
+                   for p in [pr.encode(pr.w_message(RUN, f"agent/{j}", 0, t, t + 1, W, shape))]]
+        t0 = time.perf_counter()
+        for s in samples:
+            node._on_sample(s)
+        per_step.append((time.perf_counter() - t0) * 1e6)
+    if core.r.t != T_c - 1:
+        raise RuntimeError(f"the node made {core.r.t} of {T_c - 1} steps")
     return statistics.median(per_step)
 
 
@@ -114,13 +151,17 @@ def vs_floor(a) -> int:
         from consensus import scenario_for
         scen = str(scenario_for(a.ring, Path(td))[0])
         problem = Problem(load_scenario(scen, ["critic.T_c=200"]))
-        floor, dnpg = [], []
+        floor, dnpg, node = [], [], []
         for _ in range(a.rounds):
             floor.append(floor_steps(scen, a.ring))
             dnpg.append(core_steps(problem, 1, 0))
+            node.append(node_steps(problem, 1))
     ratios = [d / f for d, f in zip(dnpg, floor)]
+    node_ratios = [d / f for d, f in zip(node, floor)]
     print(json.dumps({"scenario": f"ring-{a.ring}", "floor_us": floor, "dnpg_us": dnpg, "dnpg_over_floor": ratios,
-                      "median_dnpg_over_floor": statistics.median(ratios)}, indent=2))
+                      "median_dnpg_over_floor": statistics.median(ratios), "dnpg_node_us": node,
+                      "node_over_floor": node_ratios, "median_node_over_floor": statistics.median(node_ratios)},
+                     indent=2))
     return 0
 
 
@@ -202,7 +243,8 @@ def main() -> int:
                   "encode_W": timed(lambda: pr.encode(pr.w_message(RUN, "agent/1", 0, 3, 4, Wb, [n, m, d])), a.repeat),
                   "decode_check_W": timed(decode_check, a.repeat),
                   "ball_distance": timed(lambda: ball_distance(Wb, init), a.repeat),
-                  "agent_step_in_core": core_steps(problem, 1, a.repeat)}}
+                  "agent_step_in_core": core_steps(problem, 1, a.repeat),
+                  "agent_step_in_node": node_steps(problem, 1)}}
     print(json.dumps(res, indent=2))
     return 0
 

@@ -5,8 +5,6 @@ W_i(t) bits, the same instructions, the same counters; the frame door takes ever
 from __future__ import annotations
 
 import struct
-import threading
-from collections import deque
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -60,19 +58,15 @@ class Door:
 
 
 class NodeDoor:
-    """The core behind a real ``dnpg.net.node.Node`` without a session: each payload goes in through
-    ``Node._on_sample``, as a Zenoh thread delivers it (the door call and the lone W_i(t) put of its hot path); what the
-    node puts is recorded."""
+    """The core behind a real ``dnpg.net.node.Node`` without a session (``Node.detached``): each payload goes in
+    through ``Node._on_sample``, as a Zenoh thread delivers it (the door call and the lone W_i(t) put of its hot path);
+    what the node puts is recorded."""
 
     def __init__(self, problem: Problem, i: int):
         from dnpg.net.node import Node
         self.core, self.puts = AgentCore(problem, i, RUN), []
-        node = self.node = Node.__new__(Node)
-        node.core, node.keys, node.max_bytes = self.core, routes.Keys(RUN), pr.message_cap(problem)
-        node.on_frame, node.on, node.t0, node.lock = self.core.on_W_frame, {}, 0.0, threading.Lock()
-        node.serving, node.served, node.pending, node.finished, node.done = True, False, [], None, threading.Event()
-        node.sent, node.sent_W, node.write_ahead, node.resent, node.wlog = [], deque(maxlen=3), False, 0, None
-        node.shell = SimpleNamespace(put=lambda key, payload: self.puts.append((key, bytes(payload))))
+        self.node = Node.detached(self.core, RUN, lambda key, payload: self.puts.append((key, bytes(payload))),
+                                  max_bytes=pr.message_cap(problem), resend=True, w_keep=3)
 
     def handle(self, msg) -> list:
         out = self.core.handle(msg, 0.0)

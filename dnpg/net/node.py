@@ -22,6 +22,7 @@ import sys
 import threading
 import time
 from collections import deque
+from types import SimpleNamespace
 from typing import Callable
 
 from dnpg.errors import UserError
@@ -74,6 +75,23 @@ class Node:
         # Zenoh delivers on its own threads, which need the GIL to hand a sample over: a short switch
         # interval (default 5 ms) keeps that hand-over from waiting behind another thread's compute.
         sys.setswitchinterval(0.0002)
+        self._state(core, run, max_bytes, on, resend, w_keep, write_ahead, tick_s)
+        user = (extra_json5 or {}).get("transport/auth/usrpwd/user")
+        check_connect(connect, extra_json5 or {}, core.role, core.ident)
+        self.shell = join(client_config(connect, lease_ms=lease_ms, shm_pool=shm_pool_bytes(max_bytes),
+                                        **(extra_json5 or {})),
+                          f"{core.role} {core.ident}", connect, user)
+        for expr in core.subscriptions():
+            self.shell.subscribe(expr, self._on_sample)
+        # an agent logs the W_i(t) it puts for the message log (w_log: W's shape; dnpg.net.wlog)
+        self.wlog = WLogTap(self.shell, self.keys, core.ident, w_log) if w_log is not None else None
+        if watch_tokens:
+            prefix = self.keys.alive_prefix
+            self.shell.watch_liveliness(f"{prefix}**", lambda k: self._event(Token(k.removeprefix(prefix), True)),
+                                        lambda k: self._event(Token(k.removeprefix(prefix), False)))
+
+    def _state(self, core: Core, run: str, max_bytes: int, on: dict[type, Callable] | None, resend: bool, w_keep: int,
+               write_ahead: bool, tick_s: float) -> None:
         self.core, self.keys, self.max_bytes = core, routes.Keys(run), max_bytes
         self.on_frame = getattr(core, "on_W_frame", None)  # a core's door for raw W frames (the agent's hot path)
         self.on = on or {}
@@ -89,19 +107,16 @@ class Node:
         self.write_ahead = write_ahead
         self.resent = 0
         self.link_up: bool | None = None
-        user = (extra_json5 or {}).get("transport/auth/usrpwd/user")
-        check_connect(connect, extra_json5 or {}, core.role, core.ident)
-        self.shell = join(client_config(connect, lease_ms=lease_ms, shm_pool=shm_pool_bytes(max_bytes),
-                                        **(extra_json5 or {})),
-                          f"{core.role} {core.ident}", connect, user)
-        for expr in core.subscriptions():
-            self.shell.subscribe(expr, self._on_sample)
-        # an agent logs the W_i(t) it puts for the message log (w_log: W's shape; dnpg.net.wlog)
-        self.wlog = WLogTap(self.shell, self.keys, core.ident, w_log) if w_log is not None else None
-        if watch_tokens:
-            prefix = self.keys.alive_prefix
-            self.shell.watch_liveliness(f"{prefix}**", lambda k: self._event(Token(k.removeprefix(prefix), True)),
-                                        lambda k: self._event(Token(k.removeprefix(prefix), False)))
+
+    @classmethod
+    def detached(cls, core: Core, run: str, put: Callable[[str, bytes], None], *, max_bytes: int = pr.MAX_MESSAGE_BYTES,
+                 resend: bool = False, w_keep: int = 2) -> "Node":
+        """A serving node without a Zenoh session (tests, benches): samples go in through ``_on_sample`` as a Zenoh
+        thread would deliver them, and what it puts goes to ``put(key, payload)``; no W log, no handlers."""
+        self = cls.__new__(cls)
+        self._state(core, run, max_bytes, None, resend, w_keep, False, 0.1)
+        self.shell, self.wlog, self.serving = SimpleNamespace(put=put), None, True
+        return self
 
     def now(self) -> float:
         return time.monotonic() - self.t0
