@@ -20,7 +20,7 @@ import numpy as np
 
 from dnpg.wire import protocol as pr
 from dnpg.wire.machine import Instruction
-from dnpg.wire.wframe import expected_frame, frame_matches
+from dnpg.wire.wframe import expected_frame
 
 _RSQ = struct.Struct("<qqq")  # round, step, seq: bytes 8..32 of a W frame
 _view, _F8 = np.frombuffer, np.dtype("<f8")
@@ -42,28 +42,31 @@ class Receive:
         """A W frame off the wire: the instructions, if it is the W_j(t) the current step waits for (it then
         counts exactly as ``on_W`` would count it); None for anything else: decode it, check it, ``handle`` it."""
         e = self._frame_of.get(key)
-        if e is None or not frame_matches(payload, e[2]):
+        if e is None:
             return None
-        j, phase, frame = e
+        j, phase, (head8, tail, start, size) = e  # wframe.frame_matches, inline
+        if len(payload) != size or payload[:8] != head8 or payload[32:start] != tail:
+            return None
         rnd, step, seq = _RSQ.unpack_from(payload, 8)
         rs = self.r
         if (rnd != rs.k or step != rs.t or seq < 0 or not 0 <= step < rs.end
                 or (rnd * self.T_c + step) % self.period != phase):
             return None
-        box = self.inbox.get((rnd, step))
+        inbox = self.inbox
+        box = inbox.get((rnd, step)) if inbox else None
         if box is not None and j in box:
             return None  # a duplicate: on_W counts it
-        w = _view(payload, _F8, self.ws.size, frame[2])  # the data's offset
+        w = _view(payload, _F8, self.ws.size, start)  # the data, read in place
         far = self.ws.distance(w)
         if not far <= self._radius_ok:
             return None  # out of range or not finite: on_W rejects it
         self.stats["W_received"] += 1
-        mix = self._mix(step)
+        mix = rs.plain[phase] if not rs.dead and not rs.missing else self._mix(step)  # _mix's own hot path
         nbrs = mix.nbrs
         if box is None:
             if nbrs == (j,):  # the step needs this W only: mixed at once, past the inbox
                 return self._mix_now(step, mix, [w], far, now)
-            self.inbox[(rnd, step)] = box = {j: (w, far, None)}
+            inbox[(rnd, step)] = box = {j: (w, far, None)}
         else:
             box[j] = (w, far, None)
         if not nbrs:
@@ -71,7 +74,10 @@ class Receive:
         for k in nbrs:
             if k not in box:
                 return []  # the step still waits for W_k(t) (where _advance would stop, with nothing to do)
-        del self.inbox[(rnd, step)]  # the step's last W_j(t): mixed at once, as _advance would mix it
+        del inbox[(rnd, step)]  # the step's last W_j(t): mixed at once, as _advance would mix it
+        if len(nbrs) == 2:  # a ring's step, say
+            a, b = box[nbrs[0]], box[nbrs[1]]
+            return self._mix_now(step, mix, [a[0], b[0]], a[1] if a[1] > b[1] else b[1], now)
         return self._mix_now(step, mix, [box[k][0] for k in nbrs], max(box[k][1] for k in nbrs), now)
 
     def _mix_now(self, step: int, mix, Ws: list, far: float, now: float) -> list[Instruction]:
