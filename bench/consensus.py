@@ -2,6 +2,7 @@
 
     python bench/consensus.py [--n 6 12] [--steps 2000] [--rounds 6] [--t-c 200] [--repeat 2] [--floor-parts]
                               [--no-auth-too] [--tls-too] [--dashboard-too]
+    python bench/consensus.py --pool RESULT.json ...   # several benches' dnpg runs together
 
 For each N, interleaved so that a change of load shows as a spread of the raw figures: (1) the raw ring
 of bench/raw_ring.py (N processes, each publishes its vector and waits for both neighbours' step-t
@@ -139,7 +140,27 @@ def run_dnpg(n: int, rounds: int, t_c: int, tmp: Path, extra: tuple[str, ...] = 
             "cpu_ms_per_step": cpu_per_step(cpu, t_c), **({"dashboard_sse": sse} if sse else {})}
 
 
+def pool(files: list[str]) -> int:
+    """``--pool FILE...``: the dnpg runs of several results together, per N: every dnpg run's ratio to the floor runs
+    beside it, their median and range, and each bench's dnpg / raw."""
+    per: dict[str, dict] = {}
+    for f in files:
+        for n, r in json.loads(Path(f).read_text()).items():
+            e = per.setdefault(n, {"files": 0, "dnpg_vs_floor_runs": [], "dnpg_over_raw": []})
+            e["files"] += 1
+            e["dnpg_vs_floor_runs"] += r["dnpg_vs_floor_runs"]
+            e["dnpg_over_raw"].append(r["ratio"])
+    for e in per.values():
+        runs = e["dnpg_vs_floor_runs"]
+        e.update(runs=len(runs), dnpg_vs_floor_median=statistics.median(runs), dnpg_vs_floor_min=min(runs),
+                 dnpg_vs_floor_max=max(runs))
+    print(json.dumps(per, indent=2))
+    return 0
+
+
 def main() -> int:
+    if sys.argv[1:2] == ["--pool"]:
+        return pool(sys.argv[2:])
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, nargs="+", default=[6, 12])
     ap.add_argument("--steps", type=int, default=2000, help="raw ring steps")
