@@ -20,7 +20,7 @@ import numpy as np
 
 from dnpg.wire import protocol as pr
 from dnpg.wire.machine import Instruction
-from dnpg.wire.wframe import expected_frame
+from dnpg.wire.wframe import expected_frame, frame_matches
 
 _RSQ = struct.Struct("<qqq")  # round, step, seq: bytes 8..32 of a W frame
 _view, _F8 = np.frombuffer, np.dtype("<f8")
@@ -42,26 +42,24 @@ class Receive:
         """A W frame off the wire: the instructions, if it is the W_j(t) the current step waits for (it then
         counts exactly as ``on_W`` would count it); None for anything else: decode it, check it, ``handle`` it."""
         e = self._frame_of.get(key)
-        if e is None:
+        if e is None or not frame_matches(payload, e[2]):
             return None
-        j, phase, (head8, tail, start, size) = e  # wframe.frame_matches, inline
-        if len(payload) != size or payload[:8] != head8 or payload[32:start] != tail:
-            return None
+        j, phase, frame = e
         rnd, step, seq = _RSQ.unpack_from(payload, 8)
         rs = self.r
         if (rnd != rs.k or step != rs.t or seq < 0 or not 0 <= step < rs.end
                 or (rnd * self.T_c + step) % self.period != phase):
             return None
         inbox = self.inbox
-        box = inbox.get((rnd, step)) if inbox else None
+        box = inbox.get((rnd, step))
         if box is not None and j in box:
             return None  # a duplicate: on_W counts it
-        w = _view(payload, _F8, self.ws.size, start)  # the data, read in place
+        w = _view(payload, _F8, self.ws.size, frame[2])  # the data, read in place at its offset
         far = self.ws.distance(w)
         if not far <= self._radius_ok:
             return None  # out of range or not finite: on_W rejects it
         self.stats["W_received"] += 1
-        mix = rs.plain[phase] if not rs.dead and not rs.missing else self._mix(step)  # _mix's own hot path
+        mix = self._mix(step)
         nbrs = mix.nbrs
         if box is None:
             if nbrs == (j,):  # the step needs this W only: mixed at once, past the inbox
@@ -71,14 +69,16 @@ class Receive:
             box[j] = (w, far, None)
         if not nbrs:
             return self._advance(now)
+        Ws, far = [], 0.0  # the row's W_j(t) in its order, and their largest distance from W(0) (each finite, >= 0)
         for k in nbrs:
-            if k not in box:
+            got = box.get(k)
+            if got is None:
                 return []  # the step still waits for W_k(t) (where _advance would stop, with nothing to do)
+            Ws.append(got[0])
+            if got[1] > far:
+                far = got[1]
         del inbox[(rnd, step)]  # the step's last W_j(t): mixed at once, as _advance would mix it
-        if len(nbrs) == 2:  # a ring's step, say
-            a, b = box[nbrs[0]], box[nbrs[1]]
-            return self._mix_now(step, mix, [a[0], b[0]], a[1] if a[1] > b[1] else b[1], now)
-        return self._mix_now(step, mix, [box[k][0] for k in nbrs], max(box[k][1] for k in nbrs), now)
+        return self._mix_now(step, mix, Ws, far, now)
 
     def _mix_now(self, step: int, mix, Ws: list, far: float, now: float) -> list[Instruction]:
         """Critic step ``step`` with its neighbours' W_j(t) ``Ws`` (all in), then what ``_advance`` would do next."""

@@ -159,9 +159,8 @@ def pool(files: list[str]) -> int:
 
 
 def main() -> int:
-    if sys.argv[1:2] == ["--pool"]:
-        return pool(sys.argv[2:])
     ap = argparse.ArgumentParser()
+    ap.add_argument("--pool", nargs="+", metavar="RESULT", help="no bench: the dnpg runs of these results together")
     ap.add_argument("--n", type=int, nargs="+", default=[6, 12])
     ap.add_argument("--steps", type=int, default=2000, help="raw ring steps")
     ap.add_argument("--rounds", type=int, default=6)
@@ -178,6 +177,8 @@ def main() -> int:
     ap.add_argument("--floor-parts", action="store_true", help="also the floor ring with only the codec and "
                     "only the critic step")
     a = ap.parse_args()
+    if a.pool:
+        return pool(a.pool)
     res = {}
     with tempfile.TemporaryDirectory(prefix="dnpg-bench-") as td:
         for n in a.n:
@@ -197,19 +198,19 @@ def main() -> int:
             fl = [f["steps_per_s"] for f in floors]
             beside = [(fl[k] + fl[k + 1]) / 2 for k in range(len(dns))]  # the floor runs before and after dnpg run k
             floor = statistics.median(fl)
+            steady = [d["steady_steps_per_s"] for d in dns]
+            vs_floor = [d / b for d, b in zip(steady, beside)]
             res[str(n)] = {"drive": a.drive, "raw_steps_per_s": raw,
                            "raw_runs_steps_per_s": [raw1["steps_per_s"], raw2["steps_per_s"]],
                            "raw_cpu_ms_per_step": raw1["cpu_ms_per_step"],
                            # like the rings (timed from the end of step 0, the median worker): the T_c - 1 steps after
                            # step 0 of the median agent (steps_s); critic_s-based: the slowest agent from its start
-                           "dnpg_steps_per_s": statistics.median(d["steady_steps_per_s"] for d in dns),
-                           "dnpg_runs_steps_per_s": [d["steady_steps_per_s"] for d in dns],
+                           "dnpg_steps_per_s": statistics.median(steady), "dnpg_runs_steps_per_s": steady,
                            "dnpg_critic_s_steps_per_s": [d["steps_per_s"] for d in dns],
-                           "ratio": statistics.median(d["steady_steps_per_s"] for d in dns) / raw,
+                           "ratio": statistics.median(steady) / raw,
                            "floor_steps_per_s": floor, "floor_runs_steps_per_s": fl, "floor_ratio": floor / raw,
                            "floor_cpu_ms_per_step": floors[0]["cpu_ms_per_step"],
-                           "dnpg_vs_floor": statistics.median(d["steady_steps_per_s"] / b for d, b in zip(dns, beside)),
-                           "dnpg_vs_floor_runs": [d["steady_steps_per_s"] / b for d, b in zip(dns, beside)],
+                           "dnpg_vs_floor": statistics.median(vs_floor), "dnpg_vs_floor_runs": vs_floor,
                            "dnpg_critic_s_vs_floor": statistics.median(d["steps_per_s"] / b
                                                                        for d, b in zip(dns, beside)),
                            "floor_rss_mb": floors[0]["rss_mb"], "floor_rejected": sum(f["rejected"] for f in floors),

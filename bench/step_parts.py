@@ -69,22 +69,22 @@ def _round_start(problem: Problem, i: int) -> list:
             pr.Reward(run=RUN, sender="env", round=0, agent=i, r=T(np.full(T_c, -0.5)))]
 
 
+def _W_payloads(problem: Problem, core: AgentCore, keys: routes.Keys, t: int) -> list[tuple[str, bytes]]:
+    """(key, frame) of every neighbour's fresh W_j(t) that agent-step t of ``core`` waits for."""
+    W, shape, phase = problem.init.W0_np.tobytes(), list(problem.init.W0_np.shape), t % core.period
+    return [(keys.W(j, phase), pr.encode(pr.w_message(RUN, f"agent/{j}", 0, t, t + 1, W, shape)))
+            for j in sorted(core.phase_nbrs[phase])]
+
+
 def core_steps(problem: Problem, i: int, repeat: int) -> float:
     """Median us per agent-step of AgentCore.handle: each step, the W_j(t) of every neighbour of step t (decoded
     from real payloads, as the shell hands them over) -> the critic step -> the W_i(t+1) to publish."""
-    T_c = problem.scenario.critic.T_c
-    core = AgentCore(problem, i, RUN)
-    keys = routes.Keys(RUN)
-    cap = pr.message_cap(problem)
+    core, keys, cap = AgentCore(problem, i, RUN), routes.Keys(RUN), pr.message_cap(problem)
     for msg in _round_start(problem, i):
         core.handle(msg, 0.0)
-    W = problem.init.W0_np.tobytes()
-    shape = list(problem.init.W0_np.shape)
     per_step = []
-    for t in range(T_c - 1):
-        phase = t % core.period
-        nbrs = sorted(core.phase_nbrs[phase])
-        payloads = [(keys.W(j, phase), pr.encode(pr.w_message(RUN, f"agent/{j}", 0, t, t + 1, W, shape))) for j in nbrs]
+    for t in range(problem.scenario.critic.T_c - 1):
+        payloads = _W_payloads(problem, core, keys, t)
         t0 = time.perf_counter()
         for key, p in payloads:  # as the shell delivers it (dnpg.net.node.Node._deliver)
             out = received(core, keys, key, p, cap, 0.0, core.on_W_frame)
@@ -106,15 +106,12 @@ def node_steps(problem: Problem, i: int) -> float:
     T_c = problem.scenario.critic.T_c
     core = AgentCore(problem, i, RUN)
     node = Node.detached(core, RUN, lambda key, payload: None, max_bytes=pr.message_cap(problem), resend=True)
-    keys = node.keys
     for msg in _round_start(problem, i):
         node._run(core.handle(msg, node.now()))
-    W, shape, per_step = problem.init.W0_np.tobytes(), list(problem.init.W0_np.shape), []
+    per_step = []
     for t in range(T_c - 1):
-        phase = t % core.period
-        samples = [SimpleNamespace(key_expr=keys.W(j, phase), payload=SimpleNamespace(to_bytes=lambda p=p: p))
-                   for j in sorted(core.phase_nbrs[phase])
-                   for p in [pr.encode(pr.w_message(RUN, f"agent/{j}", 0, t, t + 1, W, shape))]]
+        samples = [SimpleNamespace(key_expr=key, payload=SimpleNamespace(to_bytes=lambda p=p: p))
+                   for key, p in _W_payloads(problem, core, node.keys, t)]
         t0 = time.perf_counter()
         for s in samples:
             node._on_sample(s)

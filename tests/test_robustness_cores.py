@@ -258,8 +258,6 @@ def test_envserver_uses_the_last_policy_of_an_agent_that_died(problem):
 def test_node_resend_republishes_the_rounds_messages_and_only_the_last_W(problem):
     """A Resend costs a handful of messages: every non-W message of the last two rounds, and of the
     W_i(t) stream only the last ``w_keep`` (what a stuck neighbour can be waiting for)."""
-    from collections import deque
-
     from dnpg.net.node import Node
 
     class FakeShell:
@@ -269,9 +267,8 @@ def test_node_resend_republishes_the_rounds_messages_and_only_the_last_W(problem
         def put(self, key, payload):
             self.puts.append((key, pr.decode(payload)))
 
-    node = Node.__new__(Node)  # no session: only the resend buffer is under test
-    node.shell, node.sent, node.sent_W, node.resent, node.write_ahead = FakeShell(), [], deque(maxlen=3), 0, False
-    node.wlog = None
+    shell = FakeShell()
+    node = Node.detached(None, RUN, shell.put, resend=True, w_keep=3)  # only the resend buffer is under test
     keys = routes.Keys(RUN)
     W = problem.init.W0.numpy().tobytes()
     for k in range(3):
@@ -280,10 +277,10 @@ def test_node_resend_republishes_the_rounds_messages_and_only_the_last_W(problem
             theta=pr.Tensor.of(problem.init.theta0(1)), W=pr.Tensor.of(problem.init.W0)))])
         node._run([Publish(keys.W(1, t % 2), pr.w_message(RUN, "agent/1", k, t, 100 * k + t, W,
                                                           list(problem.init.W0.shape))) for t in range(50)])
-    node.shell.puts.clear()
+    shell.puts.clear()
     node._resend(pr.Resend.model_construct(v=pr.VERSION, run=RUN, sender="coord/0", round=2, step=0, seq=1,
                                            kind="resend"))
-    got = [(m.kind, m.round, m.step) for _, m in node.shell.puts]
+    got = [(m.kind, m.round, m.step) for _, m in shell.puts]
     assert got == [("theta", 1, 0), ("theta", 2, 0), ("W", 2, 47), ("W", 2, 48), ("W", 2, 49)]
     assert node.resent == 5
 
@@ -307,8 +304,6 @@ def test_coordinator_starts_no_round_before_the_last_ones_evaluation(problem):
 def test_node_write_ahead_checkpoints_what_it_publishes_before_putting_it(problem):
     """The envserver's node (write_ahead): the Publishes before a Checkpoint are in the resend buffer it checkpoints, and
     are put only after the checkpoint is written; a node without it puts at once."""
-    from collections import deque
-
     from dnpg.net.node import Node
 
     events = []
@@ -319,9 +314,8 @@ def test_node_write_ahead_checkpoints_what_it_publishes_before_putting_it(proble
 
     for write_ahead in (True, False):
         events.clear()
-        node = Node.__new__(Node)
-        node.shell, node.sent, node.sent_W, node.resent = FakeShell(), [], deque(maxlen=3), 0
-        node.write_ahead, node.core, node.wlog = write_ahead, None, None
+        node = Node.detached(None, RUN, FakeShell().put, resend=True, w_keep=3)
+        node.write_ahead = write_ahead
         node.on = {Checkpoint: lambda ins: events.append(("checkpoint", [k for k, _, _ in node.sent]))}
         node._run([Publish(routes.Keys(RUN).eval, evaluation(3)), Checkpoint({}), Publish(routes.Keys(RUN).eval,
                                                                                      evaluation(4))])

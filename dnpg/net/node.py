@@ -3,10 +3,9 @@
 Zenoh delivers each sample on one of its own threads. The node decodes and checks it there (``dnpg.wire.protocol``,
 ``dnpg.wire.routes.check``), hands the message -- or, if it was malformed, a ``Malformed`` event -- to the core under
 a lock, and carries out the core's instructions at once: no queue, no hand-over to another thread on the critical
-path. A W frame goes to the core's own door first (the agent's ``on_W_frame``); when the door takes it, the lone
-W_i(t) it may answer with is put at once (``_put_W``), past the general instruction loop: the consensus loop's
-per-sample glue is one call and one put. The main thread only ticks the core (deadlines, re-requests) and watches
-for SIGINT/SIGTERM.
+path. A W frame goes to the core's own door first (the agent's ``on_W_frame``); the lone W_i(t) a step answers
+with is put at once (``_put_W``), before the general instruction loop. The main thread only ticks the core
+(deadlines, re-requests) and watches for SIGINT/SIGTERM.
 
 Instructions (``dnpg.wire.machine``): Publish is encoded and put here, and kept for a Resend; Rejected is logged
 (the first 20 of a reason, then every 1000th); Defer hands its event to the core right away (after what came
@@ -33,7 +32,6 @@ from dnpg.wire import routes
 from dnpg.wire.machine import (Checkpoint, Core, Defer, Finished, Instruction, Link, Notice, Publish, Rejected, Tick,
                                Token, received)
 
-_W_MAGIC, _WMsg, _monotonic = pr.W_MAGIC, pr.WMsg, time.monotonic
 
 log = logging.getLogger("dnpg.node")
 
@@ -126,28 +124,14 @@ class Node:
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
         with self.lock:
             if self.serving:
-                door = self.on_frame
-                if door is not None and payload[:2] == _W_MAGIC:  # the hot path: one call, then at most one put
-                    out = door(key, payload, _monotonic() - self.t0)
-                    if out is not None:
-                        if out:
-                            ins = out[0]
-                            if len(out) == 1 and type(ins) is Publish and type(ins.msg) is _WMsg:
-                                self._put_W(ins.key, ins.msg)
-                            else:
-                                self._run(out)
-                        return
-                    self._deliver(key, payload, door=False)  # declined: decoded and checked
-                    return
                 self._deliver(key, payload)
             elif not self.served:
                 self.pending.append((key, payload))
 
-    def _deliver(self, key: str, payload: bytes, door: bool = True) -> None:
+    def _deliver(self, key: str, payload: bytes) -> None:
         """Under the lock: decode, check, hand to the core, carry out what it says (``machine.received``: a W frame
-        the current step waits for goes through the agent's own door, undecoded). ``_on_sample`` makes the same
-        door call itself, and carries out a lone W_i(t) Publish with ``_put_W``: what ``_run`` would do with it."""
-        got = received(self.core, self.keys, key, payload, self.max_bytes, self.now(), self.on_frame if door else None)
+        the current step waits for goes through the agent's own door, undecoded)."""
+        got = received(self.core, self.keys, key, payload, self.max_bytes, self.now(), self.on_frame)
         if type(got) is list:
             self._run(got)
             return
@@ -165,15 +149,22 @@ class Node:
                 self.pending.append(ev)
 
     def _put_W(self, key: str, msg: pr.WMsg) -> None:
-        """A lone W_i(t) Publish, as ``_run`` carries it out (remembered for a Resend, put, noted in the W log)."""
+        """A W_i(t) put now: remembered for a Resend, put, noted in the W log."""
         payload = pr.encode(msg)
         if self.sent is not None:
-            self.sent_W.append((msg.round, key, payload))
+            self._remember(msg.round, key, payload, True)
         self.shell.put(key, payload)
         if self.wlog is not None:
             self.wlog.add(key, msg, len(payload))
 
     def _run(self, instructions: list[Instruction]) -> None:
+        if len(instructions) < 2:  # the consensus loop's answers: nothing, or the next W_i(t)
+            if not instructions:
+                return
+            ins = instructions[0]
+            if type(ins) is Publish and type(ins.msg) is pr.WMsg:
+                self._put_W(ins.key, ins.msg)
+                return
         # write-ahead (a role whose checkpoint keeps its resend buffer): what comes before a Checkpoint is remembered, the
         # checkpoint written, and only then put: a process killed in between resumes with it and resends it
         last_ckpt = max((n for n, i in enumerate(instructions) if type(i) is Checkpoint), default=-1) \
@@ -182,8 +173,11 @@ class Node:
         round_out = False  # a message other than W_i(t) went out: the round's W log follows it
         for idx, ins in enumerate(instructions):
             if type(ins) is Publish:
-                payload = pr.encode(ins.msg)
                 is_W = type(ins.msg) is pr.WMsg
+                if is_W and idx >= last_ckpt:
+                    self._put_W(ins.key, ins.msg)
+                    continue
+                payload = pr.encode(ins.msg)
                 if self.sent is not None:
                     self._remember(ins.msg.round, ins.key, payload, is_W)
                 if idx < last_ckpt:
