@@ -10,8 +10,9 @@ What makes the bits the same on every x86-64 CPU (docs/numerics.md has the whole
   variant of exp / log / pow at load time on CPUs that have FMA;
 * only IEEE-754 operations that are correctly rounded (+, -, *, /, sqrt), so vectorised and scalar code agree.
 
-Modules: ``mathlib`` (exp, log, pow), ``critic`` (the distributed critic step, eqs. 28a-28c, the range check of a
-received W_j(t), W_i,out of eq. 29), ``actor`` (the softmax policy, eqs. 19-20 and 25, the actor's gradient
-estimate and step, eqs. 30-31, and its entropy term), ``exact`` (the exact evaluator's J and grad J), ``warm``
-(compile or load every kernel before a process forks its roles).
+Modules: ``lanes`` (the fixed-order sums as explicit 4-lane vectors), ``mathlib`` (exp, log, pow), ``critic`` (the
+distributed critic step, eqs. 28a-28c, the range check of a received W_j(t), W_i,out of eq. 29), ``actor`` (the
+softmax policy, eqs. 19-20 and 25, the actor's gradient estimate and step, eqs. 30-31, and its entropy term),
+``exact`` (the exact evaluator's J and grad J), ``warm`` (compile or load every kernel before a process forks its
+roles).
 """

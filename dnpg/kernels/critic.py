@@ -8,8 +8,10 @@ to 1e-12 relative.
 
 The fixed order: a sum over a row or a block is four partial sums over the index mod 4 (the last terms, when the
 length is not a multiple of 4, into the first), added as (s0 + s1) + (s2 + s3); a sum over rows or blocks runs in
-index order. Indices are unsigned (``U``): numba then emits no negative-index wrap-around, so LLVM sees the four
-loads as adjacent and may put the four partial sums in one vector register -- the same four IEEE sums.
+index order. The hot sums (the pre-activations' dot products, a block's squared distance) are written in that order
+as explicit 4-lane vectors (``dnpg.kernels.lanes``: lane l is partial sum l, several rows or blocks at once as
+independent chains); the rest is scalar or element-wise code. Indices are unsigned (``U``): numba then emits no
+negative-index wrap-around, so LLVM sees adjacent loads as adjacent.
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ import math
 from numba import types, uint64 as U
 
 from dnpg.kernels.jit import F1, F2, R1, R2, device, f8, i8, kernel
+from dnpg.kernels.lanes import blocks_sq1, blocks_sq2, rows_dots1, rows_dots2, rows_dots4
 
 SLACK = 1e-9  # relative margin of the projection's bound against rounding in the mix (about 1e-16 relative)
 
@@ -56,61 +59,50 @@ def _dots(w, base, x, y, xb, d):
     return (a0 + a1) + (a2 + a3), (b0 + b1) + (b2 + b3)
 
 
-@device
-def _block_sq(w, W0, lo, n):
-    """sum over [lo, lo + n) of (w - W(0))^2 in the module's fixed order (a NaN propagates)."""
-    s0 = 0.0
-    s1 = 0.0
-    s2 = 0.0
-    s3 = 0.0
-    n4 = n // 4
-    for c in range(n4):
-        p = lo + U(4 * c)
-        e0 = w[p] - W0[p]
-        e1 = w[p + U(1)] - W0[p + U(1)]
-        e2 = w[p + U(2)] - W0[p + U(2)]
-        e3 = w[p + U(3)] - W0[p + U(3)]
-        s0 += e0 * e0
-        s1 += e1 * e1
-        s2 += e2 * e2
-        s3 += e3 * e3
-    for k in range(4 * n4, n):
-        e0 = w[lo + U(k)] - W0[lo + U(k)]
-        s0 += e0 * e0
-    return (s0 + s1) + (s2 + s3)
-
-
 @kernel(f8(R1, F1, i8))
 def ball_distance(w, W0, n_blocks):
     """max over the N blocks j of ||W_j - W(0)_j|| (the distance S_B^W bounds, eq. 28c); NaN or inf for a W that
-    is not finite."""
-    blk = w.size // n_blocks
+    is not finite. Two blocks at a time (``lanes.blocks_sq2``: each block's sum in its own order)."""
+    blk = U(w.size // n_blocks)
     worst = 0.0
-    for j in range(n_blocks):
-        s = _block_sq(w, W0, U(j * blk), blk)
-        if s != s:
-            return s  # NaN: a NaN anywhere in W
+    j = 0
+    while j < n_blocks:
+        if j + 1 < n_blocks:
+            s, s2 = blocks_sq2(w, W0, U(j) * blk, blk)
+            j += 2
+        else:
+            (s,) = blocks_sq1(w, W0, U(j) * blk, blk)
+            s2 = 0.0
+            j += 1
+        if s != s or s2 != s2:
+            return s if s != s else s2  # NaN: a NaN anywhere in W
         if s > worst:
             worst = s
+        if s2 > worst:
+            worst = s2
     return math.sqrt(worst)
 
 
 @device
 def _pre_pass(own, x, x2, pre, pre2, m, d):
-    """The pre-activations W_q . x_j(q) and W_q . x'_j(q) of every row q into ``pre``, ``pre2``, two rows at a time
-    (the same dot products, in the same order, as ``_dots`` row by row)."""
-    nq = pre.size
+    """The pre-activations W_q . x_j(q) and W_q . x'_j(q) of every row q into ``pre``, ``pre2``: block by block, four
+    rows at a time (``lanes.rows_dots4``; then two, then one: the same dot products, in the same order, as ``_dots``
+    row by row)."""
     xf = x.ravel()
     x2f = x2.ravel()
-    row = 0
-    while row < nq:
-        xb = U((row // m) * d)
-        if row + 1 < nq and (row + 1) // m == row // m:
-            pre[row], pre2[row], pre[row + 1], pre2[row + 1] = _dots2(own, U(row * d), xf, x2f, xb, d)
-            row += 2
-        else:
-            pre[row], pre2[row] = _dots(own, U(row * d), xf, x2f, xb, d)
-            row += 1
+    dd = U(d)
+    for j in range(pre.size // m):
+        xb = U(j * d)
+        q = j * m
+        last = q + m
+        while q + 4 <= last:
+            rows_dots4(own, xf, x2f, pre, pre2, U(q), U(q) * dd, xb, dd)
+            q += 4
+        if q + 2 <= last:
+            rows_dots2(own, xf, x2f, pre, pre2, U(q), U(q) * dd, xb, dd)
+            q += 2
+        if q < last:
+            rows_dots1(own, xf, x2f, pre, pre2, U(q), U(q) * dd, xb, dd)
 
 
 @device
@@ -127,70 +119,6 @@ def _td_terms(pre, pre2, sb, coef):
         if pre2[row] > 0.0:
             q2 += pre2[row] * sb[row]
     return q, q2
-
-
-@device
-def _dots2(w, base, x, y, xb, d):
-    """``_dots`` of the rows at ``base`` and ``base + d`` with the same x, y: four dot products at once."""
-    a0 = 0.0
-    a1 = 0.0
-    a2 = 0.0
-    a3 = 0.0
-    b0 = 0.0
-    b1 = 0.0
-    b2 = 0.0
-    b3 = 0.0
-    c0 = 0.0
-    c1 = 0.0
-    c2 = 0.0
-    c3 = 0.0
-    e0 = 0.0
-    e1 = 0.0
-    e2 = 0.0
-    e3 = 0.0
-    n4 = d // 4
-    b2nd = base + U(d)
-    for c in range(n4):
-        k = U(4 * c)
-        t = xb + k
-        y0 = x[t]
-        y1 = x[t + U(1)]
-        y2 = x[t + U(2)]
-        y3 = x[t + U(3)]
-        z0 = y[t]
-        z1 = y[t + U(1)]
-        z2 = y[t + U(2)]
-        z3 = y[t + U(3)]
-        w0 = w[base + k]
-        w1 = w[base + k + U(1)]
-        w2 = w[base + k + U(2)]
-        w3 = w[base + k + U(3)]
-        v0 = w[b2nd + k]
-        v1 = w[b2nd + k + U(1)]
-        v2 = w[b2nd + k + U(2)]
-        v3 = w[b2nd + k + U(3)]
-        a0 += w0 * y0
-        a1 += w1 * y1
-        a2 += w2 * y2
-        a3 += w3 * y3
-        b0 += w0 * z0
-        b1 += w1 * z1
-        b2 += w2 * z2
-        b3 += w3 * z3
-        c0 += v0 * y0
-        c1 += v1 * y1
-        c2 += v2 * y2
-        c3 += v3 * y3
-        e0 += v0 * z0
-        e1 += v1 * z1
-        e2 += v2 * z2
-        e3 += v3 * z3
-    for k in range(4 * n4, d):
-        a0 += w[base + U(k)] * x[xb + U(k)]
-        b0 += w[base + U(k)] * y[xb + U(k)]
-        c0 += w[b2nd + U(k)] * x[xb + U(k)]
-        e0 += w[b2nd + U(k)] * y[xb + U(k)]
-    return (a0 + a1) + (a2 + a3), (b0 + b1) + (b2 + b3), (c0 + c1) + (c2 + c3), (e0 + e1) + (e2 + e3)
 
 
 @device
@@ -331,7 +259,7 @@ def critic_step(out, acc, own, nb0, nb1, nb2, rest, weights, own_pos, x, x2, pre
     blk = m * d
     for j in range(N):
         lo = U(j * blk)
-        norm = math.sqrt(_block_sq(out, W0, lo, blk))
+        norm = math.sqrt(blocks_sq1(out, W0, lo, U(blk))[0])
         if norm > radius:  # W(0)_j + (W_j - W(0)_j) B / (sqrt(N) ||W_j - W(0)_j||)
             moved += 1
             f = radius / norm

@@ -5,11 +5,38 @@ loaded from numba's cache), so a call with any other types is a TypeError, never
 child. ``fastmath`` is never set (see ``dnpg.kernels``); ``error_model="numpy"`` makes x / 0 an inf or NaN as
 IEEE says instead of a Python exception; ``nogil``: the GIL is released while a kernel runs (a Zenoh delivery
 thread can hand over the next sample meanwhile).
+
+The cache is keyed by the kernels' sources. numba checks a cached kernel against its own file only (a hash of
+its bytes), while a kernel inlines helpers of other files (``lanes``, ``mathlib``, ``critic._dots`` in ``actor``):
+a change to one of those alone would leave the old machine code in use, other bits than the code says. So the
+cache lives in a directory named after a hash of every ``dnpg/kernels/*.py`` (under ``NUMBA_CACHE_DIR`` when that
+is set, else in this package's ``__pycache__``, else, in an installation the user cannot write, in
+``~/.cache/dnpg``): other sources, another directory, a fresh compilation.
 """
 from __future__ import annotations
 
+import hashlib
+import os
+from pathlib import Path
+
 import numba
 
+
+def cache_dir(here: Path) -> str:
+    """numba's cache directory for the kernels whose sources are the ``*.py`` of ``here``."""
+    h = hashlib.sha256()
+    for src in sorted(here.glob("*.py")):
+        h.update(src.name.encode() + b"\0" + src.read_bytes() + b"\0")
+    base = os.environ.get("NUMBA_CACHE_DIR")
+    if not base:
+        tree = here / "__pycache__"
+        writable = os.access(tree if tree.is_dir() else here, os.W_OK)
+        base = str(tree) if writable else os.path.join(os.environ.get("XDG_CACHE_HOME") or
+                                                       os.path.expanduser("~/.cache"), "dnpg")
+    return os.path.join(base, f"dnpg-kernels-{h.hexdigest()[:16]}")
+
+
+numba.config.CACHE_DIR = cache_dir(Path(__file__).resolve().parent)  # read by numba when a kernel is compiled or loaded, not at its import
 numba.config.SLP_VECTORIZE = 1  # the superword vectoriser (off in numba by default): lanes of one op, the same bits
 from numba import types
 
