@@ -3,6 +3,7 @@
     python bench/consensus.py [--n 6 12] [--steps 2000] [--rounds 6] [--t-c 200] [--repeat 2] [--floor-parts]
                               [--no-auth-too] [--tls-too] [--dashboard-too]
     python bench/consensus.py --pool RESULT.json ...   # several benches' dnpg runs together
+    python bench/consensus.py --auth-pairs K [--n 6 12]   # dnpg with / without auth + ACL, alternately
 
 For each N, interleaved so that a change of load shows as a spread of the raw figures: (1) the raw ring
 of bench/raw_ring.py (N processes, each publishes its vector and waits for both neighbours' step-t
@@ -158,6 +159,24 @@ def pool(files: list[str]) -> int:
     return 0
 
 
+def auth_pairs(ns: list[int], pairs: int, rounds: int, t_c: int) -> int:
+    """``--auth-pairs K``: no rings; per N, ``dnpg run`` with its default authentication and ACL and with
+    ``--no-auth``, alternately, K times each: the steady steps/s of each, no-auth / auth of each pair, their median
+    (what auth + ACL cost the consensus loop; the floor ring has neither)."""
+    res = {}
+    with tempfile.TemporaryDirectory(prefix="dnpg-bench-") as td:
+        for n in ns:
+            auth, plain = [], []
+            for rep in range(pairs):
+                auth.append(run_dnpg(n, rounds, t_c, Path(td), rep=2 * rep + 1)["steady_steps_per_s"])
+                plain.append(run_dnpg(n, rounds, t_c, Path(td), ("--no-auth",), rep=2 * rep + 2)["steady_steps_per_s"])
+            ratios = [b / a for a, b in zip(auth, plain)]
+            res[str(n)] = {"auth_steps_per_s": auth, "no_auth_steps_per_s": plain, "no_auth_over_auth": ratios,
+                           "median_no_auth_over_auth": statistics.median(ratios)}
+    print(json.dumps(res, indent=2))
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--pool", nargs="+", metavar="RESULT", help="no bench: the dnpg runs of these results together")
@@ -171,6 +190,8 @@ def main() -> int:
                     help="the rings' steps made by the receiving Zenoh thread, as dnpg's agents make theirs (default), "
                          "or handed to each worker's main thread (the rings before 2026-12-22)")
     ap.add_argument("--no-auth-too", action="store_true", help="also run dnpg without authentication / ACL")
+    ap.add_argument("--auth-pairs", type=int, metavar="K", help="no rings: dnpg with and without authentication / "
+                    "ACL (--no-auth), alternately K times each per N")
     ap.add_argument("--tls-too", action="store_true", help="also run dnpg over TLS (dnpg run --tls)")
     ap.add_argument("--dashboard-too", action="store_true", help="also run dnpg with its dashboard open "
                     "(dnpg run --dashboard and an SSE client reading it)")
@@ -179,6 +200,8 @@ def main() -> int:
     a = ap.parse_args()
     if a.pool:
         return pool(a.pool)
+    if a.auth_pairs:
+        return auth_pairs(a.n, a.auth_pairs, a.rounds, a.t_c)
     res = {}
     with tempfile.TemporaryDirectory(prefix="dnpg-bench-") as td:
         for n in a.n:
