@@ -36,7 +36,8 @@ def cache_dir(here: Path) -> str:
     return os.path.join(base, f"dnpg-kernels-{h.hexdigest()[:16]}")
 
 
-numba.config.CACHE_DIR = cache_dir(Path(__file__).resolve().parent)  # read by numba when a kernel is compiled or loaded, not at its import
+# read by numba when a kernel is compiled or loaded (not when numba is imported)
+numba.config.CACHE_DIR = cache_dir(Path(__file__).resolve().parent)
 numba.config.SLP_VECTORIZE = 1  # the superword vectoriser (off in numba by default): lanes of one op, the same bits
 from numba import types
 

@@ -7,7 +7,7 @@ not pack them into one vector register, and for several rows at once it packed t
 and q + 1 together: a shuffle per load). These intrinsics emit that order as vector operations directly: one
 ``fmul`` and one ``fadd`` per four terms, with no fast-math flag (no reassociation, no contraction into an FMA), so
 every lane is the same IEEE sum as the scalar code's accumulator; on a CPU without AVX LLVM splits each vector
-into two SSE2 halves, the same operations. ``tests/test_kernels.py`` holds them bit for bit to the scalar order.
+into two SSE2 halves, the same operations. ``tests/test_lanes.py`` holds them bit for bit to the scalar order.
 """
 from __future__ import annotations
 
