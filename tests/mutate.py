@@ -20,7 +20,7 @@ import numpy as np
 
 from dnpg.wire.protocol import KINDS  # the schema: which fields a message cannot do without
 
-# The W frame (dnpg.wire.protocol), written out again here: this module is imported by a process without torch,
+# The W frame (dnpg.wire.wframe), written out again here: this module is imported by a process without torch,
 # and an independent codec is the better oracle. Header: magic, version, rank, len(run), len(sender), round, step,
 # seq, then rank int64 dims, run, sender, zero padding to 8 bytes, float64 data.
 W_MAGIC = b"\xc1W"

@@ -5,14 +5,13 @@ raw little-endian bytes inside the msgpack map. Anything malformed raises Protoc
 the receiving shell hands to its core as a ``Malformed`` event; it never reaches a core as a message.
 
 Every kind is a strict pydantic model, except on the hot path: a W message (T_c per neighbour and round) is a
-plain slotted record, :class:`WMsg`, checked by hand by :func:`decode` exactly as its schema :class:`WSchema` would
-(``tests/test_protocol.py`` and ``tests/test_fuzz.py`` hold the two to the same verdicts).
+plain slotted record, :class:`WMsg`, in a frame of its own (``dnpg.wire.wframe``), checked by hand by :func:`decode`
+exactly as its schema :class:`WSchema` would (``tests/test_protocol.py`` and ``tests/test_fuzz.py`` hold the two to
+the same verdicts).
 """
 from __future__ import annotations
 
 import math
-import struct
-from dataclasses import dataclass, field
 from typing import Annotated, Literal, Union, get_args
 
 import msgpack
@@ -21,19 +20,11 @@ from xxhash import xxh3_128_hexdigest
 from pydantic import BaseModel, ConfigDict, Field, StrictBytes, TypeAdapter, ValidationError, model_validator
 from typing_extensions import NotRequired, TypedDict
 
-VERSION = 1
-PREFIX = f"dnpg/v{VERSION}"
-MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # without a problem to size them (see message_cap)
+from dnpg.wire.common import MAX_MESSAGE_BYTES, VERSION, ProtocolError
+from dnpg.wire.wframe import W_MAGIC, WMsg, decode_frame, encode_frame, w_message  # noqa: F401 (pr.w_message)
+
 DIGEST = r"^[0-9a-f]{64}$"
 NUMERICS = r"^([0-9a-f]{16})?$"
-
-
-class ProtocolError(ValueError):
-    """A received message was rejected; ``reason`` is a short counter name."""
-
-    def __init__(self, reason: str, detail: str = ""):
-        super().__init__(f"{reason}: {detail}" if detail else reason)
-        self.reason = reason
 
 
 # ---- tensors ----------------------------------------------------------------------------------
@@ -158,36 +149,9 @@ class Reward(Header):
 
 class WSchema(Header):
     """agent i -> neighbours: W_i(t) of round k (step = t). The fields of :class:`WMsg`, for the message log's JSON
-    schema; on the wire a W message is a frame (below), not msgpack."""
+    schema; on the wire a W message is a frame (``dnpg.wire.wframe``), not msgpack."""
     kind: Literal["W"] = "W"
     W: Tensor
-
-
-@dataclass(slots=True)
-class Vector:
-    """The float64 tensor of a W message: the fields and methods of :class:`Tensor`, no pydantic. ``data`` is a
-    read-only view into the message's frame."""
-    dtype: str
-    shape: list[int]
-    data: bytes | memoryview
-
-    numpy = Tensor.numpy
-
-
-@dataclass(slots=True)
-class WMsg:
-    """agent i -> neighbours of step t: W_i(t) of round k (step = t), a record of the :class:`WSchema` fields and
-    its encoded frame (``frame``: what travels; its W is a view into it). Never changed once made (not a frozen
-    dataclass only because that costs a microsecond per message on the hot path)."""
-    run: str
-    sender: str
-    round: int
-    step: int
-    W: Vector
-    seq: int = 0
-    v: int = VERSION
-    kind: str = "W"
-    frame: bytes | None = field(default=None, compare=False, repr=False)
 
 
 class Entry(TypedDict):
@@ -292,85 +256,9 @@ def _plain(msg: BaseModel) -> dict:
 
 def encode(msg: Header | WMsg) -> bytes:
     if type(msg) is WMsg:
-        return msg.frame if msg.frame is not None else _frame(msg.run, msg.sender, msg.round, msg.step, msg.seq,
+        return msg.frame if msg.frame is not None else encode_frame(msg.run, msg.sender, msg.round, msg.step, msg.seq,
                                                               msg.W.shape, msg.W.data, msg.W.dtype)
     return msgpack.packb(_plain(msg), use_bin_type=True)
-
-
-# ---- the W frame: the hot path's wire form ------------------------------------------------------
-# Not msgpack: a fixed little-endian header, the run id and the sender (UTF-8), zero padding to a multiple of 8, then
-# the raw float64 data. The receiver reads W_j(t) in place (a view into the payload, no copy); the sender writes it
-# with one copy. The first byte, 0xc1, is one msgpack never uses: no frame is msgpack and no msgpack is a frame.
-W_MAGIC = b"\xc1W"
-_W_HEAD = struct.Struct("<2sBBHHqqq")  # magic, version, rank, len(run), len(sender), round, step, seq (32 bytes)
-_DIMS = [struct.Struct(f"<{r}q") for r in range(5)]
-
-
-def _frame(run: str, sender: str, rnd: int, step: int, seq: int, shape: list[int], data, dtype: str = "<f8") -> bytes:
-    if dtype != "<f8":
-        raise ValueError("a W frame carries float64 data")
-    r, snd = run.encode(), sender.encode()
-    head = _W_HEAD.pack(W_MAGIC, VERSION, len(shape), len(r), len(snd), rnd, step, seq) + _DIMS[len(shape)].pack(*shape)
-    pad = -(len(head) + len(r) + len(snd)) % 8
-    return b"".join((head, r, snd, bytes(pad), data))
-
-
-def w_message(run: str, sender: str, rnd: int, step: int, seq: int, data, shape: list[int]) -> WMsg:
-    """A W message and its frame (one copy of ``data``: bytes, or any C-contiguous float64 buffer)."""
-    frame = _frame(run, sender, rnd, step, seq, shape, data)
-    return WMsg(run, sender, rnd, step, Vector("<f8", list(shape), memoryview(frame)[len(frame) - math.prod(shape) * 8:]),
-                seq, frame=frame)
-
-
-# the fixed part of a W frame (its bytes after the header) -> ((rank, len(run), len(sender)), shape, run, sender, data bytes)
-_W_HEADS: dict[bytes, tuple] = {}
-_W_HEADS_MAX = 4096  # senders x shapes a receiver remembers (hostile headers beyond that are checked every time)
-
-
-def _W_fixed(payload, rank: int, lr: int, ls: int, off: int, start: int) -> tuple[list[int], str, str, int]:
-    """The fixed part of a W frame (shape, run id, sender, padding), checked: what does not change between the
-    frames of one sender (the cache key of ``_decode_W``)."""
-    if rank > 4:
-        raise ProtocolError("shape", "W frame: tensor rank > 4")
-    shape = list(_DIMS[rank].unpack_from(payload, _W_HEAD.size))
-    try:
-        run, sender = bytes(payload[off:off + lr]).decode(), bytes(payload[off + lr:off + lr + ls]).decode()
-    except UnicodeDecodeError:
-        raise ProtocolError("schema", "W frame: run or sender is not UTF-8") from None
-    if len(run) > 128 or len(sender) > 64:
-        raise ProtocolError("schema", "W frame: a run / sender too long")
-    if min(shape, default=0) < 0 or bytes(payload[off + lr + ls:start]).strip(b"\0"):
-        raise ProtocolError("shape", f"W frame: shape {shape} or its padding")
-    return shape, run, sender, math.prod(shape) * 8
-
-
-def _decode_W(payload: bytes, finite: bool) -> WMsg:
-    """A W frame, checked as WSchema would check its fields (``finite``: also every value; a receiver that range-checks
-    W itself skips this pass). The fixed part of a sender's frames is checked once and remembered."""
-    if len(payload) < _W_HEAD.size:
-        raise ProtocolError("schema", "W frame: truncated header")
-    magic, v, rank, lr, ls, rnd, step, seq = _W_HEAD.unpack_from(payload)
-    if v != VERSION:
-        raise ProtocolError("version", repr(v))
-    off = _W_HEAD.size + 8 * rank
-    start = off + lr + ls + (-(off + lr + ls) % 8)
-    if len(payload) < start:
-        raise ProtocolError("schema", "W frame: truncated")
-    key = bytes(payload[_W_HEAD.size:start])
-    fixed = _W_HEADS.get(key)
-    if fixed is None or fixed[0] != (rank, lr, ls):
-        fixed = ((rank, lr, ls), *_W_fixed(payload, rank, lr, ls, off, start))
-        if len(_W_HEADS) < _W_HEADS_MAX:
-            _W_HEADS[key] = fixed
-    _, shape, run, sender, nbytes = fixed
-    if rnd < 0 or step < 0 or seq < 0:
-        raise ProtocolError("schema", "W frame: a negative round, step or seq")
-    if len(payload) - start != nbytes:
-        raise ProtocolError("shape", f"W frame: {len(payload) - start} data bytes for shape {shape}")
-    data = memoryview(payload)[start:]
-    if finite and not np.isfinite(np.frombuffer(data, "<f8")).all():
-        raise ProtocolError("nonfinite", "W frame: non-finite value")
-    return WMsg(run, sender, rnd, step, Vector("<f8", shape, data), seq, frame=payload)
 
 
 def message_cap(problem) -> int:
@@ -389,7 +277,7 @@ def decode(payload: bytes, max_bytes: int = MAX_MESSAGE_BYTES, finite_W: bool = 
     if len(payload) > max_bytes:
         raise ProtocolError("size", f"{len(payload)} bytes")
     if payload[:2] == W_MAGIC:
-        return _decode_W(payload, finite_W)
+        return decode_frame(payload, finite_W)
     try:
         data = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as e:  # msgpack raises several unrelated types

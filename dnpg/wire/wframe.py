@@ -1,14 +1,120 @@
-"""The frames a sender writes its W_i(t) into (the hot path's outgoing side; the frame format: dnpg.wire.protocol)."""
+"""The W frame: the wire form of a W_i(t) message (the hot path), its encoder and its checked decoder, and the frames a
+sender writes its W_i(t) into (the outgoing side). Every other message is msgpack: ``dnpg.wire.protocol``."""
 from __future__ import annotations
 
 import math
 import struct
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from dnpg.wire.protocol import _DIMS, _W_HEAD, VERSION, W_MAGIC, Vector, WMsg
+from dnpg.wire.common import VERSION, ProtocolError
+
+
+@dataclass(slots=True)
+class Vector:
+    """The float64 tensor of a W message: the fields and methods of :class:`Tensor`, no pydantic. ``data`` is a
+    read-only view into the message's frame."""
+    dtype: str
+    shape: list[int]
+    data: bytes | memoryview
+
+    def numpy(self) -> np.ndarray:  # as Tensor.numpy
+        return np.frombuffer(self.data, self.dtype).reshape(self.shape).copy()
+
+
+@dataclass(slots=True)
+class WMsg:
+    """agent i -> neighbours of step t: W_i(t) of round k (step = t), a record of the :class:`WSchema` fields and
+    its encoded frame (``frame``: what travels; its W is a view into it). Never changed once made (not a frozen
+    dataclass only because that costs a microsecond per message on the hot path)."""
+    run: str
+    sender: str
+    round: int
+    step: int
+    W: Vector
+    seq: int = 0
+    v: int = VERSION
+    kind: str = "W"
+    frame: bytes | None = field(default=None, compare=False, repr=False)
+
+
+# ---- the W frame: the hot path's wire form ------------------------------------------------------
+# Not msgpack: a fixed little-endian header, the run id and the sender (UTF-8), zero padding to a multiple of 8, then
+# the raw float64 data. The receiver reads W_j(t) in place (a view into the payload, no copy); the sender writes it
+# with one copy. The first byte, 0xc1, is one msgpack never uses: no frame is msgpack and no msgpack is a frame.
+W_MAGIC = b"\xc1W"
+_W_HEAD = struct.Struct("<2sBBHHqqq")  # magic, version, rank, len(run), len(sender), round, step, seq (32 bytes)
+_DIMS = [struct.Struct(f"<{r}q") for r in range(5)]
+
+
+def encode_frame(run: str, sender: str, rnd: int, step: int, seq: int, shape: list[int], data,
+                 dtype: str = "<f8") -> bytes:
+    """W_i(t) of round ``rnd`` in a new frame: ``frame_head``'s bytes with round, step and seq, then ``data``."""
+    if dtype != "<f8":
+        raise ValueError("a W frame carries float64 data")
+    head = bytearray(frame_head(run, sender, shape))
+    struct.pack_into("<qqq", head, 8, rnd, step, seq)
+    return b"".join((head, data))
+
+
+def w_message(run: str, sender: str, rnd: int, step: int, seq: int, data, shape: list[int]) -> WMsg:
+    """A W message and its frame (one copy of ``data``: bytes, or any C-contiguous float64 buffer)."""
+    frame = encode_frame(run, sender, rnd, step, seq, shape, data)
+    return WMsg(run, sender, rnd, step, Vector("<f8", list(shape), memoryview(frame)[len(frame) - math.prod(shape) * 8:]),
+                seq, frame=frame)
+
+
+# the fixed part of a W frame (its bytes after the header) -> ((rank, len(run), len(sender)), shape, run, sender, data bytes)
+_W_HEADS: dict[bytes, tuple] = {}
+_W_HEADS_MAX = 4096  # senders x shapes a receiver remembers (hostile headers beyond that are checked every time)
+
+
+def _W_fixed(payload, rank: int, lr: int, ls: int, off: int, start: int) -> tuple[list[int], str, str, int]:
+    """The fixed part of a W frame (shape, run id, sender, padding), checked: what does not change between the
+    frames of one sender (the cache key of ``decode_frame``)."""
+    if rank > 4:
+        raise ProtocolError("shape", "W frame: tensor rank > 4")
+    shape = list(_DIMS[rank].unpack_from(payload, _W_HEAD.size))
+    try:
+        run, sender = bytes(payload[off:off + lr]).decode(), bytes(payload[off + lr:off + lr + ls]).decode()
+    except UnicodeDecodeError:
+        raise ProtocolError("schema", "W frame: run or sender is not UTF-8") from None
+    if len(run) > 128 or len(sender) > 64:
+        raise ProtocolError("schema", "W frame: a run / sender too long")
+    if min(shape, default=0) < 0 or bytes(payload[off + lr + ls:start]).strip(b"\0"):
+        raise ProtocolError("shape", f"W frame: shape {shape} or its padding")
+    return shape, run, sender, math.prod(shape) * 8
+
+
+def decode_frame(payload: bytes, finite: bool) -> WMsg:
+    """A W frame, checked as WSchema would check its fields (``finite``: also every value; a receiver that range-checks
+    W itself skips this pass). The fixed part of a sender's frames is checked once and remembered."""
+    if len(payload) < _W_HEAD.size:
+        raise ProtocolError("schema", "W frame: truncated header")
+    magic, v, rank, lr, ls, rnd, step, seq = _W_HEAD.unpack_from(payload)
+    if v != VERSION:
+        raise ProtocolError("version", repr(v))
+    off = _W_HEAD.size + 8 * rank
+    start = off + lr + ls + (-(off + lr + ls) % 8)
+    if len(payload) < start:
+        raise ProtocolError("schema", "W frame: truncated")
+    key = bytes(payload[_W_HEAD.size:start])
+    fixed = _W_HEADS.get(key)
+    if fixed is None or fixed[0] != (rank, lr, ls):
+        fixed = ((rank, lr, ls), *_W_fixed(payload, rank, lr, ls, off, start))
+        if len(_W_HEADS) < _W_HEADS_MAX:
+            _W_HEADS[key] = fixed
+    _, shape, run, sender, nbytes = fixed
+    if rnd < 0 or step < 0 or seq < 0:
+        raise ProtocolError("schema", "W frame: a negative round, step or seq")
+    if len(payload) - start != nbytes:
+        raise ProtocolError("shape", f"W frame: {len(payload) - start} data bytes for shape {shape}")
+    data = memoryview(payload)[start:]
+    if finite and not np.isfinite(np.frombuffer(data, "<f8")).all():
+        raise ProtocolError("nonfinite", "W frame: non-finite value")
+    return WMsg(run, sender, rnd, step, Vector("<f8", shape, data), seq, frame=payload)
 
 
 def frame_head(run: str, sender: str, shape: list[int]) -> bytes:
