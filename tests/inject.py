@@ -2,7 +2,9 @@
 
 usage: python tests/inject.py ROUTER_ENDPOINT RUN_DIR SECRET_FILE
 (SECRET_FILE: the test channel's credentials, RUN_DIR/secrets/tester.secret of a run started with
-DNPG_TEST_CHANNEL=1.) The W messages have the run's own shape, so that each is rejected for its one defect.
+DNPG_TEST_CHANNEL=1.) Started with the run: it builds its messages and opens its session meanwhile, and sends once
+RUN_DIR/metrics.jsonl has a row (every process is running). The W messages have the run's own shape, so that each
+is rejected for its one defect.
 Every message goes to a key agent 1 listens on (agent/2/W/0, env/reward/1) and is malformed in
 exactly one way; none may change the run.
 """
@@ -18,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from dnpg.wire import protocol as pr  # noqa: E402
 from dnpg.wire import routes  # noqa: E402
 from dnpg.net.security import client_auth  # noqa: E402
-from dnpg.net.transport import client_config, open_session  # noqa: E402
+from dnpg.net.transport import client_config, open_session, wait_until  # noqa: E402
 from tests.mutate import frame  # noqa: E402
 
 from dnpg.model.config import load_scenario  # noqa: E402
@@ -27,7 +29,7 @@ from dnpg.model.problem import Problem  # noqa: E402
 endpoint, run_dir, secret = sys.argv[1], Path(sys.argv[2]), sys.argv[3]
 run = json.loads((run_dir / "run.json").read_text())["run"]
 keys = routes.Keys(run)
-W = Problem(load_scenario(run_dir / "config.toml")).init.W0.numpy()  # in the ball: only the planted defect counts
+W = Problem(load_scenario(run_dir / "config.toml")).init.W0_np  # in the ball: only the planted defect counts
 good = pr.WSchema(run=run, sender="agent/2", round=0, step=0, W=pr.Tensor.of(W)).model_dump()
 
 
@@ -55,9 +57,19 @@ cases = {
     "run": [variant(run="some-other-run")],
 }
 sent = {k: 0 for k in cases}
-s = open_session(client_config([endpoint], **client_auth(secret)))
+
+
+def rows() -> int:
+    try:
+        return sum(1 for line in open(run_dir / "metrics.jsonl") if line.strip())
+    except OSError:
+        return 0
+
+
+s = open_session(client_config([endpoint], open_timeout_ms=60_000, **client_auth(secret)))
 try:
     pub = s.declare_publisher(keys.W(2, 0), congestion_control=zenoh.CongestionControl.BLOCK)
+    wait_until(lambda: rows() >= 1, 300, interval=0.05, what="the run's first round")
     for reason, payloads in cases.items():
         for p in payloads:
             pub.put(p)

@@ -95,21 +95,24 @@ def test_dead_child_is_reported_and_the_run_goes_on(tmp_path):
 def test_hostile_messages_rejected_and_result_unchanged(tmp_path):
     """Malformed messages on the run's keys are rejected and counted; the run's digests do not change."""
     run_dir, sim_dir = tmp_path / "run", tmp_path / "sim"
-    rounds = 300
+    rounds = 100  # the injector, started with the run, sends its 15 messages within a few rounds of the first
     proc = start("run", "scenarios/path-1-1.toml", "--out", str(run_dir), "--set", f"train.rounds={rounds}", "--set", "critic.T_c=20",
                  "--quiet", env={"DNPG_TEST_CHANNEL": "1"})  # the router's ACL lets only the test channel inject
+    inj = None
     try:
-        wait_for(lambda: metrics_rows(run_dir) >= 1, 120, "a round")
+        secret = run_dir / "secrets" / "tester.secret"
+        wait_for(lambda: (run_dir / "run.json").exists() and secret.exists(), 120, "the run's test channel")
         info = json.loads((run_dir / "run.json").read_text())
-        inj = subprocess.run([sys.executable, str(ROOT / "tests" / "inject.py"), info["router"], str(run_dir),
-                              str(run_dir / "secrets" / "tester.secret")],
-                             capture_output=True, text=True, timeout=60)
-        assert inj.returncode == 0, inj.stderr
-        injected = json.loads(inj.stdout)
+        inj = subprocess.Popen([sys.executable, str(ROOT / "tests" / "inject.py"), info["router"], str(run_dir),
+                                str(secret)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        out, err = inj.communicate(timeout=300)
+        assert inj.returncode == 0, err
+        injected = json.loads(out)
+        assert metrics_rows(run_dir) < rounds, "the run ended before the injector was done"  # (5-6 rounds in, alone)
         proc.wait(timeout=240)
         assert proc.returncode == 0, proc.stderr.read()
     finally:
-        kill_all(run_dir, proc)
+        kill_all(run_dir, proc, *([inj] if inj else []))
     dnpg("sim", "scenarios/path-1-1.toml", "--out", str(sim_dir), "--set", f"train.rounds={rounds}", "--set", "critic.T_c=20", "--quiet")
     run_s, sim_s = (json.loads((d / "summary.json").read_text()) for d in (run_dir, sim_dir))
     assert run_s["digests"] == sim_s["digests"]

@@ -15,7 +15,9 @@ from tests.test_faults import assert_every_round_once, current_pid, finish, rows
 
 pytestmark = pytest.mark.e2e
 SPREAD = "scenarios/mpe-simple-spread.toml"
-SHORT = ["--set", "critic.T_c=10", "--set", "actor.batch=8", "--set", "actor.warmup=2", "--set", "train.mc_episodes=32",
+# 8 Monte Carlo episodes per J estimate: the tests compare J's bits (run == sim) and need a half-width, not a precise
+# J; simple_spread's episodes in Python are nine tenths of a short run's time
+SHORT = ["--set", "critic.T_c=10", "--set", "actor.batch=8", "--set", "actor.warmup=2", "--set", "train.mc_episodes=8",
          "--set", "runtime.resend_s=1.0"]
 
 
