@@ -69,7 +69,7 @@ def rows() -> int:
 s = open_session(client_config([endpoint], open_timeout_ms=60_000, **client_auth(secret)))
 try:
     pub = s.declare_publisher(keys.W(2, 0), congestion_control=zenoh.CongestionControl.BLOCK)
-    wait_until(lambda: rows() >= 1, 300, interval=0.05, what="the run's first round")
+    wait_until(lambda: rows() >= 1, 120, interval=0.05, what="the run's first round")
     for reason, payloads in cases.items():
         for p in payloads:
             pub.put(p)

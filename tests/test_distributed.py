@@ -105,7 +105,7 @@ def test_hostile_messages_rejected_and_result_unchanged(tmp_path):
         info = json.loads((run_dir / "run.json").read_text())
         inj = subprocess.Popen([sys.executable, str(ROOT / "tests" / "inject.py"), info["router"], str(run_dir),
                                 str(secret)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        out, err = inj.communicate(timeout=300)
+        out, err = inj.communicate(timeout=180)
         assert inj.returncode == 0, err
         injected = json.loads(out)
         assert metrics_rows(run_dir) < rounds, "the run ended before the injector was done"  # (5-6 rounds in, alone)
