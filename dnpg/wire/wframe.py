@@ -51,12 +51,13 @@ _DIMS = [struct.Struct(f"<{r}q") for r in range(5)]
 
 def encode_frame(run: str, sender: str, rnd: int, step: int, seq: int, shape: list[int], data,
                  dtype: str = "<f8") -> bytes:
-    """W_i(t) of round ``rnd`` in a new frame: ``frame_head``'s bytes with round, step and seq, then ``data``."""
+    """W_i(t) of round ``rnd`` in a new frame: the header (``_W_HEAD``, the shape, run id and sender, zeros to a
+    multiple of 8 bytes), then ``data``, in one join (one copy of the data)."""
     if dtype != "<f8":
         raise ValueError("a W frame carries float64 data")
-    head = bytearray(frame_head(run, sender, shape))
-    struct.pack_into("<qqq", head, 8, rnd, step, seq)
-    return b"".join((head, data))
+    r, snd = run.encode(), sender.encode()
+    head = _W_HEAD.pack(W_MAGIC, VERSION, len(shape), len(r), len(snd), rnd, step, seq) + _DIMS[len(shape)].pack(*shape)
+    return b"".join((head, r, snd, bytes(-(len(head) + len(r) + len(snd)) % 8), data))
 
 
 def w_message(run: str, sender: str, rnd: int, step: int, seq: int, data, shape: list[int]) -> WMsg:
@@ -120,9 +121,7 @@ def decode_frame(payload: bytes, finite: bool) -> WMsg:
 def frame_head(run: str, sender: str, shape: list[int]) -> bytes:
     """The header of every W frame ``sender`` writes in ``run`` with round, step and seq 0 (bytes 8..32 hold
     them): its fixed part, the same in all of them."""
-    r, snd = run.encode(), sender.encode()
-    head = _W_HEAD.pack(W_MAGIC, VERSION, len(shape), len(r), len(snd), 0, 0, 0) + _DIMS[len(shape)].pack(*shape)
-    return head + r + snd + bytes(-(len(head) + len(r) + len(snd)) % 8)
+    return encode_frame(run, sender, 0, 0, 0, shape, b"")
 
 
 def expected_frame(run: str, sender: str, shape: list[int]) -> tuple[bytes, bytes, int, int]:
