@@ -44,6 +44,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
+from _host import host  # noqa: E402
 from raw_ring import run_raw_ring  # noqa: E402
 
 
@@ -171,7 +172,8 @@ def auth_pairs(ns: list[int], pairs: int, rounds: int, t_c: int) -> int:
                 auth.append(run_dnpg(n, rounds, t_c, Path(td), rep=2 * rep + 1)["steady_steps_per_s"])
                 plain.append(run_dnpg(n, rounds, t_c, Path(td), ("--no-auth",), rep=2 * rep + 2)["steady_steps_per_s"])
             ratios = [b / a for a, b in zip(auth, plain)]
-            res[str(n)] = {"auth_steps_per_s": auth, "no_auth_steps_per_s": plain, "no_auth_over_auth": ratios,
+            res[str(n)] = {"host": host(), "auth_steps_per_s": auth, "no_auth_steps_per_s": plain,
+                           "no_auth_over_auth": ratios,
                            "median_no_auth_over_auth": statistics.median(ratios)}
     print(json.dumps(res, indent=2))
     return 0
@@ -223,7 +225,7 @@ def main() -> int:
             floor = statistics.median(fl)
             steady = [d["steady_steps_per_s"] for d in dns]
             vs_floor = [d / b for d, b in zip(steady, beside)]
-            res[str(n)] = {"drive": a.drive, "raw_steps_per_s": raw,
+            res[str(n)] = {"host": host(), "drive": a.drive, "raw_steps_per_s": raw,
                            "raw_runs_steps_per_s": [raw1["steps_per_s"], raw2["steps_per_s"]],
                            "raw_cpu_ms_per_step": raw1["cpu_ms_per_step"],
                            # like the rings (timed from the end of step 0, the median worker): the T_c - 1 steps after

@@ -34,6 +34,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
+from _host import host  # noqa: E402
 from agent.core import AgentCore  # noqa: E402
 from dnpg.model.config import load_scenario  # noqa: E402
 from dnpg.model.networks import ball_distance  # noqa: E402
@@ -155,7 +156,8 @@ def vs_floor(a) -> int:
             node.append(node_steps(problem, 1))
     ratios = [d / f for d, f in zip(dnpg, floor)]
     node_ratios = [d / f for d, f in zip(node, floor)]
-    print(json.dumps({"scenario": f"ring-{a.ring}", "floor_us": floor, "dnpg_us": dnpg, "dnpg_over_floor": ratios,
+    print(json.dumps({"scenario": f"ring-{a.ring}", "host": host(), "floor_us": floor, "dnpg_us": dnpg,
+                      "dnpg_over_floor": ratios,
                       "median_dnpg_over_floor": statistics.median(ratios), "dnpg_node_us": node,
                       "node_over_floor": node_ratios, "median_node_over_floor": statistics.median(node_ratios)},
                      indent=2))
@@ -176,7 +178,7 @@ def side_by_side(a) -> int:
             runs[str(t)].append(json.loads(out))
     best = {t: {part: min(r["us"][part] for r in rs) for part in rs[0]["us"]} for t, rs in runs.items()}
     me = best[str(ROOT)]["agent_step_in_core"]
-    print(json.dumps({"scenario": runs[str(ROOT)][0]["scenario"], "rounds": a.rounds, "us": best,
+    print(json.dumps({"scenario": runs[str(ROOT)][0]["scenario"], "rounds": a.rounds, "host": host(), "us": best,
                       "agent_step_ratio": {t: me / b["agent_step_in_core"] for t, b in best.items() if t != str(ROOT)},
                       "runs": runs}, indent=2))
     return 0
@@ -236,6 +238,7 @@ def main() -> int:
         routes.check(keys, keys.W(2, 0), pr.decode(payload, finite_W=False))  # the agent's range check is the finite one
 
     res = {"scenario": scen if not a.ring else f"ring-{a.ring}", "W_shape": [n, m, d], "W_bytes": len(Wb),
+           "host": host(),
            "us": {"critic_step": timed(critic, a.repeat),
                   "encode_W": timed(lambda: pr.encode(pr.w_message(RUN, "agent/1", 0, 3, 4, Wb, [n, m, d])), a.repeat),
                   "decode_check_W": timed(decode_check, a.repeat),
