@@ -2,6 +2,7 @@
 
     python bench/step_parts.py [--scenario scenarios/path-3-2-1.toml] [--ring N] [--repeat 2000]
     python bench/step_parts.py --ring N --vs-floor [--rounds 7]
+    python bench/step_parts.py --kernels-split [--rounds 5]
 
 For the agent core of a real problem (the shipped 3-2-1, or with ``--ring N`` the ring-N scenario of
 bench/consensus.py): the critic step (agent.steps.CriticStep), encoding a W message, decoding + checking one
@@ -164,6 +165,31 @@ def vs_floor(a) -> int:
     return 0
 
 
+def kernels_split(a) -> int:
+    """``--kernels-split``: the agent-step (in the core and through the node) with its compiled kernels and with them
+    stubbed out (the critic step and the range check return at once), alternately --rounds times in this process:
+    what the kernels take of the step, and what the Python around them takes."""
+    from agent import steps
+    problem = Problem(load_scenario(a.scenario, ["critic.T_c=400"]))
+    real = (steps._critic_step, steps._ball_distance)
+    runs: dict[str, list[float]] = {"core": [], "node": [], "core_python": [], "node_python": []}
+    try:
+        for _ in range(a.rounds):
+            steps._critic_step, steps._ball_distance = real
+            runs["core"].append(core_steps(problem, 1, 0))
+            runs["node"].append(node_steps(problem, 1))
+            steps._critic_step = lambda *args: (0.01, 0.3, 0)  # (delta, the new distance bound, ...): what it returns
+            steps._ball_distance = lambda w, W0, n: 0.3
+            runs["core_python"].append(core_steps(problem, 1, 0))
+            runs["node_python"].append(node_steps(problem, 1))
+    finally:
+        steps._critic_step, steps._ball_distance = real
+    med = {k: statistics.median(v) for k, v in runs.items()}
+    print(json.dumps({"scenario": a.scenario, "host": host(), "runs_us": runs, "median_us": med,
+                      "kernels_us_in_core": med["core"] - med["core_python"]}, indent=2))
+    return 0
+
+
 def side_by_side(a) -> int:
     """This tree and every --against tree, each in its own process (PYTHONPATH = the tree), in turn, --rounds times."""
     trees = [ROOT] + [Path(t).resolve() for t in a.against]
@@ -196,7 +222,11 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--vs-floor", action="store_true", help="with --ring N: the agent-step against the floor ring's "
                     "step (bench/_ring_floor.py), alternately --rounds times in this process")
+    ap.add_argument("--kernels-split", action="store_true", help="the agent-step with its kernels and with them "
+                    "stubbed, alternately --rounds times: the kernels' share and the Python's")
     a = ap.parse_args()
+    if a.kernels_split:
+        return kernels_split(a)
     if a.vs_floor:
         if not a.ring:
             ap.error("--vs-floor needs --ring N")
