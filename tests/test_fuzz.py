@@ -305,7 +305,8 @@ def test_live_run_survives_fuzz(tmp_path):
     every key: it finishes with the serial run's digests, no process crashes, the agents count what they
     rejected."""
     t0 = time.monotonic()
-    res = live_fuzz(tmp_path, per_type=10_000, rounds=300)  # rounds: outlast the flood (~8 s)
+    # rounds: outlast the flood (17 s and 47 rounds alone, 26 s and 73 rounds beside three heavy tests, on 2 cores)
+    res = live_fuzz(tmp_path, per_type=10_000, rounds=300)
     assert all(n >= 10_000 for n in res["sent"]["by_kind"].values()), res["sent"]
     assert sum(res["agents_rejected"].values()) > 0
     print(json.dumps({**res, "seconds": round(time.monotonic() - t0, 1)}))
