@@ -22,17 +22,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from dnpg.net.security import client_auth  # noqa: E402
 from dnpg.net.transport import client_config, open_session, wait_until  # noqa: E402
 from tests import mutate  # noqa: E402
+from tests.e2e import metrics_rows  # noqa: E402
 
 endpoint, secret, templates_file, per_type, run_dir = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), Path(sys.argv[5])
 spec = msgpack.unpackb(Path(templates_file).read_bytes(), raw=False)
 cap, templates = spec["cap"], spec["templates"]
-
-
-def rows() -> int:
-    try:
-        return sum(1 for line in open(run_dir / "metrics.jsonl") if line.strip())
-    except OSError:
-        return 0
 
 
 # Making the mutants is this process's work (about 60 us each); the run it floods is nine processes. On a loaded
@@ -48,8 +42,8 @@ sent = {}
 s = open_session(client_config([endpoint], open_timeout_ms=60_000, **client_auth(secret)))
 try:
     pubs = {k: s.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK) for k in templates}
-    wait_until(lambda: rows() >= 1, 600, interval=0.05, what="the run's first round")
-    r0, t0 = rows(), time.monotonic()
+    wait_until(lambda: metrics_rows(run_dir) >= 1, 600, interval=0.05, what="the run's first round")
+    r0, t0 = metrics_rows(run_dir), time.monotonic()
     left = {k: per_type for k in templates}
     while any(left.values()):  # interleave the types, a batch of each at a time
         for key, payload in templates.items():
@@ -59,7 +53,7 @@ try:
                 pubs[key].put(m)
             left[key] -= k
             sent[kind] = sent.get(kind, 0) + k
-    took, r1 = time.monotonic() - t0, rows()
+    took, r1 = time.monotonic() - t0, metrics_rows(run_dir)
     for pub in pubs.values():
         pub.undeclare()  # before close: a publisher left to the interpreter's teardown can hang the exit
 finally:

@@ -21,6 +21,7 @@ from dnpg.wire import protocol as pr  # noqa: E402
 from dnpg.wire import routes  # noqa: E402
 from dnpg.net.security import client_auth  # noqa: E402
 from dnpg.net.transport import client_config, open_session, wait_until  # noqa: E402
+from tests.e2e import metrics_rows  # noqa: E402
 from tests.mutate import frame  # noqa: E402
 
 from dnpg.model.config import load_scenario  # noqa: E402
@@ -59,17 +60,10 @@ cases = {
 sent = {k: 0 for k in cases}
 
 
-def rows() -> int:
-    try:
-        return sum(1 for line in open(run_dir / "metrics.jsonl") if line.strip())
-    except OSError:
-        return 0
-
-
 s = open_session(client_config([endpoint], open_timeout_ms=60_000, **client_auth(secret)))
 try:
     pub = s.declare_publisher(keys.W(2, 0), congestion_control=zenoh.CongestionControl.BLOCK)
-    wait_until(lambda: rows() >= 1, 120, interval=0.05, what="the run's first round")
+    wait_until(lambda: metrics_rows(run_dir) >= 1, 120, interval=0.05, what="the run's first round")
     for reason, payloads in cases.items():
         for p in payloads:
             pub.put(p)
