@@ -30,7 +30,7 @@ cap, templates = spec["cap"], spec["templates"]
 
 
 # Making the mutants is this process's work (about 60 us each); the run it floods is nine processes. On a loaded
-# machine (a test suite beside it) an even share of the CPU let the flood take 39 s against 20 alone, while the run
+# machine (a test suite beside it) an even share of the CPU let the flood take 39 s against 17-20 alone, while the run
 # went on making rounds (263 of its 300): a higher priority keeps the flood as fast as the receivers let it be
 # (where raising it is not allowed, the share stays even).
 try:
