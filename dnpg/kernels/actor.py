@@ -12,7 +12,6 @@ import math
 
 import numpy as np
 
-from dnpg.kernels.critic import _dots
 from dnpg.kernels.jit import B3, F1, F2, F3, F4, I2, b1, device, f8, i8, kernel
 from dnpg.kernels.mathlib import exp, log
 from numba import uint64 as U
@@ -20,7 +19,24 @@ from numba import uint64 as U
 
 @device
 def _dot(w, base, x, xb, d):
-    return _dots(w, base, x, x, xb, d)[0]
+    """w[base:base+d] . x[xb:xb+d] in dnpg.kernels.critic's fixed order: four partial sums over the index mod 4, the
+    last d mod 4 terms into the first, added as (s0 + s1) + (s2 + s3)."""
+    a0 = 0.0
+    a1 = 0.0
+    a2 = 0.0
+    a3 = 0.0
+    n4 = d // 4
+    for c in range(n4):
+        k = U(4 * c)
+        p = base + k
+        t = xb + k
+        a0 += w[p] * x[t]
+        a1 += w[p + U(1)] * x[t + U(1)]
+        a2 += w[p + U(2)] * x[t + U(2)]
+        a3 += w[p + U(3)] * x[t + U(3)]
+    for k in range(4 * n4, d):
+        a0 += w[base + U(k)] * x[xb + U(k)]
+    return (a0 + a1) + (a2 + a3)
 
 
 @device

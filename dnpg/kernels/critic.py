@@ -25,40 +25,6 @@ from dnpg.kernels.lanes import blocks_sq1, blocks_sq2, rows_dots1, rows_dots2, r
 SLACK = 1e-9  # relative margin of the projection's bound against rounding in the mix (about 1e-16 relative)
 
 
-@device
-def _dots(w, base, x, y, xb, d):
-    """(w[base:base+d] . x[xb:xb+d], w[base:base+d] . y[xb:xb+d]) in the module's fixed order."""
-    a0 = 0.0
-    a1 = 0.0
-    a2 = 0.0
-    a3 = 0.0
-    b0 = 0.0
-    b1 = 0.0
-    b2 = 0.0
-    b3 = 0.0
-    n4 = d // 4
-    for c in range(n4):
-        k = U(4 * c)
-        p = base + k
-        t = xb + k
-        w0 = w[p]
-        w1 = w[p + U(1)]
-        w2 = w[p + U(2)]
-        w3 = w[p + U(3)]
-        a0 += w0 * x[t]
-        a1 += w1 * x[t + U(1)]
-        a2 += w2 * x[t + U(2)]
-        a3 += w3 * x[t + U(3)]
-        b0 += w0 * y[t]
-        b1 += w1 * y[t + U(1)]
-        b2 += w2 * y[t + U(2)]
-        b3 += w3 * y[t + U(3)]
-    for k in range(4 * n4, d):
-        a0 += w[base + U(k)] * x[xb + U(k)]
-        b0 += w[base + U(k)] * y[xb + U(k)]
-    return (a0 + a1) + (a2 + a3), (b0 + b1) + (b2 + b3)
-
-
 @kernel(f8(R1, F1, i8))
 def ball_distance(w, W0, n_blocks):
     """max over the N blocks j of ||W_j - W(0)_j|| (the distance S_B^W bounds, eq. 28c); NaN or inf for a W that
@@ -86,8 +52,7 @@ def ball_distance(w, W0, n_blocks):
 @device
 def _pre_pass(own, x, x2, pre, pre2, m, d):
     """The pre-activations W_q . x_j(q) and W_q . x'_j(q) of every row q into ``pre``, ``pre2``: block by block, four
-    rows at a time (``lanes.rows_dots4``; then two, then one: the same dot products, in the same order, as ``_dots``
-    row by row)."""
+    rows at a time (``lanes.rows_dots4``; then two, then one), each dot product in the module's fixed order."""
     xf = x.ravel()
     x2f = x2.ravel()
     dd = U(d)

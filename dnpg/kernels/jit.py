@@ -7,7 +7,7 @@ IEEE says instead of a Python exception; ``nogil``: the GIL is released while a 
 thread can hand over the next sample meanwhile).
 
 The cache is keyed by the kernels' sources. numba checks a cached kernel against its own file only (a hash of
-its bytes), while a kernel inlines helpers of other files (``lanes``, ``mathlib``, ``critic._dots`` in ``actor``):
+its bytes), while a kernel inlines helpers of other files (``lanes`` in ``critic``, ``mathlib`` in ``actor``):
 a change to one of those alone would leave the old machine code in use, other bits than the code says. So the
 cache lives in a directory named after a hash of every ``dnpg/kernels/*.py`` (under ``NUMBA_CACHE_DIR`` when that
 is set, else in this package's ``__pycache__``, else, in an installation the user cannot write, in
