@@ -21,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBytes, TypeAdapter, Val
 from typing_extensions import NotRequired, TypedDict
 
 from dnpg.wire.common import MAX_MESSAGE_BYTES, VERSION, ProtocolError
-from dnpg.wire.wframe import W_MAGIC, WMsg, decode_frame, encode_frame, w_message  # noqa: F401 (pr.w_message)
+from dnpg.wire.wframe import W_MAGIC, Vector, WMsg, decode_frame, encode_frame, w_message  # noqa: F401 (pr.w_message)
 
 DIGEST = r"^[0-9a-f]{64}$"
 NUMERICS = r"^([0-9a-f]{16})?$"
@@ -52,8 +52,7 @@ class Tensor(BaseModel):
         arr = np.ascontiguousarray(arr, dtype=dt)
         return cls.model_construct(dtype=dt, shape=list(arr.shape), data=arr.tobytes())
 
-    def numpy(self) -> np.ndarray:
-        return np.frombuffer(self.data, self.dtype).reshape(self.shape).copy()
+    numpy = Vector.numpy  # the array (a copy), one definition for both kinds of tensor
 
 
 # ---- messages ---------------------------------------------------------------------------------
@@ -256,8 +255,9 @@ def _plain(msg: BaseModel) -> dict:
 
 def encode(msg: Header | WMsg) -> bytes:
     if type(msg) is WMsg:
-        return msg.frame if msg.frame is not None else encode_frame(msg.run, msg.sender, msg.round, msg.step, msg.seq,
-                                                              msg.W.shape, msg.W.data, msg.W.dtype)
+        if msg.frame is not None:
+            return msg.frame
+        return encode_frame(msg.run, msg.sender, msg.round, msg.step, msg.seq, msg.W.shape, msg.W.data, msg.W.dtype)
     return msgpack.packb(_plain(msg), use_bin_type=True)
 
 

@@ -14,13 +14,14 @@ from dnpg.wire.common import VERSION, ProtocolError
 
 @dataclass(slots=True)
 class Vector:
-    """The float64 tensor of a W message: the fields and methods of :class:`Tensor`, no pydantic. ``data`` is a
-    read-only view into the message's frame."""
+    """The float64 tensor of a W message: the fields and methods of ``protocol.Tensor`` (which takes ``numpy`` from
+    here), no pydantic. ``data`` is a read-only view into the message's frame."""
     dtype: str
     shape: list[int]
     data: bytes | memoryview
 
-    def numpy(self) -> np.ndarray:  # as Tensor.numpy
+    def numpy(self) -> np.ndarray:
+        """The array (a copy)."""
         return np.frombuffer(self.data, self.dtype).reshape(self.shape).copy()
 
 
