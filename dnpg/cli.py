@@ -66,8 +66,8 @@ def sim(scenario: Optional[Path] = typer.Argument(None, help="scenario TOML (wit
 def baseline(scenario: Path, out: Path = typer.Option(..., "--out", help="run directory to write"),
              set_: Optional[List[str]] = SetOpt, quiet: bool = typer.Option(False, "--quiet")):
     """Run the centralized exact tabular softmax policy gradient (Mei et al. 2020)."""
+    problem = _problem(scenario, set_)  # first: bad input is answered before torch and the kernels load
     from dnpg.experiments.centralized import run_baseline
-    problem = _problem(scenario, set_)
     _done(out, run_baseline(problem, out, progress=not quiet))
 
 
@@ -75,8 +75,8 @@ def baseline(scenario: Path, out: Path = typer.Option(..., "--out", help="run di
 def optimum(scenario: Path, as_json: bool = typer.Option(False, "--json", help="print JSON"),
             set_: Optional[List[str]] = SetOpt):
     """States, J of the uniform policy and the optimum J* (exact evaluator and value iteration)."""
+    problem = _problem(scenario, set_)  # first: bad input is answered before the kernels load
     from dnpg.model.exact import optimal_J, uniform_J
-    problem = _problem(scenario, set_)
     w = problem.world
     if problem.scenario.env.kind != "path":
         raise UserError(f"{scenario}: not a path network: no exact optimum (J is a Monte Carlo estimate)")
