@@ -24,6 +24,7 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -43,7 +44,7 @@ from dnpg.model.config import load_scenario  # noqa: E402
 from dnpg.model.problem import Problem  # noqa: E402
 from dnpg.wire import protocol as pr  # noqa: E402
 from dnpg.wire import routes  # noqa: E402
-from dnpg.wire.machine import received  # noqa: E402
+from dnpg.wire.machine import Publish, received  # noqa: E402
 from dnpg.wire.wframe import frame_head  # noqa: E402
 
 U8 = types.Array(types.uint8, 1, "C")
@@ -128,8 +129,9 @@ class Prototype:
         self.u8 = [np.frombuffer(b, np.uint8) for b in self.bufs]
         self.call = entry(door)
 
-    def round(self) -> tuple[float, np.ndarray, np.ndarray]:
-        """Median us per step over one round, W_i(T_c - 1), the accumulator."""
+    def round(self, bookkeeping: bool = False) -> tuple[float, np.ndarray, np.ndarray]:
+        """Median us per step over one round, W_i(T_c - 1), the accumulator. ``bookkeeping``: around the call, the
+        Python the core's path does besides its kernels, on stand-ins of its objects (``_keep``)."""
         core, ws, T_c = self.core, self.core.ws, self.p.scenario.critic.T_c
         st = np.array([0, 0, T_c, T_c, core.period, 0, 0], dtype=np.int64)
         fs, acc, cur, per = np.zeros(3), np.zeros(self.n), 0, []
@@ -138,19 +140,68 @@ class Prototype:
         for t in range(T_c - 1):
             payloads = _W_payloads(self.p, core, keys, t)  # the same frames core_steps hands the real core
             t0 = time.perf_counter()
-            for _key, payload in payloads:
+            for key, payload in payloads:
+                if bookkeeping and not self._before(key, payload):
+                    continue
                 o = 1 - cur
+                if bookkeeping:  # the core's frames: W_i(t+1) into a free one of its pool, W_i(t) read from its own;
+                    frame = core.frames.take(self.frame)  # its header stamped by frames.message (a uint8 view of
+                    out, out8, own = frame.data, self.scratch8, self.W  # the frame would keep it from the pool)
+                else:
+                    out, out8, own = self.datas[o], self.u8[o], self.datas[cur]
                 w = np.frombuffer(payload, F8, self.n, self.hlen)
-                if call(payload, w, self.heads, self.hlen, self.nbr, st, fs, self.datas[o], self.u8[o], acc,
-                        self.datas[cur], self.X, self.X2, self.R, self.ETA, self.GN, self.XMAX, self.weights,
-                        self.own_pos, ws.W0, ws.sb, ws.coef, ws.pre, ws.pre2, ws.none, ws.none2, core.gamma,
-                        ws.radius, core._radius_ok, ws.step_bound, ws.n_blocks):
+                if call(payload, w, self.heads, self.hlen, self.nbr, st, fs, out, out8, acc, own, self.X, self.X2,
+                        self.R, self.ETA, self.GN, self.XMAX, self.weights, self.own_pos, ws.W0, ws.sb, ws.coef,
+                        ws.pre, ws.pre2, ws.none, ws.none2, core.gamma, ws.radius, core._radius_ok, ws.step_bound,
+                        ws.n_blocks):
                     cur = o
-                    _ = self.bufs[o]  # what the shell would put
+                    if bookkeeping:
+                        self._keep(st, fs, frame)
             per.append((time.perf_counter() - t0) * 1e6)
         if st[T] != T_c - 1:
             raise RuntimeError(f"the door made {st[T]} of {T_c - 1} steps (a row it does not take?)")
-        return statistics.median(per), self.datas[cur].copy(), acc
+        return statistics.median(per), (self.W if bookkeeping else self.datas[cur]).copy(), acc
+
+    def _before(self, key: str, payload: bytes) -> bool:
+        """The core's Python before its kernels (machine.received, on_W_frame): the magic, the key's entry, the
+        step's inbox and row. Stand-ins: ``self.rs``, ``self.inbox``."""
+        core, rs = self.core, self.rs
+        if payload[:2] != pr.W_MAGIC:
+            return False
+        e = core._frame_of.get(key)
+        if e is None or (rs.k, rs.t) in self.inbox:
+            return False
+        return core.r.plain[e[1]].nbrs == (e[0],)
+
+    def _keep(self, st: np.ndarray, fs: np.ndarray, frame) -> None:
+        """The core's Python after its kernels (the counters, the critic's sums, W_i's frame, the round's step, the
+        next row, ``_publish_W``'s frame stamp and ``Publish``, what the shell encodes) on stand-ins of its state."""
+        core, rs, c, stats = self.core, self.rs, self.c, self.stats
+        t = rs.t
+        stats["W_received"] += 1
+        stats["W_mixed"] += 1
+        c.eta_sum += self.ETA[t]
+        c.td_abs += fs[TD_ABS]
+        core.ws.dist = fs[DIST]
+        self.frame, self.W = frame, frame.data
+        rs.t, rs.waiting_since = t + 1, 0.0
+        rs.mix_next = core.r.plain[(t + 1) % core.period]
+        stats["W_sent"] += 1
+        out = [Publish(core._W_keys[(t + 1) % core.period], core.frames.message(frame, rs.k, t + 1, int(st[SEQ])))]
+        if t + 1 < rs.end and rs.mix_next.nbrs and (rs.k, t + 1) not in self.inbox:
+            for o in out:
+                pr.encode(o.msg)
+
+    def stand_ins(self) -> None:
+        """Fresh stand-ins of the core's round state for a ``bookkeeping`` round."""
+        self.rs = SimpleNamespace(k=0, t=0, end=self.p.scenario.critic.T_c, waiting_since=0.0, mix_next=None)
+        self.c = SimpleNamespace(eta_sum=0.0, td_abs=0.0)
+        self.stats = {"W_received": 0, "W_mixed": 0, "W_sent": 0}
+        self.inbox: dict = {}
+        self.frame = self.core.frames.take(None)
+        self.W = self.frame.data
+        self.W[:] = self.p.init.W0_flat
+        self.scratch8 = np.zeros(self.hlen, np.uint8)
 
 
 def core_round(problem: Problem, i: int) -> tuple[np.ndarray, np.ndarray]:
@@ -179,15 +230,20 @@ def main() -> int:
     if not same:
         print(json.dumps({"same_bits": False}))
         return 1
-    door_us, core_us = [], []
+    door_us, kept_us, core_us = [], [], []
     for _ in range(a.rounds):
         door_us.append(proto.round()[0])
+        proto.stand_ins()
+        kept_us.append(proto.round(bookkeeping=True)[0])
         core_us.append(core_steps(problem, 1, 0))
     ratios = [d / c for d, c in zip(door_us, core_us)]
+    kept_ratios = [d / c for d, c in zip(kept_us, core_us)]
     print(json.dumps({"scenario": a.scenario, "host": host(), "same_bits": same, "door_us": door_us,
-                      "core_us": core_us, "door_over_core": ratios, "median_door_us": statistics.median(door_us),
-                      "median_core_us": statistics.median(core_us),
-                      "median_door_over_core": statistics.median(ratios)}, indent=2))
+                      "door_with_bookkeeping_us": kept_us, "core_us": core_us, "door_over_core": ratios,
+                      "door_with_bookkeeping_over_core": kept_ratios, "median_door_us": statistics.median(door_us),
+                      "median_door_with_bookkeeping_us": statistics.median(kept_us),
+                      "median_core_us": statistics.median(core_us), "median_door_over_core": statistics.median(ratios),
+                      "median_door_with_bookkeeping_over_core": statistics.median(kept_ratios)}, indent=2))
     return 0
 
 
