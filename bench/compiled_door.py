@@ -175,7 +175,8 @@ class Prototype:
 
     def _keep(self, st: np.ndarray, fs: np.ndarray, frame) -> None:
         """The core's Python after its kernels (the counters, the critic's sums, W_i's frame, the round's step, the
-        next row, ``_publish_W``'s frame stamp and ``Publish``, what the shell encodes) on stand-ins of its state."""
+        next row, ``_publish_W``'s frame stamp and ``Publish``, what the shell encodes) on stand-ins of its state: the
+        same operations on the same kinds of objects; the sums' values are not the core's (the kernel keeps its own)."""
         core, rs, c, stats = self.core, self.rs, self.c, self.stats
         t = rs.t
         stats["W_received"] += 1
