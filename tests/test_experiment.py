@@ -28,11 +28,11 @@ FIGURES = ["fig-1-1-dnpg-vs-central.png", "fig-1-1-forward-prob.png", "fig-1-1-b
 CONFIG_LABELS = 14  # 2 centralized + 2 DNPG (paper) + 2 exploring DNPG + 3 + 3 |B| ablations + 2 isolations
 
 
-def dnpg(args: list[str], timeout: float = 600) -> subprocess.CompletedProcess:
+def dnpg(args: list[str], timeout: float = 600, cwd: Path = ROOT) -> subprocess.CompletedProcess:
     """Run the console script; on timeout SIGTERM it (dnpg experiment then stops its own runs), then SIGKILL."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [str(DNPG), *map(str, args)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -165,10 +165,12 @@ def test_experiment_bad_out(tmp_path):
 
 def test_experiment_only_main_runs_the_headline_configurations(tmp_path):
     """--only main: the centralized baselines and DNPG with the scenario files' settings, nothing else; the report
-    is written all the same. An unknown value is one line and exit 2, before anything is created."""
+    is written all the same. Started in another directory than the repository's, with a relative --out: the runs
+    land there (they once went below the repository, and every run counted as failed). An unknown value is one line
+    and exit 2, before anything is created."""
     out = tmp_path / "main"
-    p = dnpg(["experiment", "paper", "--only", "main", "--rounds", "2", "--seeds", "1", "--jobs", "2", "--out", out],
-             timeout=600)
+    p = dnpg(["experiment", "paper", "--only", "main", "--rounds", "2", "--seeds", "1", "--jobs", "2", "--out", "main"],
+             timeout=600, cwd=tmp_path)
     assert p.returncode == 0, p.stderr
     runs = sorted(str(d.relative_to(out)) for d in out.glob("path-*/*") if d.is_dir())
     assert runs == ["path-1-1/central-K2", "path-1-1/dnpg-K2", "path-1-1/dnpg-explore-K2", "path-3-2-1/central-K2",

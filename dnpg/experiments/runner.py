@@ -197,6 +197,7 @@ def paper(out: Path = typer.Option(..., "--out", help="experiment directory (run
         raise UserError(f"--only {only!r}: expected all or main")
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a directory")
+    out = out.resolve()  # the runs start in the repository's root (ROOT): a relative --out is the caller's, not theirs
     if not SCENARIOS.is_dir():
         raise UserError(f"{SCENARIOS}: the scenario files are missing")
     out.mkdir(parents=True, exist_ok=True)
