@@ -1,5 +1,6 @@
-"""``dnpg experiment paper``: runs the plan's jobs (dnpg.experiments.plan) as subprocesses, ``--jobs`` at a time,
-with progress lines and a time-left estimate, then writes the report (dnpg.experiments.report)."""
+"""``dnpg experiment paper``: runs the plan's jobs (dnpg.experiments.plan) as child processes (forked from a warm
+template: dnpg.run.zygote), ``--jobs`` at a time, with progress lines and a time-left estimate, then writes the report
+(dnpg.experiments.report)."""
 from __future__ import annotations
 
 import json
@@ -15,6 +16,7 @@ from typing import Optional
 import typer
 
 from dnpg.errors import UserError
+from dnpg.run import zygote
 from dnpg.experiments.plan import (FULL_ROUNDS, FULL_SEEDS, PRIOR_S_PER_ROUND, QUICK_ROUNDS, QUICK_SEEDS, ROOT,
                                    SCENARIOS, STARTUP_S, Job, finished_summary, paper_configs, plan_jobs)
 
@@ -40,7 +42,8 @@ def _rows_done(run_dir: Path) -> int:
 
 
 class Runner:
-    """Runs the jobs as subprocesses, ``jobs`` at a time, with progress and a time-left estimate."""
+    """Runs the jobs as child processes (forked from a warm template, or subprocesses with ``DNPG_FORK=0``), ``jobs``
+    at a time, with progress and a time-left estimate."""
 
     def __init__(self, out: Path, jobs: list[Job], parallel: int, scenarios: Path, every_s: float = 30.0,
                  stream=None):
@@ -50,7 +53,8 @@ class Runner:
         self.done: dict[str, float] = {}      # rel -> wall of the subprocess (0 for reused)
         self.reused: list[str] = []
         self.failed: dict[str, str] = {}
-        self.running: dict[str, tuple[Job, subprocess.Popen, float]] = {}
+        self.running: dict[str, tuple[Job, subprocess.Popen | zygote.Forked, float]] = {}
+        self.forked = False  # set by run()
         self.rate: dict[tuple[str, str], list[float]] = {}  # measured s/round per (scenario, method)
         self.t0 = time.monotonic()
 
@@ -103,10 +107,13 @@ class Runner:
             shutil.rmtree(d)
         log = self.out / "logs" / (job.rel.replace("/", "__") + ".log")
         log.parent.mkdir(parents=True, exist_ok=True)
+        argv, env = job.argv(self.out, self.scenarios), {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
         with open(log, "wb") as f:
-            proc = subprocess.Popen(job.argv(self.out, self.scenarios), cwd=ROOT, stdout=f, stderr=subprocess.STDOUT,
-                                    stdin=subprocess.DEVNULL, start_new_session=True,
-                                    env={**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"})
+            if self.forked:  # argv: python -m dnpg.cli COMMAND ARGS (every path in it absolute)
+                proc = zygote.fork_role(argv[3], argv[4:], log, env, sigint=signal.default_int_handler)
+            else:
+                proc = subprocess.Popen(argv, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                        start_new_session=True, env=env)
         self.running[job.rel] = (job, proc, time.monotonic())
 
     def _reap(self) -> bool:
@@ -143,6 +150,10 @@ class Runner:
                 proc.wait(5)
 
     def run(self) -> None:
+        # the runs are forked from this process once it has loaded what they all load (numba, the compiled kernels,
+        # the model: dnpg.run.zygote.warm), as dnpg run forks its roles: about 1 s less per run; DNPG_FORK=0: each a
+        # fresh `python -m dnpg.cli`
+        self.forked = zygote.enabled()
         pending = []
         for job in self.todo:  # reuse everything that finished
             if finished_summary(self.out / job.rel, job) is not None:
@@ -151,6 +162,8 @@ class Runner:
             else:
                 pending.append(job)
         self.todo = pending
+        if self.forked and self.todo:
+            zygote.warm()
         self.say(f"{self.total} runs: {len(self.reused)} already finished (reused), {len(self.todo)} to run, "
                  f"{self.parallel} at a time")
         last = 0.0

@@ -7,7 +7,8 @@ agent, the envserver, the coordinator and the recorder from itself. (No role imp
 kernels.) The child runs its role's command and opens its own Zenoh session: the template never imports Zenoh
 (a process with a Zenoh session must not fork), which :func:`fork_role` checks. The router is started with
 ``subprocess`` as before (it needs none of this). ``DNPG_FORK=0`` starts every child with
-``subprocess`` instead.
+``subprocess`` instead. ``dnpg experiment`` forks its runs the same way (its template: :func:`warm` without a
+problem).
 
 :class:`Forked` is the part of ``subprocess.Popen`` the supervisor uses (poll, wait, signals), for a forked child.
 """
@@ -106,8 +107,11 @@ def _name(title: str) -> None:
         pass
 
 
-def fork_role(role: str, args: list[str], log_path: Path, env: dict[str, str]) -> Forked:
-    """Fork a child that runs ``dnpg ROLE ARGS`` with stdout and stderr appended to ``log_path``, in its own session."""
+def fork_role(role: str, args: list[str], log_path: Path, env: dict[str, str],
+              sigint: Callable | int = signal.SIG_DFL) -> Forked:
+    """Fork a child that runs ``dnpg ROLE ARGS`` with stdout and stderr appended to ``log_path``, in its own session.
+    ``sigint``: the child's SIGINT handler until its command sets its own (a role's shell does; ``dnpg sim`` keeps
+    Python's, ``signal.default_int_handler``)."""
     if "zenoh" in sys.modules:
         raise RuntimeError("dnpg run imported zenoh: it must not fork (start children with subprocess)")
     loaded = [m for m in ENV_PACKAGES if m in sys.modules]
@@ -121,8 +125,8 @@ def fork_role(role: str, args: list[str], log_path: Path, env: dict[str, str]) -
     code = 1
     try:  # the child: never returns into the launcher's code
         os.setsid()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, signal.SIG_DFL)
+        signal.signal(signal.SIGINT, sigint)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
         fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
         null = os.open(os.devnull, os.O_RDONLY)
         os.dup2(null, 0)
