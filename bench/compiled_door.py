@@ -36,7 +36,7 @@ import numba  # noqa: E402
 from numba import types  # noqa: E402
 
 from _host import host  # noqa: E402
-from step_parts import RUN, _round_start, _W_payloads, core_steps  # noqa: E402
+from step_parts import RUN, _round_start, _W_payloads, core_round, core_steps  # noqa: E402
 from agent.core import AgentCore  # noqa: E402
 from dnpg.kernels import critic as kc  # noqa: E402
 from dnpg.kernels.jit import F1, F2, F3, I1, R1, R2, entry, f8, i8  # noqa: E402
@@ -44,7 +44,7 @@ from dnpg.model.config import load_scenario  # noqa: E402
 from dnpg.model.problem import Problem  # noqa: E402
 from dnpg.wire import protocol as pr  # noqa: E402
 from dnpg.wire import routes  # noqa: E402
-from dnpg.wire.machine import Publish, received  # noqa: E402
+from dnpg.wire.machine import Publish  # noqa: E402
 from dnpg.wire.wframe import frame_head  # noqa: E402
 
 U8 = types.Array(types.uint8, 1, "C")
@@ -205,19 +205,6 @@ class Prototype:
         self.scratch8 = np.zeros(self.hlen, np.uint8)
 
 
-def core_round(problem: Problem, i: int) -> tuple[np.ndarray, np.ndarray]:
-    """W_i and the accumulator after one round of the real core on the same payloads."""
-    core, keys, cap = AgentCore(problem, i, RUN), routes.Keys(RUN), pr.message_cap(problem)
-    for msg in _round_start(problem, i):
-        core.handle(msg, 0.0)
-    for t in range(problem.scenario.critic.T_c - 1):
-        for key, payload in _W_payloads(problem, core, keys, t):
-            out = received(core, keys, key, payload, cap, 0.0, core.on_W_frame)
-            if type(out) is not list:
-                core.handle(out, 0.0)
-    return core.W.copy(), core.r.critic.acc.copy()
-
-
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenario", default="scenarios/path-3-2-1.toml")
@@ -226,7 +213,8 @@ def main() -> int:
     problem = Problem(load_scenario(a.scenario, ["critic.T_c=400"]))
     proto = Prototype(problem, 1)
     _, W_door, acc_door = proto.round()
-    W_core, acc_core = core_round(problem, 1)
+    core, _ = core_round(problem, 1)  # the real core on the same payloads
+    W_core, acc_core = core.W, core.r.critic.acc
     same = bool(np.array_equal(W_door, W_core) and np.array_equal(acc_door, acc_core))
     if not same:
         print(json.dumps({"same_bits": False}))

@@ -81,6 +81,11 @@ def _W_payloads(problem: Problem, core: AgentCore, keys: routes.Keys, t: int) ->
 def core_steps(problem: Problem, i: int, repeat: int) -> float:
     """Median us per agent-step of AgentCore.handle: each step, the W_j(t) of every neighbour of step t (decoded
     from real payloads, as the shell hands them over) -> the critic step -> the W_i(t+1) to publish."""
+    return statistics.median(core_round(problem, i)[1])
+
+
+def core_round(problem: Problem, i: int) -> tuple[AgentCore, list[float]]:
+    """Agent i's core after round 0's T_c - 1 steps as ``core_steps`` times them, and us per step."""
     core, keys, cap = AgentCore(problem, i, RUN), routes.Keys(RUN), pr.message_cap(problem)
     for msg in _round_start(problem, i):
         core.handle(msg, 0.0)
@@ -95,7 +100,7 @@ def core_steps(problem: Problem, i: int, repeat: int) -> float:
         for o in out:  # the shell encodes what it publishes
             pr.encode(o.msg)
         per_step.append((time.perf_counter() - t0) * 1e6)
-    return statistics.median(per_step)
+    return core, per_step
 
 
 def node_steps(problem: Problem, i: int) -> float:

@@ -54,7 +54,10 @@ class Runner:
         self.reused: list[str] = []
         self.failed: dict[str, str] = {}
         self.running: dict[str, tuple[Job, subprocess.Popen | zygote.Forked, float]] = {}
-        self.forked = False  # set by run()
+        # the runs are forked from this process once it has loaded what they all load (numba, the compiled kernels,
+        # the model: dnpg.run.zygote.warm, in run()), as dnpg run forks its roles: about 1 s less per run;
+        # DNPG_FORK=0: each a fresh `python -m dnpg.cli`
+        self.forked = zygote.enabled()
         self.rate: dict[tuple[str, str], list[float]] = {}  # measured s/round per (scenario, method)
         self.t0 = time.monotonic()
 
@@ -108,10 +111,11 @@ class Runner:
         log = self.out / "logs" / (job.rel.replace("/", "__") + ".log")
         log.parent.mkdir(parents=True, exist_ok=True)
         argv, env = job.argv(self.out, self.scenarios), {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
-        with open(log, "wb") as f:
-            if self.forked:  # argv: python -m dnpg.cli COMMAND ARGS (every path in it absolute)
-                proc = zygote.fork_role(argv[3], argv[4:], log, env, sigint=signal.default_int_handler)
-            else:
+        if self.forked:  # argv: python -m dnpg.cli COMMAND ARGS (every path in it absolute); the child appends
+            log.write_bytes(b"")
+            proc = zygote.fork_role(argv[3], argv[4:], log, env, sigint=signal.default_int_handler)
+        else:
+            with open(log, "wb") as f:
                 proc = subprocess.Popen(argv, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                         start_new_session=True, env=env)
         self.running[job.rel] = (job, proc, time.monotonic())
@@ -150,10 +154,6 @@ class Runner:
                 proc.wait(5)
 
     def run(self) -> None:
-        # the runs are forked from this process once it has loaded what they all load (numba, the compiled kernels,
-        # the model: dnpg.run.zygote.warm), as dnpg run forks its roles: about 1 s less per run; DNPG_FORK=0: each a
-        # fresh `python -m dnpg.cli`
-        self.forked = zygote.enabled()
         pending = []
         for job in self.todo:  # reuse everything that finished
             if finished_summary(self.out / job.rel, job) is not None:
